@@ -1,0 +1,300 @@
+//! DINOv2 vision transformer (facebookresearch/dinov2 `DinoVisionTransformer`), loaded by the
+//! official parameter names (`dinov2_vitb14_pretrain.pth`) or the Hugging Face names.
+//!
+//! SOLV uses the last block's output *without* the final `norm` (patch tokens only); the DINOv2
+//! baseline encoder uses the CLS token after `norm`. Both come from [`DinoV2::forward`].
+
+use asolv_formats::{HostTensor, StateDict};
+use burn::module::{Module, Param};
+use burn::nn::{LayerNorm, Linear};
+use burn::tensor::activation::gelu;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::{Int, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use crate::resample::bicubic_matrix;
+use crate::weights::{Init, ParamLoader};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DinoV2Config {
+    pub embed_dim: usize,
+    pub depth: usize,
+    pub num_heads: usize,
+    pub mlp_ratio: usize,
+    pub patch_size: usize,
+    /// Side of the square grid the position embedding is stored for (518 / 14 = 37).
+    pub pos_grid: usize,
+    /// DINOv2's `interpolate_offset`: scale factors are `(h + offset) / pos_grid`.
+    pub interpolate_offset: f64,
+    pub layernorm_eps: f64,
+}
+
+impl DinoV2Config {
+    /// ViT-B/14 (`dinov2_vitb14`): SOLV's backbone.
+    pub fn vit_b14() -> Self {
+        Self { embed_dim: 768, depth: 12, num_heads: 12, ..Self::vit_s14() }
+    }
+
+    /// ViT-S/14 (`dinov2_vits14`): CPU-sized.
+    pub fn vit_s14() -> Self {
+        Self {
+            embed_dim: 384,
+            depth: 12,
+            num_heads: 6,
+            mlp_ratio: 4,
+            patch_size: 14,
+            pos_grid: 37,
+            interpolate_offset: 0.1,
+            layernorm_eps: 1e-6,
+        }
+    }
+
+    pub fn named(name: &str) -> Option<Self> {
+        match name {
+            "vits14" | "dinov2_vits14" => Some(Self::vit_s14()),
+            "vitb14" | "dinov2_vitb14" => Some(Self::vit_b14()),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Block {
+    norm1: LayerNorm,
+    qkv: Linear,
+    proj: Linear,
+    ls1: Param<Tensor<1>>,
+    norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    ls2: Param<Tensor<1>>,
+    num_heads: usize,
+}
+
+impl Block {
+    fn load(l: &mut ParamLoader, c: &DinoV2Config) -> Self {
+        let d = c.embed_dim;
+        let hidden = d * c.mlp_ratio;
+        Block {
+            norm1: l.layer_norm("norm1", d, c.layernorm_eps),
+            qkv: l.linear("attn.qkv", d, 3 * d, true),
+            proj: l.linear("attn.proj", d, d, true),
+            ls1: l.param("ls1.gamma", [d], Init::Values(|s| vec![1e-5; s[0]])),
+            norm2: l.layer_norm("norm2", d, c.layernorm_eps),
+            fc1: l.linear("mlp.fc1", d, hidden, true),
+            fc2: l.linear("mlp.fc2", hidden, d, true),
+            ls2: l.param("ls2.gamma", [d], Init::Values(|s| vec![1e-5; s[0]])),
+            num_heads: c.num_heads,
+        }
+    }
+
+    /// x: (B, T, D) -> (B, T, D)
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let h = self.attn(self.norm1.forward(x.clone()));
+        let x = x + h * self.ls1.val().unsqueeze::<3>();
+        let h = self.fc2.forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
+        x + h * self.ls2.val().unsqueeze::<3>()
+    }
+
+    fn attn(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, t, d] = x.dims();
+        let heads = self.num_heads;
+        let qkv = self.qkv.forward(x).reshape([b, t, 3, heads, d / heads]).permute([2, 0, 3, 1, 4]); // (3, B, H, T, hd)
+        let mut parts = qkv.chunk(3, 0).into_iter().map(|p| p.squeeze_dim::<4>(0));
+        let (q, k, v) = (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
+        let o = attention(q, k, v, None, None, AttentionModuleOptions::default()); // (B, H, T, hd)
+        self.proj.forward(o.swap_dims(1, 2).reshape([b, t, d]))
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct DinoV2 {
+    cls_token: Param<Tensor<3>>,
+    pos_embed: Param<Tensor<3>>,
+    /// The patch-embedding convolution as a matmul over flattened (3, p, p) patches.
+    patch_proj: Linear,
+    blocks: Vec<Block>,
+    norm: LayerNorm,
+    embed_dim: usize,
+    patch_size: usize,
+    pos_grid: usize,
+    interpolate_offset: f64,
+}
+
+/// Outputs of one backbone pass.
+pub struct DinoOutput {
+    /// Patch tokens after the last block, before the final norm: SOLV's features, (B, N, D).
+    pub patch_prenorm: Tensor<3>,
+    /// Final-norm CLS token (`x_norm_clstoken`), (B, D).
+    pub cls_postnorm: Tensor<2>,
+    /// Final-norm patch tokens (`x_norm_patchtokens`), (B, N, D).
+    pub patch_postnorm: Tensor<3>,
+}
+
+impl DinoV2 {
+    /// Builds the model from a loader; names are the official ones (`blocks.0.attn.qkv.weight`).
+    pub fn load(l: &mut ParamLoader, c: &DinoV2Config) -> Self {
+        let d = c.embed_dim;
+        let p = c.patch_size;
+        let n_pos = c.pos_grid * c.pos_grid + 1;
+        let conv = l.values("patch_embed.proj.weight", &[d, 3, p, p], Init::Uniform(1.0 / ((3 * p * p) as f32).sqrt()));
+        // (D, 3*p*p) row-major is the conv weight flattened; burn's Linear wants (in, out).
+        let w: Tensor<2> = Tensor::from_data(TensorData::new(conv, [d, 3 * p * p]), l.device());
+        let bias = l.param("patch_embed.proj.bias", [d], Init::Zeros);
+        let patch_proj = Linear { weight: Param::from_tensor(w.transpose()), bias: Some(bias) };
+        // Present in every DINOv2 checkpoint, used only for masked-image training.
+        l.ignore("mask_token");
+        DinoV2 {
+            cls_token: l.param("cls_token", [1, 1, d], Init::Normal(1e-6)),
+            pos_embed: l.param("pos_embed", [1, n_pos, d], Init::Normal(0.02)),
+            patch_proj,
+            blocks: (0..c.depth).map(|i| l.scope(format!("blocks.{i}"), |l| Block::load(l, c))).collect(),
+            norm: l.layer_norm("norm", d, c.layernorm_eps),
+            embed_dim: d,
+            patch_size: p,
+            pos_grid: c.pos_grid,
+            interpolate_offset: c.interpolate_offset,
+        }
+    }
+
+    pub fn patch_size(&self) -> usize {
+        self.patch_size
+    }
+
+    pub fn embed_dim(&self) -> usize {
+        self.embed_dim
+    }
+
+    /// DINOv2's `interpolate_pos_encoding`: the stored 37x37 grid resized bicubically to the
+    /// token grid (h, w) with scale factors `(h + 0.1)/37, (w + 0.1)/37`; used as stored when
+    /// the input is the training size. Returns (1, 1 + h*w, D).
+    fn position_embedding(&self, h: usize, w: usize) -> Tensor<3> {
+        let m = self.pos_grid;
+        let d = self.embed_dim;
+        let pos = self.pos_embed.val();
+        if h * w == m * m && h == w {
+            return pos;
+        }
+        let device = pos.device();
+        let cls = pos.clone().narrow(1, 0, 1);
+        let grid = pos.narrow(1, 1, m * m).reshape([m, m * d]); // rows of the 37x37 grid
+        let matrix = |out: usize| {
+            let s = (out as f64 + self.interpolate_offset) / m as f64;
+            let v = bicubic_matrix(m, out, (self.interpolate_offset != 0.0).then_some(s));
+            Tensor::<2>::from_data(TensorData::new(v, [out, m]), &device)
+        };
+        let rows = matrix(h).matmul(grid).reshape([h, m, d]).swap_dims(0, 1).reshape([m, h * d]);
+        let both = matrix(w).matmul(rows).reshape([w, h, d]).swap_dims(0, 1); // (h, w, D)
+        Tensor::cat(vec![cls, both.reshape([1, h * w, d])], 1)
+    }
+
+    /// Tokens after the last block, before the final norm: (B, 1 + N', D), CLS first.
+    ///
+    /// images: (B, 3, H, W), normalised, H and W multiples of the patch size.
+    /// keep: optional (B, N') sorted patch indices kept before the blocks (SOLV's token drop).
+    pub fn tokens(&self, images: Tensor<4>, keep: Option<Tensor<2, Int>>) -> Tensor<3> {
+        let [b, c, hh, ww] = images.dims();
+        let p = self.patch_size;
+        let (h, w) = (hh / p, ww / p);
+        let d = self.embed_dim;
+        let patches = images
+            .reshape([b, c, h, p, w, p])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([b, h * w, c * p * p]);
+        let x = self.patch_proj.forward(patches);
+        let x = Tensor::cat(vec![self.cls_token.val().expand([b, 1, d]), x], 1) + self.position_embedding(h, w);
+        let mut x = match keep {
+            None => x,
+            Some(idx) => {
+                let n_keep = idx.dims()[1];
+                let cls = x.clone().narrow(1, 0, 1);
+                let patches = x.narrow(1, 1, h * w);
+                let idx = idx.unsqueeze_dim::<3>(2).expand([b, n_keep, d]);
+                Tensor::cat(vec![cls, patches.gather(1, idx)], 1)
+            }
+        };
+        for block in &self.blocks {
+            x = block.forward(x);
+        }
+        x
+    }
+
+    /// The full forward pass: pre-norm patch features and post-norm CLS/patch tokens.
+    pub fn forward(&self, images: Tensor<4>) -> DinoOutput {
+        let x = self.tokens(images, None);
+        let [b, t, d] = x.dims();
+        let patch_prenorm = x.clone().narrow(1, 1, t - 1);
+        let normed = self.norm.forward(x);
+        DinoOutput {
+            patch_prenorm,
+            cls_postnorm: normed.clone().narrow(1, 0, 1).reshape([b, d]),
+            patch_postnorm: normed.narrow(1, 1, t - 1),
+        }
+    }
+}
+
+/// Renames a Hugging Face `facebook/dinov2-*` state dict (`embeddings.*`, `encoder.layer.*`,
+/// separate query/key/value) to the official names, fusing q, k, v into `attn.qkv`.
+/// Dicts already in the official layout are returned unchanged.
+pub fn from_hf_names(dict: StateDict) -> StateDict {
+    let dict = if dict.get("dinov2.embeddings.cls_token").is_some() { dict.strip_prefix("dinov2.") } else { dict };
+    if dict.get("embeddings.cls_token").is_none() {
+        return dict;
+    }
+    let mut out = StateDict { tensors: Default::default(), info: dict.info.clone() };
+    let mut qkv: std::collections::BTreeMap<(usize, &'static str), [Option<HostTensor>; 3]> = Default::default();
+    for (name, t) in dict.tensors {
+        let renamed = match name.as_str() {
+            "embeddings.cls_token" => "cls_token".to_string(),
+            "embeddings.mask_token" => "mask_token".to_string(),
+            "embeddings.position_embeddings" => "pos_embed".to_string(),
+            "embeddings.patch_embeddings.projection.weight" => "patch_embed.proj.weight".to_string(),
+            "embeddings.patch_embeddings.projection.bias" => "patch_embed.proj.bias".to_string(),
+            "layernorm.weight" => "norm.weight".to_string(),
+            "layernorm.bias" => "norm.bias".to_string(),
+            other => match other.strip_prefix("encoder.layer.").and_then(|r| r.split_once('.')) {
+                Some((i, rest)) if i.parse::<usize>().is_ok() => {
+                    let i: usize = i.parse().unwrap();
+                    let qkv_part = |p: &str| ["query", "key", "value"].iter().position(|q| *q == p);
+                    if let Some((part, kind)) = rest.strip_prefix("attention.attention.").and_then(|r| r.split_once('.')) {
+                        if let (Some(slot), Some(kind)) = (qkv_part(part), ["weight", "bias"].into_iter().find(|k| *k == kind)) {
+                            qkv.entry((i, kind)).or_default()[slot] = Some(t);
+                            continue;
+                        }
+                    }
+                    let rest = match rest {
+                        "attention.output.dense.weight" => "attn.proj.weight",
+                        "attention.output.dense.bias" => "attn.proj.bias",
+                        "layer_scale1.lambda1" => "ls1.gamma",
+                        "layer_scale2.lambda1" => "ls2.gamma",
+                        r => r, // norm1.*, norm2.*, mlp.fc1.*, mlp.fc2.* keep their names
+                    };
+                    format!("blocks.{i}.{rest}")
+                }
+                _ => other.to_string(),
+            },
+        };
+        out.insert(renamed, t);
+    }
+    for ((i, kind), parts) in qkv {
+        let name = format!("blocks.{i}.attn.qkv.{kind}");
+        match parts {
+            [Some(q), Some(k), Some(v)] if q.shape == k.shape && k.shape == v.shape => {
+                let mut shape = q.shape.clone();
+                shape[0] *= 3;
+                let data = [q, k, v].iter().flat_map(|t| t.to_f32_vec()).collect();
+                out.insert(name, HostTensor::f32(shape, data));
+            }
+            // Incomplete or inconsistent q/k/v: keep the pieces so the loader reports them.
+            parts => {
+                for (p, t) in ["query", "key", "value"].iter().zip(parts) {
+                    if let Some(t) = t {
+                        out.insert(format!("encoder.layer.{i}.attention.attention.{p}.{kind}"), t);
+                    }
+                }
+            }
+        }
+    }
+    out
+}

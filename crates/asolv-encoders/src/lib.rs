@@ -1,0 +1,8 @@
+//! The A-SOLV encoder and its parts: a DINOv2 backbone, SOLV's slot model (spatial binder,
+//! temporal binder, merger, decoder) and the paper's what/where head.
+
+pub mod dinov2;
+pub mod resample;
+pub mod weights;
+
+pub use burn;

@@ -1,0 +1,258 @@
+//! Building models from weight files by their official parameter names.
+//!
+//! Every model constructor asks a [`ParamLoader`] for each parameter by name and shape. Loading
+//! from a [`StateDict`] records every missing, mis-shaped and (at [`ParamLoader::finish`])
+//! unexpected key, so one error lists them all with shapes; nothing falls back to random values.
+//! The same constructors build randomly initialised models (`ParamLoader::random`), so there is
+//! one code path from names to modules.
+
+use std::collections::BTreeSet;
+use std::fmt;
+
+use asolv_formats::{HostData, StateDict};
+use burn::module::Param;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// How a parameter is initialised when no weight file is given (PyTorch's defaults per layer).
+#[derive(Debug, Clone, Copy)]
+pub enum Init {
+    Zeros,
+    Ones,
+    /// N(0, std), as `trunc_normal_`/`normal_` in the original code.
+    Normal(f32),
+    /// U(-b, b), e.g. `nn.Linear`'s `1/sqrt(fan_in)`.
+    Uniform(f32),
+    /// Fixed values (e.g. SOLV's `abs_grid` meshgrid).
+    Values(fn(&[usize]) -> Vec<f32>),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoadError {
+    pub missing: Vec<(String, Vec<usize>)>,
+    pub unexpected: Vec<(String, Vec<usize>)>,
+    /// (name, expected shape, found shape)
+    pub mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+    /// (name, reason): e.g. integers where floats were expected, or NaN values.
+    pub invalid: Vec<(String, String)>,
+}
+
+impl fmt::Display for LoadError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "the weight file does not match the model:")?;
+        for (name, shape) in &self.missing {
+            writeln!(f, "  missing     {name} (expected shape {shape:?})")?;
+        }
+        for (name, shape) in &self.unexpected {
+            writeln!(f, "  unexpected  {name} (shape {shape:?})")?;
+        }
+        for (name, want, got) in &self.mis_shaped {
+            writeln!(f, "  mis-shaped  {name}: expected {want:?}, found {got:?}")?;
+        }
+        for (name, why) in &self.invalid {
+            writeln!(f, "  invalid     {name}: {why}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for LoadError {}
+
+enum Source<'a> {
+    Dict(&'a StateDict),
+    Random(ChaCha8Rng),
+}
+
+pub struct ParamLoader<'a> {
+    source: Source<'a>,
+    device: Device,
+    prefix: Vec<String>,
+    used: BTreeSet<String>,
+    /// Names in the dict that the model knows but does not use (e.g. DINOv2's `mask_token`).
+    ignored: BTreeSet<String>,
+    error: LoadError,
+}
+
+impl<'a> ParamLoader<'a> {
+    pub fn from_dict(dict: &'a StateDict, device: &Device) -> Self {
+        Self::new(Source::Dict(dict), device)
+    }
+
+    pub fn random(seed: u64, device: &Device) -> Self {
+        Self::new(Source::Random(ChaCha8Rng::seed_from_u64(seed)), device)
+    }
+
+    fn new(source: Source<'a>, device: &Device) -> Self {
+        ParamLoader {
+            source,
+            device: device.clone(),
+            prefix: Vec::new(),
+            used: BTreeSet::new(),
+            ignored: BTreeSet::new(),
+            error: LoadError { missing: vec![], unexpected: vec![], mis_shaped: vec![], invalid: vec![] },
+        }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn full_name(&self, name: &str) -> String {
+        let mut parts = self.prefix.clone();
+        parts.push(name.to_string());
+        parts.join(".")
+    }
+
+    /// Runs `f` with `scope.` prepended to every name it asks for.
+    pub fn scope<R>(&mut self, scope: impl fmt::Display, f: impl FnOnce(&mut Self) -> R) -> R {
+        self.prefix.push(scope.to_string());
+        let r = f(self);
+        self.prefix.pop();
+        r
+    }
+
+    /// Marks a name as known but unused, so it is not reported as unexpected.
+    pub fn ignore(&mut self, name: &str) {
+        let full = self.full_name(name);
+        self.ignored.insert(full);
+    }
+
+    /// Whether the dict holds `name` (always false for random initialisation).
+    pub fn contains(&self, name: &str) -> bool {
+        match &self.source {
+            Source::Dict(d) => d.get(&self.full_name(name)).is_some(),
+            Source::Random(_) => false,
+        }
+    }
+
+    /// The values of a float parameter, row-major, checked against `shape`.
+    pub fn values(&mut self, name: &str, shape: &[usize], init: Init) -> Vec<f32> {
+        let full = self.full_name(name);
+        let numel: usize = shape.iter().product();
+        match &mut self.source {
+            Source::Random(rng) => match init {
+                Init::Zeros => vec![0.0; numel],
+                Init::Ones => vec![1.0; numel],
+                Init::Normal(std) => (0..numel).map(|_| normal(rng) * std).collect(),
+                Init::Uniform(b) => (0..numel).map(|_| rng.random_range(-b..=b)).collect(),
+                Init::Values(f) => f(shape),
+            },
+            Source::Dict(dict) => {
+                self.used.insert(full.clone());
+                let Some(t) = dict.get(&full) else {
+                    self.error.missing.push((full, shape.to_vec()));
+                    return vec![0.0; numel];
+                };
+                if t.shape != shape {
+                    self.error.mis_shaped.push((full, shape.to_vec(), t.shape.clone()));
+                    return vec![0.0; numel];
+                }
+                match &t.data {
+                    HostData::F32(v) if v.iter().all(|x| x.is_finite()) => v.clone(),
+                    HostData::F32(_) => {
+                        self.error.invalid.push((full, "holds NaN or infinite values".into()));
+                        vec![0.0; numel]
+                    }
+                    HostData::I64(_) => {
+                        self.error.invalid.push((full, "holds integers, expected floats".into()));
+                        vec![0.0; numel]
+                    }
+                }
+            }
+        }
+    }
+
+    pub fn tensor<const D: usize>(&mut self, name: &str, shape: [usize; D], init: Init) -> Tensor<D> {
+        let v = self.values(name, &shape, init);
+        Tensor::from_data(TensorData::new(v, shape), &self.device)
+    }
+
+    pub fn param<const D: usize>(&mut self, name: &str, shape: [usize; D], init: Init) -> Param<Tensor<D>> {
+        Param::from_tensor(self.tensor(name, shape, init))
+    }
+
+    /// `nn.Linear(d_in, d_out)` stored PyTorch-style as `weight (out, in)` and `bias (out)`;
+    /// burn's `Linear` keeps `(in, out)`, so the weight is transposed once here.
+    pub fn linear(&mut self, name: &str, d_in: usize, d_out: usize, bias: bool) -> Linear {
+        let bound = 1.0 / (d_in as f32).sqrt();
+        self.scope(name, |l| {
+            let w: Tensor<2> = l.tensor("weight", [d_out, d_in], Init::Uniform(bound));
+            let b = bias.then(|| l.param("bias", [d_out], Init::Uniform(bound)));
+            Linear { weight: Param::from_tensor(w.transpose()), bias: b }
+        })
+    }
+
+    /// `nn.LayerNorm(dim, eps)`: `weight` and `bias`.
+    pub fn layer_norm(&mut self, name: &str, dim: usize, eps: f64) -> LayerNorm {
+        let mut ln = LayerNormConfig::new(dim).with_epsilon(eps).init(&self.device);
+        self.scope(name, |l| {
+            ln.gamma = l.param("weight", [dim], Init::Ones);
+            ln.beta = Some(l.param("bias", [dim], Init::Zeros));
+        });
+        ln
+    }
+
+    /// Reports every problem found, including keys of the dict under `root` that nothing asked for.
+    pub fn finish(mut self) -> Result<(), LoadError> {
+        if let Source::Dict(dict) = &self.source {
+            for (name, t) in &dict.tensors {
+                if !self.used.contains(name) && !self.ignored.contains(name) {
+                    self.error.unexpected.push((name.clone(), t.shape.clone()));
+                }
+            }
+        }
+        let e = self.error;
+        if e.missing.is_empty() && e.unexpected.is_empty() && e.mis_shaped.is_empty() && e.invalid.is_empty() {
+            Ok(())
+        } else {
+            Err(e)
+        }
+    }
+}
+
+/// A standard normal sample (Box-Muller), so random weights depend only on the seed.
+fn normal(rng: &mut ChaCha8Rng) -> f32 {
+    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.random();
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use asolv_formats::HostTensor;
+
+    #[test]
+    fn reports_missing_unexpected_and_mis_shaped_keys_with_shapes() {
+        let mut dict = StateDict::default();
+        dict.insert("a.weight", HostTensor::f32(vec![3, 2], vec![0.0; 6]));
+        dict.insert("a.bias", HostTensor::f32(vec![4], vec![0.0; 4]));
+        dict.insert("stray", HostTensor::f32(vec![5], vec![0.0; 5]));
+        dict.insert("n", HostTensor::f32(vec![1], vec![f32::NAN]));
+        let device = Device::flex();
+        let mut l = ParamLoader::from_dict(&dict, &device);
+        let _ = l.linear("a", 2, 3, true);
+        let _ = l.tensor("b", [7], Init::Zeros);
+        let _ = l.tensor("n", [1], Init::Zeros);
+        let e = l.finish().unwrap_err();
+        assert_eq!(e.missing, vec![("b".to_string(), vec![7])]);
+        assert_eq!(e.unexpected, vec![("stray".to_string(), vec![5])]);
+        assert_eq!(e.mis_shaped, vec![("a.bias".to_string(), vec![3], vec![4])]);
+        assert_eq!(e.invalid.len(), 1);
+        let text = e.to_string();
+        assert!(text.contains("missing     b (expected shape [7])"), "{text}");
+        assert!(text.contains("unexpected  stray (shape [5])"), "{text}");
+    }
+
+    #[test]
+    fn random_init_is_deterministic() {
+        let device = Device::flex();
+        let a = ParamLoader::random(7, &device).values("w", &[10], Init::Normal(1.0));
+        let b = ParamLoader::random(7, &device).values("w", &[10], Init::Normal(1.0));
+        let c = ParamLoader::random(8, &device).values("w", &[10], Init::Normal(1.0));
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+    }
+}

@@ -1,0 +1,31 @@
+use std::path::PathBuf;
+
+/// Everything that can go wrong reading or writing a file. Messages say what was expected and
+/// what was found, so a user can tell a truncated download from a wrong file.
+#[derive(Debug, thiserror::Error)]
+pub enum FormatError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a PyTorch archive or safetensors file (first bytes {magic:02x?})")]
+    UnknownFormat { path: PathBuf, magic: Vec<u8> },
+    #[error("malformed pickle at byte {offset}: {reason}")]
+    Pickle { offset: usize, reason: String },
+    #[error("malformed PyTorch archive: {0}")]
+    Torch(String),
+    #[error("malformed safetensors file: {0}")]
+    Safetensors(String),
+    #[error("malformed .npy file: {0}")]
+    Npy(String),
+    #[error("tensor {name}: {reason}")]
+    Tensor { name: String, reason: String },
+}
+
+impl FormatError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        FormatError::Io { path: path.into(), source }
+    }
+}
