@@ -80,11 +80,11 @@ impl Block {
             norm1: l.layer_norm("norm1", d, c.layernorm_eps),
             qkv: l.linear("attn.qkv", d, 3 * d, true),
             proj: l.linear("attn.proj", d, d, true),
-            ls1: l.param("ls1.gamma", [d], Init::Values(|s| vec![1e-5; s[0]])),
+            ls1: l.param("ls1.gamma", [d], Init::Const(1e-5)),
             norm2: l.layer_norm("norm2", d, c.layernorm_eps),
             fc1: l.linear("mlp.fc1", d, hidden, true),
             fc2: l.linear("mlp.fc2", hidden, d, true),
-            ls2: l.param("ls2.gamma", [d], Init::Values(|s| vec![1e-5; s[0]])),
+            ls2: l.param("ls2.gamma", [d], Init::Const(1e-5)),
             num_heads: c.num_heads,
         }
     }

@@ -2,7 +2,9 @@
 //! temporal binder, merger, decoder) and the paper's what/where head.
 
 pub mod dinov2;
+pub mod head;
 pub mod resample;
+pub mod slots;
 pub mod weights;
 
 pub use burn;

@@ -17,16 +17,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// How a parameter is initialised when no weight file is given (PyTorch's defaults per layer).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub enum Init {
     Zeros,
     Ones,
+    Const(f32),
     /// N(0, std), as `trunc_normal_`/`normal_` in the original code.
     Normal(f32),
     /// U(-b, b), e.g. `nn.Linear`'s `1/sqrt(fan_in)`.
     Uniform(f32),
-    /// Fixed values (e.g. SOLV's `abs_grid` meshgrid).
-    Values(fn(&[usize]) -> Vec<f32>),
+    /// Fixed values (e.g. SOLV's `abs_grid` meshgrid), row-major.
+    Values(Vec<f32>),
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -135,9 +136,10 @@ impl<'a> ParamLoader<'a> {
             Source::Random(rng) => match init {
                 Init::Zeros => vec![0.0; numel],
                 Init::Ones => vec![1.0; numel],
+                Init::Const(c) => vec![c; numel],
                 Init::Normal(std) => (0..numel).map(|_| normal(rng) * std).collect(),
                 Init::Uniform(b) => (0..numel).map(|_| rng.random_range(-b..=b)).collect(),
-                Init::Values(f) => f(shape),
+                Init::Values(v) => v,
             },
             Source::Dict(dict) => {
                 self.used.insert(full.clone());
@@ -173,15 +175,19 @@ impl<'a> ParamLoader<'a> {
         Param::from_tensor(self.tensor(name, shape, init))
     }
 
-    /// `nn.Linear(d_in, d_out)` stored PyTorch-style as `weight (out, in)` and `bias (out)`;
-    /// burn's `Linear` keeps `(in, out)`, so the weight is transposed once here.
+    /// `nn.Linear(d_in, d_out)` stored PyTorch-style as `NAME.weight (out, in)`, `NAME.bias (out)`.
     pub fn linear(&mut self, name: &str, d_in: usize, d_out: usize, bias: bool) -> Linear {
+        let (w, b) = (format!("{name}.weight"), format!("{name}.bias"));
+        self.linear_from(&w, bias.then_some(b.as_str()), d_in, d_out)
+    }
+
+    /// A linear layer whose weight and bias have names of their own (e.g. PyTorch attention's
+    /// `in_proj_weight`). burn's `Linear` keeps `(in, out)`, so the weight is transposed here.
+    pub fn linear_from(&mut self, weight: &str, bias: Option<&str>, d_in: usize, d_out: usize) -> Linear {
         let bound = 1.0 / (d_in as f32).sqrt();
-        self.scope(name, |l| {
-            let w: Tensor<2> = l.tensor("weight", [d_out, d_in], Init::Uniform(bound));
-            let b = bias.then(|| l.param("bias", [d_out], Init::Uniform(bound)));
-            Linear { weight: Param::from_tensor(w.transpose()), bias: b }
-        })
+        let w: Tensor<2> = self.tensor(weight, [d_out, d_in], Init::Uniform(bound));
+        let b = bias.map(|b| self.param(b, [d_out], Init::Uniform(bound)));
+        Linear { weight: Param::from_tensor(w.transpose()), bias: b }
     }
 
     /// `nn.LayerNorm(dim, eps)`: `weight` and `bias`.

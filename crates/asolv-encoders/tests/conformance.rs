@@ -8,6 +8,10 @@ use std::path::{Path, PathBuf};
 
 use asolv_encoders::burn::tensor::{Device, Int, Tensor, TensorData};
 use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
+use asolv_encoders::head::{HeadConfig, what_where};
+use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::slots::solv::{MergeMode, Solv, reconstruction_loss};
+use asolv_encoders::slots::spatial::SpatialBinder;
 use asolv_encoders::weights::ParamLoader;
 use asolv_formats::{HostTensor, StateDict};
 
@@ -60,7 +64,7 @@ fn host_int<const D: usize>(d: &StateDict, name: &str, device: &Device) -> Tenso
 /// ||out - ref|| / ||ref|| within the fixture's tolerance, shapes equal.
 fn assert_close<const D: usize>(what: &str, out: Tensor<D>, reference: &HostTensor, tol: f64) {
     assert_eq!(out.dims().to_vec(), reference.shape, "{what}: shape");
-    let out: Vec<f32> = out.into_data().to_vec().unwrap();
+    let out: Vec<f32> = out.try_into_vec_as::<f32>().unwrap();
     let r = reference.to_f32_vec();
     let num: f64 = out.iter().zip(&r).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
     let den: f64 = r.iter().map(|b| (*b as f64).powi(2)).sum::<f64>().sqrt();
@@ -104,6 +108,93 @@ fn dinov2_matches_reference_from_safetensors_and_pth() {
                 assert_close(&name("cls_postnorm"), out.cls_postnorm, fx.get(&format!("output.cls_postnorm_{i}")).unwrap(), tol);
                 assert_close(&name("patch_postnorm"), out.patch_postnorm, fx.get(&format!("output.patch_postnorm_{i}")).unwrap(), tol);
             }
+        }
+    }
+}
+
+fn int_output(fx: &StateDict, name: &str) -> Vec<i64> {
+    fx.get(name).unwrap_or_else(|| panic!("fixture lacks {name}")).as_i64().unwrap_or_else(|| panic!("{name}: not integer")).to_vec()
+}
+
+#[test]
+fn solv_forward_matches_reference_from_solv_checkpoint() {
+    let device = Device::flex();
+    let all = fixtures("solv");
+    assert!(!all.is_empty(), "no solv fixtures");
+    for (path, fx) in all {
+        let label = path.file_name().unwrap().to_string_lossy().to_string();
+        let tol: f64 = meta(&fx, "tolerance_rel");
+        let ckpt = fixtures_dir().join(meta::<String>(&fx, "weights"));
+        let dict = StateDict::load(&ckpt).unwrap_or_else(|e| panic!("{}: {e}", ckpt.display()));
+        let args = dict.info.get("args").expect("SOLV checkpoint carries args");
+        let features = fx.get("input.features").unwrap();
+        let config = SlotConfig::from_solv_args(args, features.shape[2]).unwrap();
+        // The checkpoint's arguments describe the same model as the fixture's settings.
+        assert_eq!(config.num_slots, meta::<usize>(&fx, "num_slots"));
+        assert_eq!(config.slot_dim, meta::<usize>(&fx, "slot_dim"));
+        assert_eq!(config.iters, meta::<usize>(&fx, "iters"));
+        assert_eq!(config.window(), meta::<usize>(&fx, "frames"));
+        let grid: Vec<usize> = meta(&fx, "grid");
+        assert_eq!(vec![config.grid.0, config.grid.1], grid);
+        let model = Solv::from_state_dict(&dict, &config, &device).unwrap_or_else(|e| panic!("{label}: {e}"));
+
+        let present = host::<2>(&fx, "input.frame_mask", &device).greater_elem(0.5);
+        let mode = MergeMode::Threshold { distance: meta(&fx, "merge_distance_threshold"), skip: vec![] };
+        let out = model.forward(
+            host::<3>(&fx, "input.features", &device),
+            host_int::<2>(&fx, "input.token_indices", &device),
+            present,
+            &mode,
+        );
+        let r = |n: &str| fx.get(&format!("output.{n}")).unwrap_or_else(|| panic!("fixture lacks output.{n}"));
+        let name = |n: &str| format!("{label}:{n}");
+        let expected_nums: Vec<usize> = int_output(&fx, "output.slot_nums").iter().map(|&x| x as usize).collect();
+        assert_eq!(out.slot_nums, expected_nums, "{label}: slot_nums");
+        assert_close(&name("spatial_slots"), out.spatial_slots, r("spatial_slots"), tol);
+        assert_close(&name("spatial_attn_mid"), out.spatial_attn_mid, r("spatial_attn_mid"), tol);
+        assert_close(&name("temporal_slot_mid"), out.temporal_slot_mid, r("temporal_slot_mid"), tol);
+        assert_close(&name("merged_slots"), out.merged_slots, r("merged_slots"), tol);
+        assert_close(&name("masks"), out.masks, r("masks"), tol);
+        let loss = reconstruction_loss(out.reconstruction.clone(), host::<3>(&fx, "input.target", &device));
+        assert_close(&name("reconstruction"), out.reconstruction, r("reconstruction"), tol);
+        assert_close(&name("loss"), loss, r("loss"), tol);
+    }
+}
+
+#[test]
+fn asolv_head_matches_reference_labels_and_representations() {
+    let device = Device::flex();
+    let all = fixtures("asolv_head");
+    assert!(!all.is_empty(), "no asolv_head fixtures");
+    for (path, fx) in all {
+        let label = path.file_name().unwrap().to_string_lossy().to_string();
+        let tol: f64 = meta(&fx, "tolerance_rel");
+        let grid: Vec<usize> = meta(&fx, "grid");
+        let where_grid: Vec<usize> = meta(&fx, "where_grid");
+        let features = fx.get("input.features").unwrap();
+        let config = SlotConfig {
+            num_slots: meta(&fx, "num_slots"),
+            slot_dim: meta(&fx, "slot_dim"),
+            iters: 3,
+            grid: (grid[0], grid[1]),
+            input_dim: features.shape[2],
+            context_frames: 0,
+            decoder_hidden: 1024,
+        };
+        let weights = fx.sub("weights.s_bind.");
+        let mut l = ParamLoader::from_dict(&weights, &device);
+        let binder = SpatialBinder::load(&mut l, &config);
+        l.finish().unwrap_or_else(|e| panic!("{label}: {e}"));
+        let out = binder.forward(host::<3>(&fx, "input.features", &device), None);
+        assert_close(&format!("{label}:slots"), out.slots.clone(), fx.get("output.slots").unwrap(), tol);
+        assert_close(&format!("{label}:attn"), out.attn.clone(), fx.get("output.attn").unwrap(), tol);
+        for k in meta::<Vec<usize>>(&fx, "merge_k") {
+            let head = HeadConfig { k, where_grid: where_grid[0], where_scale: Some(meta(&fx, "where_scale")), what_only: false };
+            let o = what_where(out.slots.clone(), out.attn.clone(), config.grid, &head, &device);
+            let labels: Vec<i64> = o.labels.iter().flatten().map(|&x| x as i64).collect();
+            assert_eq!(labels, int_output(&fx, &format!("output.labels_k{k}")), "{label}: labels_k{k}");
+            assert_eq!(o.representation.dims()[1], head.dim(config.slot_dim));
+            assert_close(&format!("{label}:representation_k{k}"), o.representation, fx.get(&format!("output.representation_k{k}")).unwrap(), tol);
         }
     }
 }

@@ -1,0 +1,101 @@
+//! SOLV's slot model (gorkaydemir/SOLV `models/model.py`): the spatial binder (invariant slot
+//! attention), the temporal binder, the slot merger and the decoder.
+
+pub mod decoder;
+pub mod merger;
+pub mod solv;
+pub mod spatial;
+pub mod temporal;
+
+use serde::{Deserialize, Serialize};
+
+/// The slot model's sizes, as SOLV's `args` (`num_slots`, `slot_dim`, `slot_att_iter`,
+/// `resize_to / patch_size`, `N`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SlotConfig {
+    pub num_slots: usize,
+    pub slot_dim: usize,
+    /// Slot-attention iterations; the binder runs `iters + 1` passes.
+    pub iters: usize,
+    /// Token grid (rows, columns), e.g. 24x36 for 336x504 inputs with patch 14.
+    pub grid: (usize, usize),
+    /// Backbone feature width (768 for ViT-B/14).
+    pub input_dim: usize,
+    /// Frames on each side of the middle one in a training window (SOLV's `N`; 5 frames = 2).
+    pub context_frames: usize,
+    /// Width of the decoder MLP's hidden layers (SOLV: 1024).
+    pub decoder_hidden: usize,
+}
+
+impl SlotConfig {
+    /// SOLV's released configuration: 8 slots of 128, 3 iterations, 336x504 input to ViT-B/14.
+    pub fn solv() -> Self {
+        SlotConfig {
+            num_slots: 8,
+            slot_dim: 128,
+            iters: 3,
+            grid: (24, 36),
+            input_dim: 768,
+            context_frames: 2,
+            decoder_hidden: 1024,
+        }
+    }
+
+    pub fn tokens(&self) -> usize {
+        self.grid.0 * self.grid.1
+    }
+
+    pub fn window(&self) -> usize {
+        2 * self.context_frames + 1
+    }
+
+    /// Reads SOLV's training `args` (an `argparse.Namespace` in its checkpoints, as JSON);
+    /// arguments a checkpoint omits take SOLV's `read_args.py` defaults, and the patch size
+    /// comes from the encoder name (`dinov2-vitb-14` -> 14).
+    pub fn from_solv_args(args: &serde_json::Value, input_dim: usize) -> Result<Self, String> {
+        let state = args.get("state").unwrap_or(args);
+        let n = |k: &str, default: usize| match state.get(k) {
+            None => Ok(default),
+            Some(v) => v.as_u64().map(|x| x as usize).ok_or(format!("SOLV argument {k} = {v} is not a count")),
+        };
+        let resize: Vec<usize> = match state.get("resize_to") {
+            None => vec![336, 504],
+            Some(v) => v
+                .as_array()
+                .map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect())
+                .unwrap_or_default(),
+        };
+        let encoder = state.get("encoder").and_then(|v| v.as_str()).unwrap_or("dinov2-vitb-14");
+        let patch = match state.get("patch_size") {
+            Some(_) => n("patch_size", 14)?,
+            None => encoder.rsplit('-').next().and_then(|p| p.parse().ok()).unwrap_or(14),
+        };
+        let [h, w] = resize[..] else { return Err(format!("SOLV argument resize_to = {resize:?} is not [H, W]")) };
+        if patch == 0 || h % patch != 0 || w % patch != 0 {
+            return Err(format!("resize_to {h}x{w} is not a multiple of the patch size {patch}"));
+        }
+        Ok(SlotConfig {
+            num_slots: n("num_slots", 8)?,
+            slot_dim: n("slot_dim", 128)?,
+            iters: n("slot_att_iter", 3)?,
+            grid: (h / patch, w / patch),
+            input_dim,
+            context_frames: n("N", 2)?,
+            decoder_hidden: 1024,
+        })
+    }
+}
+
+/// SOLV's `abs_grid` initial value: `meshgrid(linspace(-1,1,W), linspace(-1,1,H), 'xy')`,
+/// (N, 2) row-major over the token grid, channel 0 = x.
+pub fn abs_grid_values(h: usize, w: usize) -> Vec<f32> {
+    let lin = |n: usize, i: usize| if n == 1 { -1.0 } else { -1.0 + 2.0 * i as f32 / (n - 1) as f32 };
+    let mut v = Vec::with_capacity(h * w * 2);
+    for r in 0..h {
+        for c in 0..w {
+            v.push(lin(w, c));
+            v.push(lin(h, r));
+        }
+    }
+    v
+}

@@ -1,0 +1,198 @@
+//! SOLV's spatial binder: invariant slot attention (Biza et al.) over one frame's tokens, with a
+//! learned position (`S_p`) and scale (`S_s`) per slot and keys/values computed on token
+//! positions relative to each slot.
+
+use burn::module::{Module, Param};
+use burn::nn::{Dropout, DropoutConfig, LayerNorm, Linear};
+use burn::tensor::activation::{relu, sigmoid, softmax, tanh};
+use burn::tensor::{Int, Tensor};
+
+use super::{SlotConfig, abs_grid_values};
+use crate::weights::{Init, ParamLoader};
+
+/// SOLV's `sigma`: relative positions are divided by `S_s * 5`.
+const SIGMA: f32 = 5.0;
+const EPSILON: f32 = 1e-8;
+const LN_EPS: f64 = 1e-5;
+
+/// PyTorch's `nn.GRUCell` (gate order r, z, n), two matmuls per step.
+#[derive(Module, Debug)]
+pub struct GruCell {
+    ih: Linear,
+    hh: Linear,
+}
+
+impl GruCell {
+    fn load(l: &mut ParamLoader, dim: usize) -> Self {
+        GruCell {
+            ih: l.linear_from("weight_ih", Some("bias_ih"), dim, 3 * dim),
+            hh: l.linear_from("weight_hh", Some("bias_hh"), dim, 3 * dim),
+        }
+    }
+
+    /// x, h: (.., D) -> (.., D)
+    pub fn forward<const R: usize>(&self, x: Tensor<R>, h: Tensor<R>) -> Tensor<R> {
+        let gi = self.ih.forward(x).chunk(3, R - 1);
+        let gh = self.hh.forward(h.clone()).chunk(3, R - 1);
+        let r = sigmoid(gi[0].clone() + gh[0].clone());
+        let z = sigmoid(gi[1].clone() + gh[1].clone());
+        let n = tanh(gi[2].clone() + r * gh[2].clone());
+        (z.clone().neg() + 1.0) * n + z * h
+    }
+}
+
+/// SOLV's residual pre-norm MLP: `x + dropout(layer2(relu(layer1(norm(x)))))`.
+#[derive(Module, Debug)]
+pub struct ResidualMlp {
+    norm: LayerNorm,
+    layer1: Linear,
+    layer2: Linear,
+    dropout: Dropout,
+}
+
+impl ResidualMlp {
+    fn load(l: &mut ParamLoader, dim: usize, hidden: usize) -> Self {
+        ResidualMlp {
+            norm: l.layer_norm("norm", dim, LN_EPS),
+            layer1: l.linear("layer1", dim, hidden, true),
+            layer2: l.linear("layer2", hidden, dim, true),
+            dropout: DropoutConfig::new(0.1).init(),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let h = self.layer2.forward(relu(self.layer1.forward(self.norm.forward(x.clone()))));
+        x + self.dropout.forward(h)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct SpatialBinder {
+    abs_grid: Param<Tensor<4>>,
+    slots: Param<Tensor<3>>,
+    s_p: Param<Tensor<4>>,
+    s_s: Param<Tensor<4>>,
+    /// Maps relative positions for the decoder (`s_bind.h`, used by SOLV's `get_rel_grid`).
+    pub(crate) h: Linear,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    g: Linear,
+    f0: Linear,
+    f2: Linear,
+    norm: LayerNorm,
+    gru: GruCell,
+    mlp: ResidualMlp,
+    init_ln0: LayerNorm,
+    init_fc1: Linear,
+    init_fc3: Linear,
+    init_ln4: LayerNorm,
+    final_layer: Linear,
+    iters: usize,
+    slot_dim: usize,
+}
+
+/// One pass over one batch of frames.
+pub struct SpatialOutput {
+    /// (B, S, D_slot)
+    pub slots: Tensor<3>,
+    /// Last pass's attention, normalised over tokens: (B, S, N').
+    pub attn: Tensor<3>,
+}
+
+impl SpatialBinder {
+    /// Loads `abs_grid, slots, S_s, S_p, h, Q, norm, gru, mlp, K, V, g, f.{0,2}, initial_mlp.{0,1,3,4},
+    /// final_layer` (SOLV's `s_bind.*` without the prefix).
+    pub fn load(l: &mut ParamLoader, c: &SlotConfig) -> Self {
+        let d = c.slot_dim;
+        let s = c.num_slots;
+        let n = c.tokens();
+        let bound = (6.0 / (s + d) as f32).sqrt(); // xavier_uniform_ on (1, S, D)
+        SpatialBinder {
+            abs_grid: l.param("abs_grid", [1, 1, n, 2], Init::Values(abs_grid_values(c.grid.0, c.grid.1))),
+            slots: l.param("slots", [1, s, d], Init::Uniform(bound)),
+            s_s: l.param("S_s", [1, s, 1, 2], Init::Normal(0.02)),
+            s_p: l.param("S_p", [1, s, 1, 2], Init::Normal(0.02)),
+            h: l.linear("h", 2, d, true),
+            q: l.linear("Q", d, d, false),
+            k: l.linear("K", d, d, false),
+            v: l.linear("V", d, d, false),
+            g: l.linear("g", 2, d, true),
+            f0: l.linear("f.0", d, d, true),
+            f2: l.linear("f.2", d, d, true),
+            norm: l.layer_norm("norm", d, LN_EPS),
+            gru: l.scope("gru", |l| GruCell::load(l, d)),
+            mlp: l.scope("mlp", |l| ResidualMlp::load(l, d, 4 * d)),
+            init_ln0: l.layer_norm("initial_mlp.0", c.input_dim, LN_EPS),
+            init_fc1: l.linear("initial_mlp.1", c.input_dim, c.input_dim, true),
+            init_fc3: l.linear("initial_mlp.3", c.input_dim, d, true),
+            init_ln4: l.layer_norm("initial_mlp.4", d, LN_EPS),
+            final_layer: l.linear("final_layer", d, d, true),
+            iters: c.iters,
+            slot_dim: d,
+        }
+    }
+
+    /// `abs_grid` rows of the given tokens: (B, 1, N', 2); all tokens when `token_indices` is None.
+    pub(crate) fn token_grid(&self, batch: usize, token_indices: Option<Tensor<2, Int>>) -> Tensor<4> {
+        let grid = self.abs_grid.val();
+        let n = grid.dims()[2];
+        match token_indices {
+            None => grid.expand([batch, 1, n, 2]),
+            Some(idx) => {
+                let [b, n_keep] = idx.dims();
+                grid.reshape([n, 2]).select(0, idx.reshape([b * n_keep])).reshape([b, 1, n_keep, 2])
+            }
+        }
+    }
+
+    /// The full grid: (1, 1, N, 2).
+    pub(crate) fn full_grid(&self) -> Tensor<4> {
+        self.abs_grid.val()
+    }
+
+    fn f(&self, x: Tensor<4>) -> Tensor<4> {
+        self.f2.forward(relu(self.f0.forward(x)))
+    }
+
+    /// inputs: (B, N', D_in) backbone tokens; token_indices: (B, N') their grid positions
+    /// (None = all N tokens in order). Returns slots (B, S, D_slot) and attention (B, S, N').
+    pub fn forward(&self, inputs: Tensor<3>, token_indices: Option<Tensor<2, Int>>) -> SpatialOutput {
+        let [b, n, _] = inputs.dims();
+        let d = self.slot_dim;
+        let s = self.slots.dims()[1];
+        let x = self.init_fc1.forward(self.init_ln0.forward(inputs));
+        let x = self.init_ln4.forward(self.init_fc3.forward(relu(x))).unsqueeze_dim::<4>(1); // (B, 1, N', D)
+        // K and V are linear, so they are applied once and the per-slot position term added.
+        let kx = self.k.forward(x.clone());
+        let vx = self.v.forward(x);
+        let grid = self.token_grid(b, token_indices); // (B, 1, N', 2)
+
+        let mut slots = self.slots.val().expand([b, s, d]);
+        let mut s_p = self.s_p.val().expand([b, s, 1, 2]);
+        let mut s_s = self.s_s.val().expand([b, s, 1, 2]);
+        let mut attn = None;
+        for t in 0..=self.iters {
+            let prev = slots.clone();
+            slots = self.norm.forward(slots);
+            let rel = self.g.forward((grid.clone() - s_p.clone()) / (s_s.clone() * SIGMA)); // (B, S, N', D)
+            let k = self.f(kx.clone() + rel.clone());
+            let v = self.f(vx.clone() + rel);
+            let q = self.q.forward(slots.clone()).unsqueeze_dim::<4>(3); // (B, S, D, 1)
+            let dots = k.matmul(q).reshape([b, s, n]) * (d as f32).powf(-0.5);
+            let a = softmax(dots, 1) + EPSILON;
+            let a = a.clone() / a.sum_dim(2); // (B, S, N')
+            let a4 = a.clone().unsqueeze_dim::<4>(2); // (B, S, 1, N')
+            let updates = a4.clone().matmul(v).reshape([b, s, d]);
+            let grid_s = grid.clone().expand([b, s, n, 2]);
+            s_p = a4.clone().matmul(grid_s.clone()); // (B, S, 1, 2)
+            s_s = a4.matmul((grid_s - s_p.clone()).powi_scalar(2)).sqrt();
+            if t != self.iters {
+                slots = self.gru.forward(updates, prev);
+                slots = self.mlp.forward(slots);
+            }
+            attn = Some(a);
+        }
+        SpatialOutput { slots: self.final_layer.forward(slots), attn: attn.expect("at least one pass") }
+    }
+}
