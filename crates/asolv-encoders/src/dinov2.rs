@@ -50,6 +50,33 @@ impl DinoV2Config {
         }
     }
 
+    /// Sizes read off an official-names state dict: width from `cls_token`, depth from the
+    /// block count, patch from the convolution, 64-wide heads (every DINOv2 ViT).
+    pub fn infer(dict: &StateDict) -> Result<Self, String> {
+        let shape = |k: &str| dict.get(k).map(|t| t.shape.clone()).ok_or(format!("no {k}: not a DINOv2 state dict"));
+        let cls = shape("cls_token")?;
+        let conv = shape("patch_embed.proj.weight")?;
+        let pos = shape("pos_embed")?;
+        let (Some(&embed_dim), &[_, _, patch, _]) = (cls.last(), &conv[..]) else {
+            return Err(format!("unexpected cls_token {cls:?} / patch_embed.proj.weight {conv:?} shapes"));
+        };
+        let depth = (0..).take_while(|i| dict.get(&format!("blocks.{i}.norm1.weight")).is_some()).count();
+        let grid = ((pos.get(1).copied().unwrap_or(1).saturating_sub(1)) as f64).sqrt() as usize;
+        let hidden = dict.get("blocks.0.mlp.fc1.weight").map(|t| t.shape[0]).unwrap_or(4 * embed_dim);
+        if depth == 0 || embed_dim % 64 != 0 || hidden % embed_dim != 0 {
+            return Err(format!("cannot read a DINOv2 ViT from it (width {embed_dim}, {depth} blocks)"));
+        }
+        Ok(DinoV2Config {
+            embed_dim,
+            depth,
+            num_heads: embed_dim / 64,
+            mlp_ratio: hidden / embed_dim,
+            patch_size: patch,
+            pos_grid: grid,
+            ..Self::vit_s14()
+        })
+    }
+
     pub fn named(name: &str) -> Option<Self> {
         match name {
             "vits14" | "dinov2_vits14" => Some(Self::vit_s14()),
@@ -297,4 +324,85 @@ pub fn from_hf_names(dict: StateDict) -> StateDict {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::expected_params;
+
+    /// The official dict of a tiny ViT, renamed the Hugging Face way by hand.
+    fn official_and_hf() -> (StateDict, StateDict) {
+        let c = DinoV2Config { embed_dim: 64, depth: 2, num_heads: 1, ..DinoV2Config::vit_s14() };
+        let mut official = StateDict::default();
+        for (i, (name, shape)) in expected_params(|l| {
+            DinoV2::load(l, &c);
+        })
+        .into_iter()
+        .enumerate()
+        {
+            let n: usize = shape.iter().product();
+            official.insert(name, HostTensor::f32(shape, (0..n).map(|j| (i * 1000 + j) as f32).collect()));
+        }
+        official.insert("mask_token", HostTensor::f32(vec![1, 64], vec![0.5; 64]));
+        let mut hf = StateDict::default();
+        for (name, t) in &official.tensors {
+            let hf_name = match name.as_str() {
+                "cls_token" => "embeddings.cls_token".to_string(),
+                "mask_token" => "embeddings.mask_token".to_string(),
+                "pos_embed" => "embeddings.position_embeddings".to_string(),
+                "patch_embed.proj.weight" => "embeddings.patch_embeddings.projection.weight".to_string(),
+                "patch_embed.proj.bias" => "embeddings.patch_embeddings.projection.bias".to_string(),
+                "norm.weight" => "layernorm.weight".to_string(),
+                "norm.bias" => "layernorm.bias".to_string(),
+                other => {
+                    let (i, rest) = other.strip_prefix("blocks.").unwrap().split_once('.').unwrap();
+                    if let Some(kind) = rest.strip_prefix("attn.qkv.") {
+                        let rows = t.shape[0] / 3;
+                        let per = t.numel() / 3;
+                        for (j, part) in ["query", "key", "value"].iter().enumerate() {
+                            let mut shape = t.shape.clone();
+                            shape[0] = rows;
+                            let data = t.to_f32_vec()[j * per..(j + 1) * per].to_vec();
+                            hf.insert(format!("encoder.layer.{i}.attention.attention.{part}.{kind}"), HostTensor::f32(shape, data));
+                        }
+                        continue;
+                    }
+                    let rest = match rest {
+                        "attn.proj.weight" => "attention.output.dense.weight",
+                        "attn.proj.bias" => "attention.output.dense.bias",
+                        "ls1.gamma" => "layer_scale1.lambda1",
+                        "ls2.gamma" => "layer_scale2.lambda1",
+                        r => r,
+                    };
+                    format!("encoder.layer.{i}.{rest}")
+                }
+            };
+            hf.insert(hf_name, t.clone());
+        }
+        (official, hf)
+    }
+
+    #[test]
+    fn hugging_face_names_map_to_official_ones_with_fused_qkv() {
+        let (official, hf) = official_and_hf();
+        let mapped = from_hf_names(hf.clone());
+        assert_eq!(mapped.tensors, official.tensors);
+        // With Dinov2Model's optional `dinov2.` prefix too.
+        let prefixed = StateDict {
+            tensors: hf.tensors.into_iter().map(|(k, v)| (format!("dinov2.{k}"), v)).collect(),
+            info: Default::default(),
+        };
+        assert_eq!(from_hf_names(prefixed).tensors, official.tensors);
+        // Official dicts pass through untouched.
+        assert_eq!(from_hf_names(official.clone()).tensors, official.tensors);
+    }
+
+    #[test]
+    fn config_is_inferred_from_official_weights() {
+        let (official, _) = official_and_hf();
+        let c = DinoV2Config::infer(&official).unwrap();
+        assert_eq!((c.embed_dim, c.depth, c.num_heads, c.patch_size, c.pos_grid, c.mlp_ratio), (64, 2, 1, 14, 37, 4));
+        assert!(DinoV2Config::infer(&StateDict::default()).is_err());
+    }
 }

@@ -2,9 +2,32 @@
 //! temporal binder, merger, decoder) and the paper's what/where head.
 
 pub mod dinov2;
+pub mod encoder;
 pub mod head;
+pub mod masks;
+pub mod preprocess;
 pub mod resample;
 pub mod slots;
 pub mod weights;
 
+use std::path::PathBuf;
+
 pub use burn;
+pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, WeightSource, WeightsInfo};
+
+/// Errors of building and running encoders, each saying what was expected and what was found.
+#[derive(Debug, thiserror::Error)]
+pub enum EncoderError {
+    #[error(transparent)]
+    Format(#[from] asolv_formats::FormatError),
+    #[error("{}: {error}", path.display())]
+    Load { path: PathBuf, error: weights::LoadError },
+    #[error("{}: {reason}", path.display())]
+    Image { path: PathBuf, reason: String },
+    #[error("input of shape {found:?} (C, H, W) where {expected:?} was expected")]
+    InputShape { expected: [usize; 3], found: [usize; 3] },
+    #[error("non-finite values (NaN or infinity) in {0}")]
+    NonFinite(String),
+    #[error("{0}")]
+    Config(String),
+}

@@ -218,6 +218,18 @@ impl<'a> ParamLoader<'a> {
     }
 }
 
+/// The names and shapes a model constructor asks for, in order: what a weight file for it
+/// must hold (used to write checkpoints and to test loaders).
+pub fn expected_params(build: impl FnOnce(&mut ParamLoader)) -> Vec<(String, Vec<usize>)> {
+    let empty = StateDict::default();
+    let mut l = ParamLoader::from_dict(&empty, &Device::flex());
+    build(&mut l);
+    match l.finish() {
+        Ok(()) => Vec::new(),
+        Err(e) => e.missing,
+    }
+}
+
 /// A standard normal sample (Box-Muller), so random weights depend only on the seed.
 fn normal(rng: &mut ChaCha8Rng) -> f32 {
     let u1: f64 = rng.random_range(f64::EPSILON..1.0);

@@ -1,1 +1,42 @@
-fn main(){}
+//! `asolv`: object-centric action-enhanced representations for robot visuo-motor policies.
+
+mod commands;
+mod samples;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "asolv", version, about = "A-SOLV: object-centric visual state for robot policies")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Encode images (PNG/JPEG files or folders) into A-SOLV representations (.npy + JSON sidecar).
+    Encode(commands::encode::EncodeArgs),
+    /// The main job: make sample frames, encode them, write representations and mask overlays.
+    Demo(commands::demo::DemoArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Encode(args) => commands::encode::run(&args).map(|_| ()),
+        Command::Demo(args) => commands::demo::run(&args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

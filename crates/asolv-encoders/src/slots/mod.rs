@@ -86,6 +86,29 @@ impl SlotConfig {
     }
 }
 
+impl SlotConfig {
+    /// Sizes read off a SOLV state dict that carries no `args` (e.g. safetensors): slots from
+    /// `s_bind.slots`, window from `t_bind.pos_embed_temporal`, the token grid from the file's
+    /// `grid` metadata, or SOLV's 24x36 when `abs_grid` has 864 rows.
+    pub fn solv_for(dict: &asolv_formats::StateDict, input_dim: usize) -> Result<Self, String> {
+        let shape = |k: &str| dict.get(k).map(|t| t.shape.clone()).ok_or(format!("no {k}: not a SOLV state dict"));
+        let slots = shape("s_bind.slots")?;
+        let grid_rows = shape("s_bind.abs_grid")?.get(2).copied().unwrap_or(0);
+        let window = shape("t_bind.pos_embed_temporal")?.get(1).copied().unwrap_or(5);
+        let hidden = shape("dec.layer1.weight")?[0];
+        let grid = match dict.info.get("grid").and_then(|g| serde_json::from_value::<(usize, usize)>(g.clone()).ok()) {
+            Some(g) => g,
+            None if grid_rows == 864 => (24, 36),
+            None => return Err(format!("cannot tell the token grid of {grid_rows} positions; add 'grid' metadata")),
+        };
+        if grid.0 * grid.1 != grid_rows {
+            return Err(format!("grid {grid:?} does not hold abs_grid's {grid_rows} positions"));
+        }
+        let [_, num_slots, slot_dim] = slots[..] else { return Err(format!("s_bind.slots has shape {slots:?}")) };
+        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden })
+    }
+}
+
 /// SOLV's `abs_grid` initial value: `meshgrid(linspace(-1,1,W), linspace(-1,1,H), 'xy')`,
 /// (N, 2) row-major over the token grid, channel 0 = x.
 pub fn abs_grid_values(h: usize, w: usize) -> Vec<f32> {

@@ -1,0 +1,192 @@
+//! The encoders as users see them: one interface ([`Encoder`]) over frames -> (B, dim), and the
+//! A-SOLV encoder (frozen DINOv2 -> spatial binder -> merge to K -> what/where).
+
+use std::path::{Path, PathBuf};
+
+use asolv_formats::{StateDict, sha256_file};
+use burn::tensor::{Device, Tensor};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::EncoderError;
+use crate::dinov2::{DinoV2, DinoV2Config, from_hf_names};
+use crate::head::{HeadConfig, what_where};
+use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, to_tensor};
+use crate::slots::SlotConfig;
+use crate::slots::solv::Solv;
+use crate::slots::spatial::SpatialBinder;
+use crate::weights::ParamLoader;
+
+/// What a frame encoder offers; every encoder (A-SOLV, baselines) implements it.
+pub trait Encoder {
+    /// Short name for tables and cache keys.
+    fn name(&self) -> String;
+    /// Floats per frame.
+    fn dim(&self) -> usize;
+    /// Encodes a batch of RGB frames: B * dim floats, row-major.
+    fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError>;
+}
+
+/// A weight file an encoder was built from, for sidecars and caches.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct WeightsInfo {
+    pub role: String,
+    pub path: PathBuf,
+    pub sha256: String,
+}
+
+/// Where an encoder's parameters came from.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightSource {
+    Files(Vec<WeightsInfo>),
+    /// Randomly initialised: for tests and demos only; its features mean nothing.
+    RandomInit { seed: u64 },
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct AsolvConfig {
+    pub backbone: DinoV2Config,
+    pub slots: SlotConfig,
+    pub head: HeadConfig,
+}
+
+impl AsolvConfig {
+    /// Input (H, W) in pixels: the slot model's token grid times the patch size.
+    pub fn input_size(&self) -> (usize, usize) {
+        let p = self.backbone.patch_size;
+        (self.slots.grid.0 * p, self.slots.grid.1 * p)
+    }
+
+    pub fn dim(&self) -> usize {
+        self.head.dim(self.slots.slot_dim)
+    }
+}
+
+pub struct AsolvEncoder {
+    backbone: DinoV2,
+    binder: SpatialBinder,
+    config: AsolvConfig,
+    weights: WeightSource,
+    device: Device,
+}
+
+/// One batch through the encoder.
+pub struct AsolvOutput {
+    /// (B, dim)
+    pub representation: Tensor<2>,
+    /// Merged slot masks over the token grid: (B, K, N), rows sum to 1.
+    pub masks: Tensor<3>,
+}
+
+impl AsolvEncoder {
+    /// Builds the encoder from a DINOv2 weight file (official `.pth`, or safetensors with official
+    /// or Hugging Face names) and a SOLV checkpoint (`torch.save` or safetensors). The backbone
+    /// size is read from the weights; the slot model's from the checkpoint's `args` when present.
+    pub fn from_files(backbone: &Path, slots: &Path, head: HeadConfig, device: &Device) -> Result<Self, EncoderError> {
+        let dino = from_hf_names(StateDict::load(backbone)?);
+        let backbone_config = DinoV2Config::infer(&dino).map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
+        let solv = StateDict::load(slots)?.strip_prefix("module.");
+        let slot_config = match solv.info.get("args") {
+            Some(args) => SlotConfig::from_solv_args(args, backbone_config.embed_dim)
+                .map_err(|reason| EncoderError::Config(format!("{}: {reason}", slots.display())))?,
+            None => SlotConfig::solv_for(&solv, backbone_config.embed_dim)
+                .map_err(|reason| EncoderError::Config(format!("{}: {reason}", slots.display())))?,
+        };
+        let config = AsolvConfig { backbone: backbone_config, slots: slot_config, head };
+        config.validate()?;
+        let mut l = ParamLoader::from_dict(&dino, device);
+        let backbone_model = DinoV2::load(&mut l, &config.backbone);
+        l.finish().map_err(|error| EncoderError::Load { path: backbone.to_path_buf(), error })?;
+        // The whole SOLV model is validated against the file; inference keeps the spatial binder.
+        let solv_model = Solv::from_state_dict(&solv, &config.slots, device)
+            .map_err(|error| EncoderError::Load { path: slots.to_path_buf(), error })?;
+        let weights = WeightSource::Files(vec![
+            WeightsInfo { role: "backbone".into(), path: backbone.to_path_buf(), sha256: sha256_file(backbone)? },
+            WeightsInfo { role: "slots".into(), path: slots.to_path_buf(), sha256: sha256_file(slots)? },
+        ]);
+        Ok(AsolvEncoder { backbone: backbone_model, binder: solv_model.s_bind, config, weights, device: device.clone() })
+    }
+
+    /// A randomly initialised encoder (deterministic for a seed).
+    pub fn random(config: AsolvConfig, seed: u64, device: &Device) -> Result<Self, EncoderError> {
+        config.validate()?;
+        let mut l = ParamLoader::random(seed, device);
+        let backbone = DinoV2::load(&mut l, &config.backbone);
+        let binder = l.scope("s_bind", |l| SpatialBinder::load(l, &config.slots));
+        Ok(AsolvEncoder { backbone, binder, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
+    }
+
+    pub fn config(&self) -> &AsolvConfig {
+        &self.config
+    }
+
+    pub fn weights(&self) -> &WeightSource {
+        &self.weights
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Normalised frames (B, 3, H, W) at the encoder's input size -> representation and masks.
+    pub fn forward(&self, images: Tensor<4>) -> Result<AsolvOutput, EncoderError> {
+        let [_, c, h, w] = images.dims();
+        let expected = self.config.input_size();
+        if c != 3 || (h, w) != expected {
+            return Err(EncoderError::InputShape { expected: [3, expected.0, expected.1], found: [c, h, w] });
+        }
+        if !images.clone().is_finite().all().into_scalar::<bool>() {
+            return Err(EncoderError::NonFinite("input images".into()));
+        }
+        let tokens = self.backbone.tokens(images, None);
+        let t = tokens.dims()[1];
+        let features = tokens.narrow(1, 1, t - 1); // CLS dropped, pre-norm: SOLV's features
+        let s = self.binder.forward(features, None);
+        let out = what_where(s.slots, s.attn, self.config.slots.grid, &self.config.head, &self.device);
+        if !out.representation.clone().is_finite().all().into_scalar::<bool>() {
+            return Err(EncoderError::NonFinite("the representation".into()));
+        }
+        Ok(AsolvOutput { representation: out.representation, masks: out.masks })
+    }
+
+    /// Resizes and normalises RGB frames (DESIGN §2.1), then [`Self::forward`].
+    pub fn encode_images(&self, frames: &[RgbImage]) -> Result<AsolvOutput, EncoderError> {
+        if frames.is_empty() {
+            return Err(EncoderError::Config("no frames to encode".into()));
+        }
+        self.forward(to_tensor(frames, self.config.input_size(), IMAGENET_MEAN, IMAGENET_STD, &self.device))
+    }
+}
+
+impl Encoder for AsolvEncoder {
+    fn name(&self) -> String {
+        let h = &self.config.head;
+        format!("asolv-k{}{}", h.k, if h.what_only { "-what" } else { "" })
+    }
+
+    fn dim(&self) -> usize {
+        self.config.dim()
+    }
+
+    fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError> {
+        let out = self.encode_images(frames)?;
+        out.representation.try_into_vec_as::<f32>().map_err(|e| EncoderError::Config(format!("reading the representation: {e:?}")))
+    }
+}
+
+impl AsolvConfig {
+    fn validate(&self) -> Result<(), EncoderError> {
+        let (b, s, h) = (&self.backbone, &self.slots, &self.head);
+        let problem = if s.input_dim != b.embed_dim {
+            Some(format!("slot model expects {}-d features, backbone gives {}", s.input_dim, b.embed_dim))
+        } else if h.k == 0 || h.k > s.num_slots {
+            Some(format!("cannot merge {} slots into {} (choose 1..={})", s.num_slots, h.k, s.num_slots))
+        } else if b.embed_dim % b.num_heads != 0 {
+            Some(format!("embed dim {} is not divisible by {} heads", b.embed_dim, b.num_heads))
+        } else {
+            None
+        };
+        problem.map_or(Ok(()), |p| Err(EncoderError::Config(p)))
+    }
+}

@@ -1,0 +1,160 @@
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::dinov2::DinoV2Config;
+use asolv_encoders::head::HeadConfig;
+use asolv_encoders::masks::overlay;
+use asolv_encoders::preprocess::{collect_image_paths, load_image};
+use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::{AsolvConfig, AsolvEncoder, Encoder, WeightSource};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+#[derive(Args, Debug, Clone)]
+pub struct EncodeArgs {
+    /// Image files (PNG/JPEG) or folders of them (read in name order).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Output `.npy` of shape (frames, dim); a JSON sidecar is written beside it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// DINOv2 weights: the official `dinov2_vitb14_pretrain.pth`, or safetensors (official or
+    /// Hugging Face names).
+    #[arg(long, requires = "slot_weights")]
+    pub backbone_weights: Option<PathBuf>,
+    /// SOLV checkpoint (`torch.save` with `module.`-prefixed keys, or safetensors).
+    #[arg(long, requires = "backbone_weights")]
+    pub slot_weights: Option<PathBuf>,
+    /// Use randomly initialised weights with this seed (tests and demos: the features mean nothing).
+    #[arg(long, conflicts_with_all = ["backbone_weights", "slot_weights"])]
+    pub random_init: Option<u64>,
+    /// Backbone size for --random-init: vits14 or vitb14.
+    #[arg(long, default_value = "vitb14")]
+    pub backbone: String,
+    /// Merged slots K (paper: 4; ablations 6, 8).
+    #[arg(long, default_value_t = 4)]
+    pub slots: usize,
+    /// Ablation: "what" vectors only (K * 128).
+    #[arg(long)]
+    pub what_only: bool,
+    /// Softmax scale of the "where" grid (default: the number of tokens, 864).
+    #[arg(long)]
+    pub where_scale: Option<f32>,
+    /// Frames per forward pass.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Write PNG overlays of the merged slot masks on each input here.
+    #[arg(long)]
+    pub save_masks: Option<PathBuf>,
+    /// Print the sidecar (what was computed, with which weights) as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+pub struct Sidecar {
+    pub asolv_version: &'static str,
+    pub encoder: String,
+    pub shape: [usize; 2],
+    pub layout: String,
+    pub config: AsolvConfig,
+    pub weights: WeightSource,
+    pub inputs: Vec<PathBuf>,
+    pub output: PathBuf,
+    pub masks_dir: Option<PathBuf>,
+}
+
+fn build_encoder(args: &EncodeArgs, device: &Device) -> Result<AsolvEncoder> {
+    let head = HeadConfig { k: args.slots, where_scale: args.where_scale, what_only: args.what_only, ..Default::default() };
+    match (&args.backbone_weights, &args.slot_weights, args.random_init) {
+        (Some(b), Some(s), None) => Ok(AsolvEncoder::from_files(b, s, head, device)?),
+        (None, None, Some(seed)) => {
+            let backbone = DinoV2Config::named(&args.backbone)
+                .with_context(|| format!("unknown backbone {:?} (vits14 or vitb14)", args.backbone))?;
+            let slots = SlotConfig { input_dim: backbone.embed_dim, ..SlotConfig::solv() };
+            Ok(AsolvEncoder::random(AsolvConfig { backbone, slots, head }, seed, device)?)
+        }
+        _ => bail!(
+            "no weights given: pass --backbone-weights DINOV2 --slot-weights SOLV_CHECKPOINT, \
+             or --random-init SEED for a randomly initialised encoder"
+        ),
+    }
+}
+
+pub fn sidecar_path(out: &Path) -> PathBuf {
+    out.with_extension("json")
+}
+
+pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
+    if args.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    let device = Device::flex();
+    let paths = collect_image_paths(&args.inputs)?;
+    if paths.is_empty() {
+        bail!("no PNG or JPEG images in {:?}", args.inputs);
+    }
+    let encoder = build_encoder(args, &device)?;
+    if let WeightSource::RandomInit { seed } = encoder.weights() {
+        tracing::warn!("encoder weights are RANDOM (seed {seed}): the representation is for testing only");
+    }
+    let config = *encoder.config();
+    let dim = encoder.dim();
+    tracing::info!(frames = paths.len(), dim, encoder = %encoder.name(), "encoding");
+    if let Some(dir) = &args.save_masks {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let bar = ProgressBar::new(paths.len() as u64).with_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} frames, {per_sec}, eta {eta}").expect("valid template"),
+    );
+    bar.set_message("encode");
+    let mut all = Vec::with_capacity(paths.len() * dim);
+    for chunk in paths.chunks(args.batch) {
+        let frames = chunk.iter().map(|p| load_image(p)).collect::<Result<Vec<_>, _>>()?;
+        let out = encoder.encode_images(&frames)?;
+        all.extend(out.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
+        if let Some(dir) = &args.save_masks {
+            let masks: Vec<f32> = out.masks.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let per = config.head.k * config.slots.tokens();
+            for (i, (frame, path)) in frames.iter().zip(chunk).enumerate() {
+                let img = overlay(frame, &masks[i * per..(i + 1) * per], config.head.k, config.slots.grid);
+                let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                let target = dir.join(format!("{name}_masks.png"));
+                img.save(&target).with_context(|| format!("writing {}", target.display()))?;
+            }
+        }
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish();
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    asolv_formats::npy::write_f32(&args.out, &[paths.len(), dim], &all)?;
+    let layout = if config.head.what_only {
+        format!("{} slots x what({})", config.head.k, config.slots.slot_dim)
+    } else {
+        let g = config.head.where_grid;
+        format!("{} slots x [what({}), where({}x{})]", config.head.k, config.slots.slot_dim, g, g)
+    };
+    let sidecar = Sidecar {
+        asolv_version: env!("CARGO_PKG_VERSION"),
+        encoder: encoder.name(),
+        shape: [paths.len(), dim],
+        layout,
+        config,
+        weights: encoder.weights().clone(),
+        inputs: paths,
+        output: args.out.clone(),
+        masks_dir: args.save_masks.clone(),
+    };
+    let text = serde_json::to_string_pretty(&sidecar)?;
+    asolv_formats::write_atomic(&sidecar_path(&args.out), text.as_bytes())?;
+    if args.json {
+        println!("{text}");
+    } else {
+        println!("wrote {} ({} frames x {dim}) and {}", args.out.display(), sidecar.shape[0], sidecar_path(&args.out).display());
+    }
+    Ok(sidecar)
+}
