@@ -8,11 +8,10 @@ use asolv_formats::{HostTensor, StateDict};
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, Linear};
 use burn::tensor::activation::gelu;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::attention::fused_qkv_attention;
 use crate::resample::bicubic_matrix;
 use crate::weights::{Init, ParamLoader};
 
@@ -125,13 +124,7 @@ impl Block {
     }
 
     fn attn(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, t, d] = x.dims();
-        let heads = self.num_heads;
-        let qkv = self.qkv.forward(x).reshape([b, t, 3, heads, d / heads]).permute([2, 0, 3, 1, 4]); // (3, B, H, T, hd)
-        let mut parts = qkv.chunk(3, 0).into_iter().map(|p| p.squeeze_dim::<4>(0));
-        let (q, k, v) = (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
-        let o = attention(q, k, v, None, None, AttentionModuleOptions::default()); // (B, H, T, hd)
-        self.proj.forward(o.swap_dims(1, 2).reshape([b, t, d]))
+        self.proj.forward(fused_qkv_attention(self.qkv.forward(x), self.num_heads, None))
     }
 }
 

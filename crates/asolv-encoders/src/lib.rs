@@ -1,6 +1,7 @@
 //! The A-SOLV encoder and its parts: a DINOv2 backbone, SOLV's slot model (spatial binder,
 //! temporal binder, merger, decoder) and the paper's what/where head.
 
+mod attention;
 pub mod dinov2;
 pub mod encoder;
 pub mod head;

@@ -18,6 +18,8 @@ enum Command {
     Encode(commands::encode::EncodeArgs),
     /// The main job: make sample frames, encode them, write representations and mask overlays.
     Demo(commands::demo::DemoArgs),
+    /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
+    Bench(commands::bench::BenchArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -31,6 +33,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Encode(args) => commands::encode::run(&args).map(|_| ()),
         Command::Demo(args) => commands::demo::run(&args),
+        Command::Bench(args) => commands::bench::run(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -5,11 +5,10 @@
 use burn::module::{Module, Param};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, Linear};
 use burn::tensor::activation::relu;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Tensor};
 
 use super::SlotConfig;
+use crate::attention::fused_qkv_attention;
 use crate::weights::{Init, ParamLoader};
 
 const HEADS: usize = 8;
@@ -41,12 +40,8 @@ impl EncoderLayer {
 
     /// x: (B', F, D); padded: (B', HEADS, F, F), true where the key frame is missing.
     fn forward(&self, x: Tensor<3>, padded: Tensor<4, Bool>) -> Tensor<3> {
-        let [b, f, d] = x.dims();
-        let qkv = self.in_proj.forward(x.clone()).reshape([b, f, 3, HEADS, d / HEADS]).permute([2, 0, 3, 1, 4]);
-        let mut parts = qkv.chunk(3, 0).into_iter().map(|p| p.squeeze_dim::<4>(0));
-        let (q, k, v) = (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
-        let a = attention(q, k, v, Some(padded), None, AttentionModuleOptions::default());
-        let a = self.out_proj.forward(a.swap_dims(1, 2).reshape([b, f, d]));
+        let a = fused_qkv_attention(self.in_proj.forward(x.clone()), HEADS, Some(padded));
+        let a = self.out_proj.forward(a);
         let x = self.norm1.forward(x + self.dropout.forward(a));
         let h = self.linear2.forward(self.dropout.forward(relu(self.linear1.forward(x.clone()))));
         self.norm2.forward(x + self.dropout.forward(h))

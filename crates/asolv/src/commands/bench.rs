@@ -1,0 +1,207 @@
+//! `asolv bench`: frames/s of the backbone and of the whole A-SOLV encoder, beside the same
+//! models in PyTorch (scripts/bench_pytorch.py) run in the same invocation where PyTorch is
+//! importable. A benchmark, not a test: it asserts nothing.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
+use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
+use asolv_encoders::head::HeadConfig;
+use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::weights::ParamLoader;
+use asolv_encoders::{AsolvConfig, AsolvEncoder};
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Timed runs per configuration (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// Untimed warm-up runs per configuration.
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// Only configurations whose name contains this text.
+    #[arg(long)]
+    pub only: Option<String>,
+    /// Python interpreter for the PyTorch side.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// The PyTorch script (default: scripts/bench_pytorch.py of the source tree).
+    #[arg(long)]
+    pub pytorch_script: Option<PathBuf>,
+    /// Skip the PyTorch side.
+    #[arg(long)]
+    pub no_pytorch: bool,
+    /// Print the results as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One benchmarked configuration; the PyTorch script reads the same fields.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchConfig {
+    pub name: String,
+    /// "backbone" (DINOv2 forward) or "encoder" (DINOv2 -> slots -> merge -> what/where).
+    pub model: &'static str,
+    pub backbone: &'static str,
+    pub height: usize,
+    pub width: usize,
+    pub batch: usize,
+}
+
+#[derive(Debug, Serialize)]
+pub struct BenchRow {
+    pub name: String,
+    pub asolv_seconds: f64,
+    pub asolv_frames_per_second: f64,
+    pub pytorch_seconds: Option<f64>,
+    /// PyTorch time / asolv time: above 1 means asolv is faster.
+    pub speed_ratio: Option<f64>,
+}
+
+fn configs() -> Vec<BenchConfig> {
+    let c = |model, backbone, height, width, batch| BenchConfig {
+        name: format!("{model} {backbone} {height}x{width} batch {batch}"),
+        model,
+        backbone,
+        height,
+        width,
+        batch,
+    };
+    vec![
+        c("backbone", "vits14", 224, 224, 8),
+        c("backbone", "vitb14", 336, 504, 1),
+        c("encoder", "vits14", 224, 224, 8),
+        c("encoder", "vitb14", 336, 504, 1),
+        c("encoder", "vitb14", 336, 504, 8),
+    ]
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn random_images(c: &BenchConfig, device: &Device) -> Tensor<4> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let n = c.batch * 3 * c.height * c.width;
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
+    Tensor::from_data(TensorData::new(v, [c.batch, 3, c.height, c.width]), device)
+}
+
+fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64> {
+    let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
+    let images = random_images(c, device);
+    let mut run: Box<dyn FnMut() -> Result<()>> = match c.model {
+        "backbone" => {
+            let model = DinoV2::load(&mut ParamLoader::random(0, device), &backbone);
+            Box::new(move || {
+                let out = model.forward(images.clone());
+                out.patch_prenorm.into_data();
+                Ok(())
+            })
+        }
+        _ => {
+            let grid = (c.height / backbone.patch_size, c.width / backbone.patch_size);
+            let slots = SlotConfig { grid, input_dim: backbone.embed_dim, ..SlotConfig::solv() };
+            let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig::default() }, 0, device)?;
+            Box::new(move || {
+                enc.forward(images.clone())?.representation.into_data();
+                Ok(())
+            })
+        }
+    };
+    for _ in 0..args.warmup {
+        run()?;
+    }
+    let mut times = Vec::with_capacity(args.runs);
+    for _ in 0..args.runs {
+        let t = Instant::now();
+        run()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(median(times))
+}
+
+/// Runs the PyTorch script on the same configurations; None when PyTorch is not importable.
+fn time_pytorch(configs: &[BenchConfig], args: &BenchArgs) -> Result<Option<Vec<f64>>> {
+    let has_torch = Command::new(&args.python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
+    if !has_torch {
+        tracing::warn!("PyTorch is not importable by {}: no ratios", args.python);
+        return Ok(None);
+    }
+    let script = args
+        .pytorch_script
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scripts/bench_pytorch.py")));
+    let out = Command::new(&args.python)
+        .arg(&script)
+        .args(["--runs", &args.runs.to_string(), "--warmup", &args.warmup.to_string()])
+        .arg("--configs")
+        .arg(serde_json::to_string(configs)?)
+        .output()
+        .with_context(|| format!("running {}", script.display()))?;
+    if !out.status.success() {
+        bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    }
+    let times: Vec<f64> = serde_json::from_slice(&out.stdout).context("reading the PyTorch script's JSON")?;
+    if times.len() != configs.len() {
+        bail!("the PyTorch script timed {} configurations, expected {}", times.len(), configs.len());
+    }
+    Ok(Some(times))
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    if args.runs == 0 {
+        bail!("--runs must be at least 1");
+    }
+    let device = Device::flex();
+    let configs: Vec<BenchConfig> = configs()
+        .into_iter()
+        .filter(|c| args.only.as_ref().is_none_or(|o| c.name.contains(o.as_str())))
+        .collect();
+    let mut asolv = Vec::new();
+    for c in &configs {
+        tracing::info!(config = %c.name, "timing asolv");
+        asolv.push(time_asolv(c, args, &device)?);
+    }
+    let torch = if args.no_pytorch { None } else { time_pytorch(&configs, args)? };
+    let rows: Vec<BenchRow> = configs
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let pt = torch.as_ref().map(|t| t[i]);
+            BenchRow {
+                name: c.name.clone(),
+                asolv_seconds: asolv[i],
+                asolv_frames_per_second: c.batch as f64 / asolv[i],
+                pytorch_seconds: pt,
+                speed_ratio: pt.map(|p| p / asolv[i]),
+            }
+        })
+        .collect();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!("| configuration | asolv s | frames/s | PyTorch f32 s | PyTorch / asolv |");
+    println!("|---|---|---|---|---|");
+    let opt = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
+    for r in &rows {
+        println!(
+            "| {} | {:.3} | {:.2} | {} | {} |",
+            r.name,
+            r.asolv_seconds,
+            r.asolv_frames_per_second,
+            opt(r.pytorch_seconds, 3),
+            opt(r.speed_ratio, 2)
+        );
+    }
+    println!("median of {} runs after {} warm-up; {} threads", args.runs, args.warmup, std::thread::available_parallelism().map_or(1, |n| n.get()));
+    Ok(())
+}

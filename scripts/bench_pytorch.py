@@ -1,0 +1,190 @@
+#!/usr/bin/env python3
+"""PyTorch side of `asolv bench`: the same models, sizes and batch as asolv's configurations,
+random weights, f32 on CPU, timed the same way (warm-up, median of runs).
+
+Called by `asolv bench` with `--configs JSON`; prints a JSON list of median seconds, one per
+configuration. Never needed by tests or CI.
+"""
+import argparse
+import json
+import math
+import statistics
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+BACKBONES = {"vits14": (384, 12, 6), "vitb14": (768, 12, 12)}
+
+
+class Block(nn.Module):
+    def __init__(self, d, heads):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(d, eps=1e-6)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.ls1 = nn.Parameter(torch.full((d,), 1e-5))
+        self.norm2 = nn.LayerNorm(d, eps=1e-6)
+        self.fc1 = nn.Linear(d, 4 * d)
+        self.fc2 = nn.Linear(4 * d, d)
+        self.ls2 = nn.Parameter(torch.full((d,), 1e-5))
+
+    def forward(self, x):
+        b, t, d = x.shape
+        qkv = self.qkv(self.norm1(x)).reshape(b, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2])
+        x = x + self.ls1 * self.proj(a.transpose(1, 2).reshape(b, t, d))
+        return x + self.ls2 * self.fc2(F.gelu(self.fc1(self.norm2(x))))
+
+
+class ViT(nn.Module):
+    """DINOv2's ViT/14 forward: patch conv, CLS, bicubic position embedding, LayerScale blocks."""
+
+    def __init__(self, name):
+        super().__init__()
+        d, depth, heads = BACKBONES[name]
+        self.patch = nn.Conv2d(3, d, 14, 14)
+        self.cls = nn.Parameter(torch.randn(1, 1, d) * 1e-6)
+        self.pos = nn.Parameter(torch.randn(1, 37 * 37 + 1, d) * 0.02)
+        self.blocks = nn.ModuleList(Block(d, heads) for _ in range(depth))
+        self.norm = nn.LayerNorm(d, eps=1e-6)
+
+    def pos_embed(self, h, w):
+        d = self.pos.shape[-1]
+        grid = self.pos[:, 1:].reshape(1, 37, 37, d).permute(0, 3, 1, 2)
+        grid = F.interpolate(grid, scale_factor=((h + 0.1) / 37, (w + 0.1) / 37), mode="bicubic", antialias=False)
+        return torch.cat([self.pos[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h * w, d)], 1)
+
+    def forward(self, images):
+        b, _, hh, ww = images.shape
+        x = self.patch(images).flatten(2).transpose(1, 2)
+        x = torch.cat([self.cls.expand(b, -1, -1), x], 1) + self.pos_embed(hh // 14, ww // 14)
+        for blk in self.blocks:
+            x = blk(x)
+        return x
+
+
+class SpatialBinder(nn.Module):
+    """SOLV's invariant slot attention (8 slots of 128, 3 iterations, sigma 5)."""
+
+    def __init__(self, d_in, grid, slots=8, dim=128, iters=3):
+        super().__init__()
+        h, w = grid
+        xs, ys = torch.meshgrid(torch.linspace(-1, 1, w), torch.linspace(-1, 1, h), indexing="xy")
+        self.abs_grid = nn.Parameter(torch.stack([xs.reshape(-1), ys.reshape(-1)], -1).reshape(1, 1, -1, 2))
+        self.slots = nn.Parameter(torch.randn(1, slots, dim) * 0.1)
+        self.S_s = nn.Parameter(torch.rand(1, slots, 1, 2) * 0.1 + 0.1)
+        self.S_p = nn.Parameter(torch.randn(1, slots, 1, 2) * 0.02)
+        self.iters, self.dim = iters, dim
+        self.Q, self.K, self.V = (nn.Linear(dim, dim, bias=False) for _ in range(3))
+        self.norm = nn.LayerNorm(dim)
+        self.gru = nn.GRUCell(dim, dim)
+        self.mlp_norm, self.mlp1, self.mlp2 = nn.LayerNorm(dim), nn.Linear(dim, 4 * dim), nn.Linear(4 * dim, dim)
+        self.g = nn.Linear(2, dim)
+        self.f = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim))
+        self.initial = nn.Sequential(nn.LayerNorm(d_in), nn.Linear(d_in, d_in), nn.ReLU(), nn.Linear(d_in, dim), nn.LayerNorm(dim))
+        self.final = nn.Linear(dim, dim)
+
+    def forward(self, x):
+        b, n, _ = x.shape
+        s = self.slots.shape[1]
+        slots = self.slots.expand(b, -1, -1)
+        x = self.initial(x).unsqueeze(1)
+        grid = self.abs_grid.expand(b, s, n, 2)
+        S_s, S_p = self.S_s.expand(b, -1, -1, -1), self.S_p.expand(b, -1, -1, -1)
+        kx, vx = self.K(x), self.V(x)
+        for t in range(self.iters + 1):
+            prev = slots
+            slots = self.norm(slots)
+            rel = self.g((grid - S_p) / (S_s * 5))
+            k, v = self.f(kx + rel), self.f(vx + rel)
+            dots = torch.einsum("bsd,bsjd->bsj", self.Q(slots), k) * self.dim ** -0.5
+            attn = dots.softmax(1) + 1e-8
+            attn = attn / attn.sum(-1, keepdim=True)
+            updates = torch.einsum("bsjd,bsj->bsd", v, attn)
+            S_p = torch.einsum("bsjd,bsj->bsd", grid, attn).unsqueeze(2)
+            S_s = torch.einsum("bsjd,bsj->bsd", (grid - S_p) ** 2, attn).sqrt().unsqueeze(2)
+            if t != self.iters:
+                slots = self.gru(updates.reshape(-1, self.dim), prev.reshape(-1, self.dim)).reshape(b, s, self.dim)
+                slots = slots + self.mlp2(F.relu(self.mlp1(self.mlp_norm(slots))))
+        return self.final(slots), attn
+
+
+def complete_linkage_labels(vectors, k):
+    """Cluster ids (by smallest member) after complete-linkage merging to k clusters."""
+    v = F.normalize(vectors, dim=-1)
+    dist = (1 - v @ v.T).tolist()
+    clusters = [[i] for i in range(len(dist))]
+    while len(clusters) > k:
+        best = None
+        for a in range(len(clusters)):
+            for b in range(a + 1, len(clusters)):
+                d = max(dist[i][j] for i in clusters[a] for j in clusters[b])
+                if best is None or d < best[0]:
+                    best = (d, a, b)
+        _, a, b = best
+        clusters[a] += clusters.pop(b)
+    labels = [0] * len(dist)
+    for c, members in enumerate(sorted(clusters, key=min)):
+        for m in members:
+            labels[m] = c
+    return labels
+
+
+def what_where(slots, attn, grid, k=4):
+    b, s, _ = slots.shape
+    out = []
+    for i in range(b):
+        assign = torch.zeros(k, s)
+        for j, c in enumerate(complete_linkage_labels(slots[i], k)):
+            assign[c, j] = 1
+        what = assign @ slots[i] / assign.sum(1, keepdim=True)
+        a = assign @ attn[i] + 1e-8
+        a = a / a.sum(-1, keepdim=True)
+        small = F.interpolate(a.reshape(1, k, *grid), size=(10, 10), mode="bilinear", align_corners=False)
+        where = (small.reshape(k, 100) * attn.shape[-1]).softmax(-1)
+        out.append(torch.cat([what, where], -1).reshape(-1))
+    return torch.stack(out)
+
+
+def model_for(c):
+    vit = ViT(c["backbone"]).eval()
+    if c["model"] == "backbone":
+        return lambda x: vit.norm(vit(x))
+    grid = (c["height"] // 14, c["width"] // 14)
+    binder = SpatialBinder(BACKBONES[c["backbone"]][0], grid).eval()
+
+    def encoder(x):
+        slots, attn = binder(vit(x)[:, 1:])
+        return what_where(slots, attn, grid)
+
+    return encoder
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--configs", required=True)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=1)
+    args = p.parse_args()
+    torch.manual_seed(0)
+    results = []
+    for c in json.loads(args.configs):
+        f = model_for(c)
+        x = torch.randn(c["batch"], 3, c["height"], c["width"])
+        with torch.inference_mode():
+            for _ in range(args.warmup):
+                f(x)
+            times = []
+            for _ in range(args.runs):
+                t = time.perf_counter()
+                f(x)
+                times.append(time.perf_counter() - t)
+        results.append(statistics.median(times))
+    print(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()
