@@ -1,0 +1,291 @@
+//! The pouring environment with TOTO's semantics (`toto_benchmark/sim`): normalised absolute
+//! joint targets, 5 physics steps per action, reset distribution, reward and termination.
+
+use mujoco_rs::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::scene::Scene;
+use crate::SimError;
+
+/// `ctrl = MID + action * RANGE` (the actuators' ctrlrange centres and half-widths).
+pub const ACTION_MID: [f64; 7] = [0.0, 0.25, 0.0, -1.555, 0.0, 0.295, -0.785];
+pub const ACTION_RANGE: [f64; 7] = [1.0, 0.75, 2.88, 1.505, 2.88, 1.875, 2.875];
+/// Reset distribution of the arm joints, U(low, high) per joint (TOTO's; j6's bounds are given
+/// high-first there, so it is sampled in (1.5, 2.0]).
+pub const JOINT_LOW: [f64; 7] = [-0.18, -0.2, -0.3, -2.1, -0.5, 2.0, 0.7 - std::f64::consts::FRAC_PI_4];
+pub const JOINT_HIGH: [f64; 7] = [0.18, 0.2, 0.3, -1.8, 0.0, 1.5, 0.7 - std::f64::consts::FRAC_PI_4];
+pub const TANK_LOW: [f64; 3] = [0.3, -0.25, 0.55];
+pub const TANK_HIGH: [f64; 3] = [0.5, 0.25, 0.55];
+/// A sphere counts when strictly inside `tank_pos +- TANK_HALF_EXTENT`.
+pub const TANK_HALF_EXTENT: [f64; 3] = [0.075, 0.075, 0.03];
+pub const FRAME_SKIP: usize = 5;
+pub const HORIZON: usize = 2000;
+pub const ARM_JOINTS: [&str; 7] =
+    ["panda0_joint1", "panda0_joint2", "panda0_joint3", "panda0_joint4", "panda0_joint5", "panda0_joint6", "panda0_joint7"];
+pub const FINGER_JOINTS: [&str; 2] = ["panda0_finger_joint1", "panda0_finger_joint2"];
+const FINGER_OPEN: f64 = 0.04;
+
+/// Where an episode starts: what TOTO's `_reset_with_states` takes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InitialState {
+    pub tank_pos: [f64; 3],
+    pub joints: [f64; 7],
+    #[serde(default)]
+    pub joint_vel: [f64; 7],
+}
+
+impl InitialState {
+    /// TOTO's reset draw: 7 joint uniforms, then 3 container uniforms.
+    pub fn sample(rng: &mut impl Rng) -> Self {
+        let joints = std::array::from_fn(|i| uniform(rng, JOINT_LOW[i], JOINT_HIGH[i]));
+        let tank_pos = std::array::from_fn(|i| uniform(rng, TANK_LOW[i], TANK_HIGH[i]));
+        InitialState { tank_pos, joints, joint_vel: [0.0; 7] }
+    }
+
+    /// The draw for an episode seed.
+    pub fn from_seed(seed: u64) -> Self {
+        Self::sample(&mut ChaCha8Rng::seed_from_u64(seed))
+    }
+}
+
+/// numpy's `uniform(low, high)`: `low + (high - low) * u`, u in [0, 1), also when high < low.
+fn uniform(rng: &mut impl Rng, low: f64, high: f64) -> f64 {
+    low + (high - low) * rng.random::<f64>()
+}
+
+/// What one action returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub joints: [f64; 7],
+    pub reward: f64,
+    pub done: bool,
+}
+
+/// Everything needed to put the simulation back exactly: MuJoCo's integration state, the
+/// container's position (a model parameter) and the step counter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimState {
+    pub physics: Vec<f64>,
+    pub tank_pos: [f64; 3],
+    pub steps: usize,
+}
+
+struct Sphere {
+    body: usize,
+    qpos: usize,
+    dof: usize,
+    /// Body position in the model (world frame: sphere bodies hang off the world).
+    origin: [f64; 3],
+}
+
+pub struct PourEnv {
+    data: MjData<Box<MjModel>>,
+    arm_qpos: [usize; 7],
+    arm_dof: [usize; 7],
+    finger_qpos: [usize; 2],
+    tank_body: usize,
+    mug_body: usize,
+    spheres: Vec<Sphere>,
+    steps: usize,
+}
+
+const UNSTABLE_WARNINGS: [MjtWarning; 3] = [MjtWarning::mjWARN_BADQACC, MjtWarning::mjWARN_BADQPOS, MjtWarning::mjWARN_BADQVEL];
+
+impl PourEnv {
+    pub fn new(scene: &Scene) -> Result<Self, SimError> {
+        let model = Box::new(scene.load()?);
+        let joint = |name: &str| model.joint(name).map(|j| j.id).ok_or_else(|| SimError::Missing(format!("joint {name}")));
+        let body = |name: &str| model.body(name).map(|b| b.id).ok_or_else(|| SimError::Missing(format!("body {name}")));
+        let arm: Vec<usize> = ARM_JOINTS.iter().map(|n| joint(n)).collect::<Result<_, _>>()?;
+        let fingers: Vec<usize> = FINGER_JOINTS.iter().map(|n| joint(n)).collect::<Result<_, _>>()?;
+        let qposadr = |j: usize| model.jnt_qposadr()[j] as usize;
+        let dofadr = |j: usize| model.jnt_dofadr()[j] as usize;
+        // Spheres: bodies moved by exactly three slide joints (x, y, z), children of the world.
+        let mut spheres = Vec::new();
+        for b in 0..model.nbody() as usize {
+            let (n, first) = (model.body_jntnum()[b], model.body_jntadr()[b]);
+            let slides = n == 3
+                && (0..3).all(|k| model.jnt_type()[(first + k) as usize] == MjtJoint::mjJNT_SLIDE)
+                && model.body_parentid()[b] == 0;
+            if slides {
+                spheres.push(Sphere {
+                    body: b,
+                    qpos: qposadr(first as usize),
+                    dof: dofadr(first as usize),
+                    origin: model.body_pos()[b],
+                });
+            }
+        }
+        if spheres.len() != 12 {
+            return Err(SimError::Invalid(format!("the scene has {} spheres (bodies with x/y/z slide joints), expected 12", spheres.len())));
+        }
+        if model.nu() != 7 {
+            return Err(SimError::Invalid(format!("the scene has {} actuators, expected 7 arm servos", model.nu())));
+        }
+        let env = PourEnv {
+            arm_qpos: std::array::from_fn(|i| qposadr(arm[i])),
+            arm_dof: std::array::from_fn(|i| dofadr(arm[i])),
+            finger_qpos: [qposadr(fingers[0]), qposadr(fingers[1])],
+            tank_body: body("water_tank")?,
+            mug_body: body("mug_0")?,
+            spheres,
+            steps: 0,
+            data: MjData::new(model),
+        };
+        Ok(env)
+    }
+
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    pub fn data(&self) -> &MjData<Box<MjModel>> {
+        &self.data
+    }
+
+    /// Resets to the initial state drawn for `seed`; returns the joint angles.
+    pub fn reset(&mut self, seed: u64) -> Result<[f64; 7], SimError> {
+        self.reset_to(&InitialState::from_seed(seed))
+    }
+
+    /// TOTO's `_reset_with_states`: reset the data, set joints and velocities, open the
+    /// fingers, move the container, forward; then put all 12 spheres at the mug's origin
+    /// (they burst apart; some may spill, as in TOTO), forward.
+    pub fn reset_to(&mut self, s: &InitialState) -> Result<[f64; 7], SimError> {
+        if s.joints.iter().chain(&s.joint_vel).chain(&s.tank_pos).any(|x| !x.is_finite()) {
+            return Err(SimError::Invalid(format!("non-finite initial state {s:?}")));
+        }
+        self.data.reset();
+        for i in 0..7 {
+            self.data.qpos_mut()[self.arm_qpos[i]] = s.joints[i];
+            self.data.qvel_mut()[self.arm_dof[i]] = s.joint_vel[i];
+        }
+        for &q in &self.finger_qpos {
+            self.data.qpos_mut()[q] = FINGER_OPEN;
+        }
+        self.set_tank_pos(s.tank_pos);
+        self.data.forward();
+        let mug = self.data.xpos()[self.mug_body];
+        for sp in &self.spheres {
+            for k in 0..3 {
+                self.data.qpos_mut()[sp.qpos + k] = mug[k] - sp.origin[k];
+                self.data.qvel_mut()[sp.dof + k] = 0.0;
+            }
+        }
+        self.data.forward();
+        self.clear_warnings();
+        self.steps = 0;
+        Ok(self.joints())
+    }
+
+    fn set_tank_pos(&mut self, pos: [f64; 3]) {
+        // SAFETY: only a body offset changes; the model's layout and sizes stay the same.
+        unsafe { self.data.model_mut() }.body_pos_mut()[self.tank_body] = pos;
+    }
+
+    pub fn tank_pos(&self) -> [f64; 3] {
+        self.model().body_pos()[self.tank_body]
+    }
+
+    fn clear_warnings(&mut self) {
+        for w in UNSTABLE_WARNINGS {
+            self.data.warning_mut()[w as usize].number = 0;
+        }
+    }
+
+    /// One action: clipped to [-1, 1], `ctrl = MID + a * RANGE`, 5 physics steps.
+    /// An unstable simulation (MuJoCo's bad-qacc/qpos/qvel warnings, NaN) is an error.
+    pub fn step(&mut self, action: &[f64; 7]) -> Result<Step, SimError> {
+        if action.iter().any(|a| !a.is_finite()) {
+            return Err(SimError::Invalid(format!("non-finite action {action:?}")));
+        }
+        for i in 0..7 {
+            self.data.ctrl_mut()[i] = ACTION_MID[i] + action[i].clamp(-1.0, 1.0) * ACTION_RANGE[i];
+        }
+        for _ in 0..FRAME_SKIP {
+            self.data.step();
+            self.check_stable()?;
+        }
+        self.steps += 1;
+        let reward = self.reward();
+        Ok(Step { joints: self.joints(), reward, done: reward >= 100.0 || self.steps >= HORIZON })
+    }
+
+    fn check_stable(&self) -> Result<(), SimError> {
+        for w in UNSTABLE_WARNINGS {
+            let stat = &self.data.warning()[w as usize];
+            if stat.number > 0 {
+                return Err(SimError::Unstable { time: self.data.time(), reason: format!("MuJoCo warning {w:?} (dof {})", stat.lastinfo) });
+            }
+        }
+        if self.data.qpos().iter().chain(self.data.qvel()).any(|x| !x.is_finite()) {
+            return Err(SimError::Unstable { time: self.data.time(), reason: "NaN in the state".into() });
+        }
+        Ok(())
+    }
+
+    pub fn joints(&self) -> [f64; 7] {
+        std::array::from_fn(|i| self.data.qpos()[self.arm_qpos[i]])
+    }
+
+    /// Sphere centres in the world.
+    pub fn sphere_positions(&self) -> Vec<[f64; 3]> {
+        self.spheres.iter().map(|s| self.data.xpos()[s.body]).collect()
+    }
+
+    /// Spheres strictly inside the container's box.
+    pub fn spheres_in_tank(&self) -> usize {
+        let t = self.tank_pos();
+        self.sphere_positions()
+            .iter()
+            .filter(|p| (0..3).all(|k| (p[k] - t[k]).abs() < TANK_HALF_EXTENT[k]))
+            .count()
+    }
+
+    /// TOTO's reward: 100 x the fraction of the 12 spheres inside the container.
+    pub fn reward(&self) -> f64 {
+        100.0 * self.spheres_in_tank() as f64 / self.spheres.len() as f64
+    }
+
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    pub fn state(&self) -> SimState {
+        SimState { physics: self.data.state(physics_spec()).into_vec(), tank_pos: self.tank_pos(), steps: self.steps }
+    }
+
+    pub fn set_state(&mut self, s: &SimState) -> Result<(), SimError> {
+        let expected = self.model().state_size(physics_spec());
+        if s.physics.len() != expected {
+            return Err(SimError::Invalid(format!("state of {} values, this scene's has {expected}", s.physics.len())));
+        }
+        self.set_tank_pos(s.tank_pos);
+        self.data.set_state(&s.physics, physics_spec()).map_err(|e| SimError::Invalid(e.to_string()))?;
+        self.data.forward();
+        self.clear_warnings();
+        self.steps = s.steps;
+        Ok(())
+    }
+
+    /// Places a sphere's centre (for tests and tools: e.g. dropping spheres into the container).
+    pub fn place_sphere(&mut self, i: usize, pos: [f64; 3]) -> Result<(), SimError> {
+        let s = self.spheres.get(i).ok_or_else(|| SimError::Invalid(format!("no sphere {i}")))?;
+        let (qpos, dof, origin) = (s.qpos, s.dof, s.origin);
+        for k in 0..3 {
+            self.data.qpos_mut()[qpos + k] = pos[k] - origin[k];
+            self.data.qvel_mut()[dof + k] = 0.0;
+        }
+        self.data.forward();
+        Ok(())
+    }
+}
+
+/// Everything mj_step reads (MuJoCo's `mjSTATE_INTEGRATION`: time, positions, velocities,
+/// activations, warm-start, controls, applied forces, mocap, ...), so that a restored state
+/// steps on bit for bit.
+fn physics_spec() -> u32 {
+    MjtState::mjSTATE_INTEGRATION as u32
+}

@@ -1,0 +1,28 @@
+//! TOTO's simulated pouring task in MuJoCo: a Franka Panda holding a cup of 12 spheres pours
+//! them into a container on a table. The scene, the environment (TOTO's action normalisation,
+//! reset distribution and reward) and, in later modules, the scripted expert and the renderer.
+
+pub mod env;
+mod mjcf;
+pub mod scene;
+
+pub use env::{InitialState, PourEnv, Step};
+pub use scene::Scene;
+
+/// Errors of the simulator, with what was expected and what was found.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("cannot load the scene {what}: {reason}")]
+    Load { what: String, reason: String },
+    #[error("the scene lacks {0}")]
+    Missing(String),
+    #[error("the simulation became unstable at t = {time:.3} s: {reason}")]
+    Unstable { time: f64, reason: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// The MuJoCo version linked at run time.
+pub fn mujoco_version() -> &'static str {
+    mujoco_rs::mujoco_version()
+}
