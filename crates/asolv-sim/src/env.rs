@@ -95,6 +95,7 @@ const UNSTABLE_WARNINGS: [MjtWarning; 3] = [MjtWarning::mjWARN_BADQACC, MjtWarni
 
 impl PourEnv {
     pub fn new(scene: &Scene) -> Result<Self, SimError> {
+        quiet_mujoco_log();
         let model = Box::new(scene.load()?);
         let joint = |name: &str| model.joint(name).map(|j| j.id).ok_or_else(|| SimError::Missing(format!("joint {name}")));
         let body = |name: &str| model.body(name).map(|b| b.id).ok_or_else(|| SimError::Missing(format!("body {name}")));
@@ -281,6 +282,18 @@ impl PourEnv {
         self.data.forward();
         Ok(())
     }
+}
+
+/// MuJoCo's default handler prints warnings and appends them to `MUJOCO_LOG.TXT` in the working
+/// directory; the environment reports instability as errors instead, so both are switched off.
+fn quiet_mujoco_log() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        use mujoco_rs::wrappers::mj_logging::{log_config, set_log_config};
+        // SAFETY: runs once, before this process creates its first environment, so no other
+        // MuJoCo call of ours runs concurrently.
+        unsafe { set_log_config(log_config().with_logto_file(false).with_logto_console(false)) };
+    });
 }
 
 /// Everything mj_step reads (MuJoCo's `mjSTATE_INTEGRATION`: time, positions, velocities,
