@@ -146,6 +146,11 @@ impl PourEnv {
         &self.data
     }
 
+    /// For the renderer and ray casting, which update MuJoCo's scratch buffers.
+    pub(crate) fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
+        &mut self.data
+    }
+
     /// Resets to the initial state drawn for `seed`; returns the joint angles.
     pub fn reset(&mut self, seed: u64) -> Result<[f64; 7], SimError> {
         self.reset_to(&InitialState::from_seed(seed))

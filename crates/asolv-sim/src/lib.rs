@@ -4,9 +4,11 @@
 
 pub mod env;
 mod mjcf;
+pub mod render;
 pub mod scene;
 
-pub use env::{InitialState, PourEnv, Step};
+pub use env::{InitialState, PourEnv, SimState, Step};
+pub use render::{Frame, Renderer};
 pub use scene::Scene;
 
 /// Errors of the simulator, with what was expected and what was found.
@@ -18,6 +20,8 @@ pub enum SimError {
     Missing(String),
     #[error("the simulation became unstable at t = {time:.3} s: {reason}")]
     Unstable { time: f64, reason: String },
+    #[error("rendering failed: {0}")]
+    Render(String),
     #[error("{0}")]
     Invalid(String),
 }

@@ -37,6 +37,15 @@ impl Scene {
     }
 
     pub fn load(&self) -> Result<MjModel, SimError> {
+        let mut model = self.load_as_authored()?;
+        // Neither scene's lights cast shadows; without the shadow map and multisampling a CPU
+        // renders a frame in ~50 ms instead of ~500.
+        model.vis_mut().quality.shadowsize = 0;
+        model.vis_mut().quality.offsamples = 0;
+        Ok(model)
+    }
+
+    fn load_as_authored(&self) -> Result<MjModel, SimError> {
         match self {
             Scene::Asolv => MjModel::from_xml_string(&crate::mjcf::pouring_scene())
                 .map_err(|e| SimError::Load { what: "asolv's pouring scene".into(), reason: e.to_string() }),

@@ -213,3 +213,31 @@ fn scene_names_parse_or_fail_clearly() {
     let missing = PourEnv::new(&Scene::Toto("/nonexistent".into())).err().unwrap().to_string();
     assert!(missing.contains("franka_panda_pouring_expanded.xml"), "{missing}");
 }
+
+#[test]
+fn rendered_frames_agree_with_ray_cast_object_ids() {
+    for (name, mut env) in scenes() {
+        env.reset(4).unwrap();
+        let mut r = asolv_sim::Renderer::task_camera(&env).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let frame = r.render(&mut env).unwrap();
+        assert_eq!((frame.width, frame.height, frame.rgb.len()), (320, 240, 320 * 240 * 3));
+        let ids = r.object_ids(&mut env);
+        let body = |n: &str| env.model().body(n).unwrap().id;
+        let (tank, table) = (body("water_tank"), body("table"));
+        let mean = |want: usize| {
+            let px: Vec<usize> = ids.iter().enumerate().filter(|(_, b)| **b == Some(want)).map(|(i, _)| i).collect();
+            let m: Vec<f64> = (0..3).map(|c| px.iter().map(|&i| frame.rgb[3 * i + c] as f64).sum::<f64>() / px.len() as f64).collect();
+            (px.len(), m)
+        };
+        let (n_tank, tank_rgb) = mean(tank);
+        let (n_table, table_rgb) = mean(table);
+        eprintln!("{name}: {n_tank} container pixels, mean colour {tank_rgb:?}; {n_table} table pixels, {table_rgb:?}");
+        assert!(n_tank > 100 && n_table > 5000, "{name}: the camera sees the container and the table");
+        // Where the rays hit the container, the image shows something other than the table.
+        assert!((0..3).any(|c| (tank_rgb[c] - table_rgb[c]).abs() > 30.0), "{name}: {tank_rgb:?} vs {table_rgb:?}");
+        if name == "asolv" {
+            // asolv's container is yellow (TOTO's grey collision boxes are drawn over its yellow).
+            assert!(tank_rgb[0] > tank_rgb[2] + 40.0 && tank_rgb[1] > tank_rgb[2] + 40.0, "{name}: {tank_rgb:?}");
+        }
+    }
+}

@@ -18,6 +18,8 @@ enum Command {
     Encode(commands::encode::EncodeArgs),
     /// The main job: make sample frames, encode them, write representations and mask overlays.
     Demo(commands::demo::DemoArgs),
+    /// Render the pouring task's camera for a seed (PNG), optionally with object ids.
+    Render(commands::render::RenderArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
     Bench(commands::bench::BenchArgs),
 }
@@ -34,6 +36,7 @@ fn main() -> std::process::ExitCode {
         Command::Encode(args) => commands::encode::run(&args).map(|_| ()),
         Command::Demo(args) => commands::demo::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
+        Command::Render(args) => commands::render::run(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

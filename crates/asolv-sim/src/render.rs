@@ -1,0 +1,90 @@
+//! Headless rendering of the task camera (MuJoCo's renderer on EGL; Mesa's llvmpipe on a
+//! CPU-only machine) and ground-truth object ids per pixel by ray casting.
+
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
+
+use crate::{PourEnv, SimError};
+
+/// TOTO's observation camera and image size.
+pub const CAMERA: &str = "newerview";
+pub const WIDTH: usize = 320;
+pub const HEIGHT: usize = 240;
+
+/// An RGB image, rows top to bottom, 3 bytes a pixel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<u8>,
+}
+
+/// One renderer for one camera; creating it costs 0.25-0.7 s, so keep it.
+pub struct Renderer {
+    inner: MjRenderer,
+    camera: usize,
+    width: usize,
+    height: usize,
+}
+
+impl Renderer {
+    pub fn new(env: &PourEnv, camera: &str, width: usize, height: usize) -> Result<Self, SimError> {
+        let model = env.model();
+        let camera_id = model.camera(camera).ok_or_else(|| SimError::Missing(format!("camera {camera}")))?.id;
+        let (w, h) = (model.vis().global.offwidth as usize, model.vis().global.offheight as usize);
+        if width == 0 || height == 0 || width > w || height > h {
+            return Err(SimError::Invalid(format!("image {width}x{height} outside the scene's offscreen buffer {w}x{h}")));
+        }
+        let inner = MjRenderer::builder()
+            .width(width as u32)
+            .height(height as u32)
+            .camera(MjvCamera::new_fixed(camera_id))
+            .build(model)
+            .map_err(|e| SimError::Render(format!("cannot create a renderer (EGL): {e}")))?;
+        Ok(Renderer { inner, camera: camera_id, width, height })
+    }
+
+    /// TOTO's camera at 320x240.
+    pub fn task_camera(env: &PourEnv) -> Result<Self, SimError> {
+        Self::new(env, CAMERA, WIDTH, HEIGHT)
+    }
+
+    pub fn render(&mut self, env: &mut PourEnv) -> Result<Frame, SimError> {
+        self.inner.sync_data(env.data_mut()).map_err(|e| SimError::Render(e.to_string()))?;
+        self.inner.render().map_err(|e| SimError::Render(e.to_string()))?;
+        let rgb = self.inner.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?.to_vec();
+        Ok(Frame { width: self.width, height: self.height, rgb })
+    }
+
+    /// The body seen at each pixel (row-major, top row first), or None for the sky; see
+    /// [`object_ids`].
+    pub fn object_ids(&self, env: &mut PourEnv) -> Vec<Option<usize>> {
+        object_ids(env, self.camera, self.width, self.height)
+    }
+}
+
+/// Ground-truth segmentation without GL: one ray per pixel centre from the camera through the
+/// visible geom groups (0-2), giving the body hit at each pixel.
+pub fn object_ids(env: &mut PourEnv, camera: usize, width: usize, height: usize) -> Vec<Option<usize>> {
+    let model = env.model();
+    let fovy = model.cam_fovy()[camera].to_radians();
+    let data = env.data();
+    let pos = data.cam_xpos()[camera];
+    let r = data.cam_xmat()[camera]; // columns: camera x (right), y (up), z (backwards)
+    let t = (fovy / 2.0).tan();
+    let aspect = width as f64 / height as f64;
+    let mut rays = Vec::with_capacity(width * height);
+    for v in 0..height {
+        for u in 0..width {
+            let x = (2.0 * (u as f64 + 0.5) / width as f64 - 1.0) * t * aspect;
+            let y = (1.0 - 2.0 * (v as f64 + 0.5) / height as f64) * t;
+            let d = [r[0] * x + r[1] * y - r[2], r[3] * x + r[4] * y - r[5], r[6] * x + r[7] * y - r[8]];
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            rays.push(d.map(|c| c / n));
+        }
+    }
+    let groups = [1, 1, 1, 0, 0, 0];
+    let geom_body: Vec<usize> = env.model().geom_bodyid().iter().map(|&b| b as usize).collect();
+    let (geoms, _) = env.data_mut().multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
+    geoms.into_iter().map(|g| g.map(|g| geom_body[g])).collect()
+}
