@@ -3,6 +3,7 @@
 //! reset distribution and reward) and, in later modules, the scripted expert and the renderer.
 
 pub mod env;
+pub mod expert;
 mod mjcf;
 pub mod render;
 pub mod scene;

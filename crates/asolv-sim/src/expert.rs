@@ -1,0 +1,296 @@
+//! The scripted pouring expert. Privileged: it knows where the container is. Inverse kinematics
+//! on MuJoCo's Jacobians gives two arm poses, the cup upright above the container and the cup
+//! tilted over it; the expert moves there, tilts, holds while the spheres pour, and returns.
+//! Noise augmentation perturbs the poses it aims for and the targets it sends, so that some
+//! demonstrations fail, like TOTO's teleoperated set.
+//!
+//! Not yet a good expert: an upright cup above the container is out of reach for most
+//! container positions within the servos' ctrl ranges, so the poses found swing the cup and
+//! spill; the pour plan needs rework (issue 3).
+
+use mujoco_rs::prelude::*;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::env::{ACTION_MID, ACTION_RANGE, ARM_JOINTS};
+use crate::{PourEnv, SimError};
+
+/// The cup's opening in the mug frame (its axis is +z; rim at z = 0.042, radius about 4 cm).
+const CUP_TOP: [f64; 3] = [0.0, 0.0, 0.042];
+const CUP_RADIUS: f64 = 0.04;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExpertConfig {
+    /// Height of the cup's opening above the container's base while pouring (m).
+    pub pour_height: f64,
+    /// Tilt of the cup's axis from vertical while pouring (rad).
+    pub tilt: f64,
+    /// Noise scale: 0 = the clean expert. 1 = position error of the pour point with 3 cm std and
+    /// joint-target noise of 0.03 rad std (scaled linearly).
+    pub noise: f64,
+    /// Durations in control steps (10 ms): approach, settle, tilt, hold, return.
+    pub phases: [usize; 5],
+}
+
+impl Default for ExpertConfig {
+    fn default() -> Self {
+        ExpertConfig { pour_height: 0.17, tilt: 2.0, noise: 0.0, phases: [250, 100, 150, 250, 150] }
+    }
+}
+
+/// A planned demonstration: a joint-target per control step.
+pub struct Expert {
+    targets: Vec<[f64; 7]>,
+    t: usize,
+}
+
+impl Expert {
+    /// Plans from the environment's current (just reset) state.
+    pub fn plan(env: &PourEnv, config: &ExpertConfig, seed: u64) -> Result<Self, SimError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut ik = Ik::new(env)?;
+        let start = env.joints();
+        let tank = env.tank_pos();
+        let noise = |rng: &mut ChaCha8Rng, std: f64| gaussian(rng) * std * config.noise;
+        let aim = [tank[0] + noise(&mut rng, 0.03), tank[1] + noise(&mut rng, 0.03), tank[2] + config.pour_height];
+
+        // Upright above the container, then the tilt direction the wrist (j7) gives from there,
+        // turning it whichever way leaves room before its limit.
+        let upright = ik.solve(&start, aim, [0.0, 0.0, 1.0])?;
+        let sign = if upright[6] + config.tilt <= ik.ranges[6][1] { 1.0 } else { -1.0 };
+        let probe = {
+            let mut q = upright;
+            q[6] += 0.3 * sign;
+            ik.pose(&q).1
+        };
+        let mut dir = [probe[0], probe[1], 0.0];
+        let n = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt().max(1e-9);
+        dir = dir.map(|x| x / n);
+        let axis = [config.tilt.sin() * dir[0], config.tilt.sin() * dir[1], config.tilt.cos()];
+        // The rim on the tilt side is where the spheres leave: put it over the aim point.
+        let top = [aim[0] - CUP_RADIUS * dir[0], aim[1] - CUP_RADIUS * dir[1], aim[2]];
+        let mut guess = upright;
+        guess[6] = (guess[6] + sign * config.tilt).clamp(ik.ranges[6][0], ik.ranges[6][1]);
+        let tilted = ik.solve(&guess, top, axis)?;
+
+        let [approach, settle, tilt, hold, back] = config.phases;
+        let mut targets = Vec::new();
+        ramp(&mut targets, start, upright, approach);
+        targets.extend(std::iter::repeat_n(upright, settle));
+        ramp(&mut targets, upright, tilted, tilt);
+        targets.extend(std::iter::repeat_n(tilted, hold));
+        ramp(&mut targets, tilted, upright, back);
+        for q in &mut targets {
+            for x in q.iter_mut() {
+                *x += noise(&mut rng, 0.03);
+            }
+        }
+        Ok(Expert { targets, t: 0 })
+    }
+
+    /// The next action (normalised joint targets); after the plan, the last target is held.
+    pub fn act(&mut self) -> [f64; 7] {
+        let q = self.targets[self.t.min(self.targets.len() - 1)];
+        self.t += 1;
+        std::array::from_fn(|i| ((q[i] - ACTION_MID[i]) / ACTION_RANGE[i]).clamp(-1.0, 1.0))
+    }
+
+    pub fn len(&self) -> usize {
+        self.targets.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.targets.is_empty()
+    }
+}
+
+/// Smooth (cosine) interpolation from `a` to `b` over `n` steps.
+fn ramp(out: &mut Vec<[f64; 7]>, a: [f64; 7], b: [f64; 7], n: usize) {
+    for k in 1..=n {
+        let s = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / n as f64).cos();
+        out.push(std::array::from_fn(|i| a[i] + (b[i] - a[i]) * s));
+    }
+}
+
+fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// Damped least squares on a private copy of the model, so planning never touches the
+/// environment's physics.
+struct Ik {
+    data: MjData<Box<MjModel>>,
+    qpos: [usize; 7],
+    dof: [usize; 7],
+    ranges: [[f64; 2]; 7],
+    mug: usize,
+    base: usize,
+}
+
+impl Ik {
+    fn new(env: &PourEnv) -> Result<Self, SimError> {
+        let model = env.model().clone();
+        let joint = |n: &str| model.joint(n).map(|j| j.id).ok_or_else(|| SimError::Missing(format!("joint {n}")));
+        let ids: Vec<usize> = ARM_JOINTS.iter().map(|n| joint(n)).collect::<Result<_, _>>()?;
+        let qpos = std::array::from_fn(|i| model.jnt_qposadr()[ids[i]] as usize);
+        let dof = std::array::from_fn(|i| model.jnt_dofadr()[ids[i]] as usize);
+        // Targets the servos can be sent: joint limits within the actuators' ctrl ranges (the
+        // environment clips actions to them).
+        let ranges = std::array::from_fn(|i| {
+            let r = model.jnt_range()[ids[i]];
+            let (lo, hi) = (ACTION_MID[i] - ACTION_RANGE[i], ACTION_MID[i] + ACTION_RANGE[i]);
+            [r[0].max(lo), r[1].min(hi)]
+        });
+        let mug = model.body("mug_0").ok_or_else(|| SimError::Missing("body mug_0".into()))?.id;
+        let base = model.body("panda0_link0").ok_or_else(|| SimError::Missing("body panda0_link0".into()))?.id;
+        let mut data = MjData::new(Box::new(model));
+        data.forward();
+        Ok(Ik { data, qpos, dof, ranges, mug, base })
+    }
+
+    /// World position of the cup's opening and the cup's axis for arm joints `q`.
+    fn pose(&mut self, q: &[f64; 7]) -> ([f64; 3], [f64; 3]) {
+        for i in 0..7 {
+            self.data.qpos_mut()[self.qpos[i]] = q[i];
+        }
+        self.data.forward();
+        let p = self.data.xpos()[self.mug];
+        let m = self.data.xmat()[self.mug];
+        let top = std::array::from_fn(|r| p[r] + m[3 * r] * CUP_TOP[0] + m[3 * r + 1] * CUP_TOP[1] + m[3 * r + 2] * CUP_TOP[2]);
+        (top, [m[2], m[5], m[8]])
+    }
+
+    /// Joints placing the cup's opening at `target` (within 1 cm) with its axis as close to
+    /// `axis` as the arm allows. Damped least squares finds local solutions, so it starts from
+    /// `q0` with the base turned to face the target, then from deterministic random restarts;
+    /// the axis is a soft goal whose weight is lowered when no start reaches the position.
+    fn solve(&mut self, q0: &[f64; 7], target: [f64; 3], axis: [f64; 3]) -> Result<[f64; 7], SimError> {
+        let base = self.data.xpos()[self.base];
+        let mut first = *q0;
+        first[0] = (target[1] - base[1]).atan2(target[0] - base[0]).clamp(self.ranges[0][0], self.ranges[0][1]);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut starts = vec![first];
+        for _ in 0..15 {
+            let mut q: [f64; 7] = std::array::from_fn(|i| rng.random_range(self.ranges[i][0]..=self.ranges[i][1]));
+            q[0] = first[0];
+            starts.push(q);
+        }
+        let mut best = (f64::INFINITY, first);
+        for weight in [0.3, 0.1, 0.0] {
+            for start in &starts {
+                let q = self.descend(*start, target, axis, weight);
+                let (p, z) = self.pose(&q);
+                let miss = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2) + (target[2] - p[2]).powi(2)).sqrt();
+                let tilt_error = (z[0] * axis[0] + z[1] * axis[1] + z[2] * axis[2]).clamp(-1.0, 1.0).acos();
+                if miss < 0.01 && (weight == 0.0 || tilt_error < 0.15) {
+                    return Ok(q);
+                }
+                if miss < best.0 {
+                    best = (miss, q);
+                }
+            }
+        }
+        Err(SimError::Invalid(format!("inverse kinematics did not reach {target:?} (off by {:.3} m)", best.0)))
+    }
+
+    fn descend(&mut self, mut q: [f64; 7], target: [f64; 3], axis: [f64; 3], weight: f64) -> [f64; 7] {
+        let nv = self.data.model().nv() as usize;
+        for _ in 0..300 {
+            let (p, z) = self.pose(&q);
+            let ep = [target[0] - p[0], target[1] - p[1], target[2] - p[2]];
+            let er = cross(z, axis).map(|x| weight * x);
+            let err = [ep[0], ep[1], ep[2], er[0], er[1], er[2]];
+            if err.iter().map(|x| x * x).sum::<f64>().sqrt() < 1e-5 {
+                break;
+            }
+            let (jp, jr) = self.data.jac(true, true, &p, self.mug);
+            // J: 6 x 7 over the arm's dofs; rotation rows weighted like their errors.
+            let jac: Vec<[f64; 7]> = (0..6)
+                .map(|r| std::array::from_fn(|c| if r < 3 { jp[r * nv + self.dof[c]] } else { weight * jr[(r - 3) * nv + self.dof[c]] }))
+                .collect();
+            let dq = damped_step(&jac, &err, 0.05);
+            let scale = (0.2 / dq.iter().map(|x| x.abs()).fold(0.0, f64::max)).min(1.0);
+            for i in 0..7 {
+                q[i] = (q[i] + dq[i] * scale).clamp(self.ranges[i][0], self.ranges[i][1]);
+            }
+        }
+        q
+    }
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// Damped least squares: (JᵀJ + λ² I) dq = Jᵀ e, solved by Gaussian elimination (7 x 7).
+fn damped_step(j: &[[f64; 7]], e: &[f64; 6], lambda: f64) -> [f64; 7] {
+    let mut a = [[0.0f64; 8]; 7]; // augmented [A | b]
+    for r in 0..7 {
+        for c in 0..7 {
+            a[r][c] = (0..6).map(|k| j[k][r] * j[k][c]).sum::<f64>() + if r == c { lambda * lambda } else { 0.0 };
+        }
+        a[r][7] = (0..6).map(|k| j[k][r] * e[k]).sum::<f64>();
+    }
+    for col in 0..7 {
+        let pivot = (col..7).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs())).expect("rows");
+        a.swap(col, pivot);
+        for r in 0..7 {
+            if r != col {
+                let f = a[r][col] / a[col][col];
+                for c in col..8 {
+                    a[r][c] -= f * a[col][c];
+                }
+            }
+        }
+    }
+    std::array::from_fn(|r| a[r][7] / a[r][r])
+}
+
+/// Runs one expert episode on a reset environment; returns the final reward and the length.
+pub fn run_episode(env: &mut PourEnv, config: &ExpertConfig, seed: u64) -> Result<(f64, usize), SimError> {
+    let mut expert = Expert::plan(env, config, seed)?;
+    let budget = crate::env::HORIZON;
+    for t in 0..budget {
+        let step = env.step(&expert.act())?;
+        if step.done {
+            return Ok((step.reward, t + 1));
+        }
+    }
+    Ok((env.reward(), budget))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Scene;
+
+    #[test]
+    fn inverse_kinematics_recovers_poses_the_arm_can_reach() {
+        let env = PourEnv::new(&Scene::Asolv).unwrap();
+        let mut ik = Ik::new(&env).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut worst: (f64, f64) = (0.0, 0.0);
+        for _ in 0..10 {
+            // A random reachable configuration, then IK for its cup pose from the reset pose.
+            let q: [f64; 7] = std::array::from_fn(|i| {
+                let [lo, hi] = ik.ranges[i];
+                let mid = (lo + hi) / 2.0;
+                mid + (hi - lo) * 0.3 * rng.random_range(-1.0..1.0)
+            });
+            let (top, axis) = ik.pose(&q);
+            let start = env.joints();
+            let sol = ik.solve(&start, top, axis).unwrap();
+            let (p, z) = ik.pose(&sol);
+            let miss = (0..3).map(|k| (p[k] - top[k]).powi(2)).sum::<f64>().sqrt();
+            let angle = (z[0] * axis[0] + z[1] * axis[1] + z[2] * axis[2]).clamp(-1.0, 1.0).acos();
+            worst = (worst.0.max(miss), worst.1.max(angle));
+        }
+        eprintln!("worst position miss {:.4} m, worst axis error {:.3} rad", worst.0, worst.1);
+        assert!(worst.0 < 0.01, "{worst:?}");
+        assert!(worst.1 < 0.1, "{worst:?}");
+    }
+}
