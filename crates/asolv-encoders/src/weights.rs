@@ -15,6 +15,7 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 
 /// How a parameter is initialised when no weight file is given (PyTorch's defaults per layer).
 #[derive(Debug, Clone)]
@@ -137,7 +138,7 @@ impl<'a> ParamLoader<'a> {
                 Init::Zeros => vec![0.0; numel],
                 Init::Ones => vec![1.0; numel],
                 Init::Const(c) => vec![c; numel],
-                Init::Normal(std) => (0..numel).map(|_| normal(rng) * std).collect(),
+                Init::Normal(std) => (0..numel).map(|_| rng.sample::<f32, _>(StandardNormal) * std).collect(),
                 Init::Uniform(b) => (0..numel).map(|_| rng.random_range(-b..=b)).collect(),
                 Init::Values(v) => v,
             },
@@ -228,13 +229,6 @@ pub fn expected_params(build: impl FnOnce(&mut ParamLoader)) -> Vec<(String, Vec
         Ok(()) => Vec::new(),
         Err(e) => e.missing,
     }
-}
-
-/// A standard normal sample (Box-Muller), so random weights depend only on the seed.
-fn normal(rng: &mut ChaCha8Rng) -> f32 {
-    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
-    let u2: f64 = rng.random();
-    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
 
 #[cfg(test)]

@@ -10,8 +10,9 @@
 
 use mujoco_rs::prelude::*;
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::env::{ACTION_MID, ACTION_RANGE, ARM_JOINTS};
@@ -53,7 +54,7 @@ impl Expert {
         let mut ik = Ik::new(env)?;
         let start = env.joints();
         let tank = env.tank_pos();
-        let noise = |rng: &mut ChaCha8Rng, std: f64| gaussian(rng) * std * config.noise;
+        let noise = |rng: &mut ChaCha8Rng, std: f64| rng.sample::<f64, _>(StandardNormal) * std * config.noise;
         let aim = [tank[0] + noise(&mut rng, 0.03), tank[1] + noise(&mut rng, 0.03), tank[2] + config.pour_height];
 
         // Upright above the container, then the tilt direction the wrist (j7) gives from there,
@@ -112,12 +113,6 @@ fn ramp(out: &mut Vec<[f64; 7]>, a: [f64; 7], b: [f64; 7], n: usize) {
         let s = 0.5 - 0.5 * (std::f64::consts::PI * k as f64 / n as f64).cos();
         out.push(std::array::from_fn(|i| a[i] + (b[i] - a[i]) * s));
     }
-}
-
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
-    let u1: f64 = rng.random_range(f64::EPSILON..1.0);
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 /// Damped least squares on a private copy of the model, so planning never touches the
