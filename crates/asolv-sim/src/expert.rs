@@ -1,12 +1,11 @@
 //! The scripted pouring expert. Privileged: it knows where the container is. Inverse kinematics
-//! on MuJoCo's Jacobians gives two arm poses, the cup upright above the container and the cup
-//! tilted over it; the expert moves there, tilts, holds while the spheres pour, and returns.
+//! on MuJoCo's Jacobians gives two arm poses: the cup carried above the container with the tilt
+//! it had at reset (so the spheres stay in), and the cup tipped over by the wrist with its
+//! pouring lip above the container. The expert moves there, tips, holds while the spheres pour,
+//! and returns.
 //! Noise augmentation perturbs the poses it aims for and the targets it sends, so that some
 //! demonstrations fail, like TOTO's teleoperated set.
-//!
-//! Not yet a good expert: an upright cup above the container is out of reach for most
-//! container positions within the servos' ctrl ranges, so the poses found swing the cup and
-//! spill; the pour plan needs rework (issue 3).
+
 
 use mujoco_rs::prelude::*;
 use rand::Rng;
@@ -26,10 +25,10 @@ const CUP_RADIUS: f64 = 0.04;
 pub struct ExpertConfig {
     /// Height of the cup's opening above the container's base while pouring (m).
     pub pour_height: f64,
-    /// Tilt of the cup's axis from vertical while pouring (rad).
+    /// Tilt of the cup's axis from vertical while pouring (rad), reached by turning the wrist.
     pub tilt: f64,
-    /// Noise scale: 0 = the clean expert. 1 = position error of the pour point with 3 cm std and
-    /// joint-target noise of 0.03 rad std (scaled linearly).
+    /// Noise scale: 0 = the clean expert; 1 = pour point off by 3 cm (std, per axis) and joint
+    /// targets jittered by 0.03 rad (std, every step); linear in between and beyond.
     pub noise: f64,
     /// Durations in control steps (10 ms): approach, settle, tilt, hold, return.
     pub phases: [usize; 5],
@@ -57,32 +56,38 @@ impl Expert {
         let noise = |rng: &mut ChaCha8Rng, std: f64| rng.sample::<f64, _>(StandardNormal) * std * config.noise;
         let aim = [tank[0] + noise(&mut rng, 0.03), tank[1] + noise(&mut rng, 0.03), tank[2] + config.pour_height];
 
-        // Upright above the container, then the tilt direction the wrist (j7) gives from there,
-        // turning it whichever way leaves room before its limit.
-        let upright = ik.solve(&start, aim, [0.0, 0.0, 1.0])?;
-        let sign = if upright[6] + config.tilt <= ik.ranges[6][1] { 1.0 } else { -1.0 };
-        let probe = {
-            let mut q = upright;
-            q[6] += 0.3 * sign;
-            ik.pose(&q).1
-        };
-        let mut dir = [probe[0], probe[1], 0.0];
-        let n = (dir[0] * dir[0] + dir[1] * dir[1]).sqrt().max(1e-9);
-        dir = dir.map(|x| x / n);
-        let axis = [config.tilt.sin() * dir[0], config.tilt.sin() * dir[1], config.tilt.cos()];
-        // The rim on the tilt side is where the spheres leave: put it over the aim point.
-        let top = [aim[0] - CUP_RADIUS * dir[0], aim[1] - CUP_RADIUS * dir[1], aim[2]];
-        let mut guess = upright;
-        guess[6] = (guess[6] + sign * config.tilt).clamp(ik.ranges[6][0], ik.ranges[6][1]);
-        let tilted = ik.solve(&guess, top, axis)?;
-
+        // Carry the cup over the container keeping its tilt as at reset (the spheres stay in),
+        // turned with the base: the cup's axis rotates about the vertical with joint 1.
+        let (_, axis0) = ik.pose(&start);
+        let yaw = ik.base_yaw_to(aim) - start[0];
+        let carry_axis = [axis0[0] * yaw.cos() - axis0[1] * yaw.sin(), axis0[0] * yaw.sin() + axis0[1] * yaw.cos(), axis0[2]];
+        let carry = ik.solve(&start, aim, carry_axis)?;
+        // Pour by turning the wrist (joint 7) the way that tips the cup over, as far as needed to
+        // bring its axis `tilt` from vertical, then put the lip the spheres leave by over the aim.
+        let mut tilted_guess = carry;
+        let mut best_gap = f64::INFINITY;
+        for k in 1..=24 {
+            let mut q = carry;
+            q[6] = (carry[6] + if k % 2 == 0 { 1.0 } else { -1.0 } * 0.15 * ((k + 1) / 2) as f64).clamp(ik.ranges[6][0], ik.ranges[6][1]);
+            let (_, z) = ik.pose(&q);
+            let gap = (z[2].clamp(-1.0, 1.0).acos() - config.tilt).abs();
+            if gap < best_gap {
+                best_gap = gap;
+                tilted_guess = q;
+            }
+        }
+        let (_, tip_axis) = ik.pose(&tilted_guess);
+        let h = (tip_axis[0].powi(2) + tip_axis[1].powi(2)).sqrt().max(1e-9);
+        let lip = [CUP_RADIUS * tip_axis[0] / h, CUP_RADIUS * tip_axis[1] / h];
+        let top = [aim[0] - lip[0], aim[1] - lip[1], aim[2]];
+        let tilted = ik.solve(&tilted_guess, top, tip_axis)?;
         let [approach, settle, tilt, hold, back] = config.phases;
         let mut targets = Vec::new();
-        ramp(&mut targets, start, upright, approach);
-        targets.extend(std::iter::repeat_n(upright, settle));
-        ramp(&mut targets, upright, tilted, tilt);
+        ramp(&mut targets, start, carry, approach);
+        targets.extend(std::iter::repeat_n(carry, settle));
+        ramp(&mut targets, carry, tilted, tilt);
         targets.extend(std::iter::repeat_n(tilted, hold));
-        ramp(&mut targets, tilted, upright, back);
+        ramp(&mut targets, tilted, carry, back);
         for q in &mut targets {
             for x in q.iter_mut() {
                 *x += noise(&mut rng, 0.03);
@@ -159,34 +164,28 @@ impl Ik {
         (top, [m[2], m[5], m[8]])
     }
 
-    /// Joints placing the cup's opening at `target` (within 1 cm) with its axis as close to
-    /// `axis` as the arm allows. Damped least squares finds local solutions, so it starts from
-    /// `q0` with the base turned to face the target, then from deterministic random restarts;
-    /// the axis is a soft goal whose weight is lowered when no start reaches the position.
-    fn solve(&mut self, q0: &[f64; 7], target: [f64; 3], axis: [f64; 3]) -> Result<[f64; 7], SimError> {
+    /// Joint 1's angle facing `target` from the robot's base, within its range.
+    fn base_yaw_to(&self, target: [f64; 3]) -> f64 {
         let base = self.data.xpos()[self.base];
-        let mut first = *q0;
-        first[0] = (target[1] - base[1]).atan2(target[0] - base[0]).clamp(self.ranges[0][0], self.ranges[0][1]);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let mut starts = vec![first];
-        for _ in 0..15 {
-            let mut q: [f64; 7] = std::array::from_fn(|i| rng.random_range(self.ranges[i][0]..=self.ranges[i][1]));
-            q[0] = first[0];
-            starts.push(q);
-        }
-        let mut best = (f64::INFINITY, first);
-        for weight in [0.3, 0.1, 0.0] {
-            for start in &starts {
-                let q = self.descend(*start, target, axis, weight);
-                let (p, z) = self.pose(&q);
-                let miss = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2) + (target[2] - p[2]).powi(2)).sqrt();
-                let tilt_error = (z[0] * axis[0] + z[1] * axis[1] + z[2] * axis[2]).clamp(-1.0, 1.0).acos();
-                if miss < 0.01 && (weight == 0.0 || tilt_error < 0.15) {
-                    return Ok(q);
-                }
-                if miss < best.0 {
-                    best = (miss, q);
-                }
+        (target[1] - base[1]).atan2(target[0] - base[0]).clamp(self.ranges[0][0], self.ranges[0][1])
+    }
+
+    /// Joints placing the cup's opening at `target` (within 1 cm) with its axis as close to
+    /// `axis` as the arm allows, starting from `q0` with the base turned to face the target;
+    /// the axis is a soft goal whose weight is lowered when the position is out of reach.
+    fn solve(&mut self, q0: &[f64; 7], target: [f64; 3], axis: [f64; 3]) -> Result<[f64; 7], SimError> {
+        let mut start = *q0;
+        start[0] = self.base_yaw_to(target);
+        let mut best = (f64::INFINITY, start);
+        for weight in [0.3, 0.1, 0.03, 0.0] {
+            let q = self.descend(start, target, axis, weight);
+            let (p, _) = self.pose(&q);
+            let miss = ((target[0] - p[0]).powi(2) + (target[1] - p[1]).powi(2) + (target[2] - p[2]).powi(2)).sqrt();
+            if miss < 0.01 {
+                return Ok(q);
+            }
+            if miss < best.0 {
+                best = (miss, q);
             }
         }
         Err(SimError::Invalid(format!("inverse kinematics did not reach {target:?} (off by {:.3} m)", best.0)))
@@ -245,7 +244,8 @@ fn damped_step(j: &[[f64; 7]], e: &[f64; 6], lambda: f64) -> [f64; 7] {
     std::array::from_fn(|r| a[r][7] / a[r][r])
 }
 
-/// Runs one expert episode on a reset environment; returns the final reward and the length.
+/// Runs one expert episode on a reset environment; returns the final reward and the length
+/// (the episode ends at reward 100 or the horizon, as TOTO's).
 pub fn run_episode(env: &mut PourEnv, config: &ExpertConfig, seed: u64) -> Result<(f64, usize), SimError> {
     let mut expert = Expert::plan(env, config, seed)?;
     let budget = crate::env::HORIZON;
