@@ -1,17 +1,38 @@
-//! NumPy `.npy` (format 1.0) for f32 arrays: what asolv hands users, and reads back in tests.
+//! NumPy `.npy` (format 1.0): what asolv hands users (f32 representations, f64 trajectories),
+//! and reads back.
 
 use std::path::Path;
 
 use crate::{FormatError, HostTensor};
 
-/// Encodes a little-endian f32 C-order array.
-pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+/// Element types written to `.npy`, little-endian.
+pub trait NpyElement: Copy {
+    const DESCR: &'static str;
+    fn put(self, out: &mut Vec<u8>);
+}
+
+impl NpyElement for f32 {
+    const DESCR: &'static str = "<f4";
+    fn put(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
+impl NpyElement for f64 {
+    const DESCR: &'static str = "<f8";
+    fn put(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
+/// Encodes a C-order array.
+pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let shape_str = match dims.len() {
         1 => format!("({},)", dims[0]),
         _ => format!("({})", dims.join(", ")),
     };
-    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_str}, }}");
+    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {shape_str}, }}", T::DESCR);
     // Magic (6) + version (2) + length (2) + header + '\n' is padded to a multiple of 64.
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -22,17 +43,38 @@ pub fn encode_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
     for x in data {
-        out.extend_from_slice(&x.to_le_bytes());
+        x.put(&mut out);
     }
     out
 }
 
-pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), FormatError> {
-    crate::write_atomic(path, &encode_f32(shape, data))
+pub fn write<T: NpyElement>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), FormatError> {
+    crate::write_atomic(path, &encode(shape, data))
 }
 
-/// Reads a `.npy` holding little-endian f32 in C order (what [`write_f32`] writes).
+/// Reads a little-endian C-order `.npy` of f32 or f64 (as f64).
+pub fn read_f64(path: &Path) -> Result<(Vec<usize>, Vec<f64>), FormatError> {
+    let (shape, descr, body) = read_raw(path)?;
+    let data = match descr.as_str() {
+        "<f8" => body.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
+        "<f4" => body.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+        d => return Err(FormatError::Npy(format!("{}: dtype {d} is not f32/f64", path.display()))),
+    };
+    Ok((shape, data))
+}
+
+/// Reads a `.npy` holding little-endian f32 in C order.
 pub fn read_f32(path: &Path) -> Result<HostTensor, FormatError> {
+    let (shape, descr, body) = read_raw(path)?;
+    if descr != "<f4" {
+        return Err(FormatError::Npy(format!("{}: dtype {descr}, expected <f4", path.display())));
+    }
+    let data = body.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+    Ok(HostTensor::f32(shape, data))
+}
+
+/// Shape, dtype descriptor and data bytes (length checked against the shape).
+fn read_raw(path: &Path) -> Result<(Vec<usize>, String, Vec<u8>), FormatError> {
     let bytes = std::fs::read(path).map_err(|e| FormatError::io(path, e))?;
     let bad = |m: &str| FormatError::Npy(format!("{}: {m}", path.display()));
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
@@ -45,9 +87,20 @@ pub fn read_f32(path: &Path) -> Result<HostTensor, FormatError> {
     };
     let header = bytes.get(start..start + hlen).ok_or_else(|| bad("truncated header"))?;
     let header = std::str::from_utf8(header).map_err(|_| bad("header is not text"))?;
-    if !header.contains("'descr': '<f4'") || header.contains("'fortran_order': True") {
-        return Err(bad("only little-endian f32 in C order is supported"));
+    if header.contains("'fortran_order': True") {
+        return Err(bad("only C order is supported"));
     }
+    let descr = header
+        .split("'descr': '")
+        .nth(1)
+        .and_then(|s| s.split('\'').next())
+        .ok_or_else(|| bad("no dtype in header"))?
+        .to_string();
+    let width = match descr.as_str() {
+        "<f4" => 4,
+        "<f8" => 8,
+        d => return Err(bad(&format!("unsupported dtype {d}"))),
+    };
     let shape_txt = header
         .split("'shape': (")
         .nth(1)
@@ -61,11 +114,10 @@ pub fn read_f32(path: &Path) -> Result<HostTensor, FormatError> {
         .collect::<Result<_, _>>()?;
     let body = &bytes[start + hlen..];
     let n: usize = shape.iter().product();
-    if body.len() != n * 4 {
-        return Err(bad(&format!("shape {shape:?} needs {} bytes of data, found {}", n * 4, body.len())));
+    if body.len() != n * width {
+        return Err(bad(&format!("shape {shape:?} needs {} bytes of data, found {}", n * width, body.len())));
     }
-    let data = body.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
-    Ok(HostTensor::f32(shape, data))
+    Ok((shape, descr, body.to_vec()))
 }
 
 #[cfg(test)]
@@ -76,7 +128,7 @@ mod tests {
     fn round_trip_and_header_alignment() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.npy");
-        write_f32(&p, &[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, -6.5]).unwrap();
+        write(&p, &[2, 3], &[1.0f32, 2.0, 3.0, 4.0, 5.0, -6.5]).unwrap();
         let bytes = std::fs::read(&p).unwrap();
         let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
         assert_eq!((10 + hlen) % 64, 0);
@@ -86,10 +138,20 @@ mod tests {
     }
 
     #[test]
+    fn f64_round_trip_keeps_every_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.npy");
+        let v = [0.1f64, -1e-300, std::f64::consts::PI];
+        write(&p, &[3], &v).unwrap();
+        assert_eq!(read_f64(&p).unwrap(), (vec![3], v.to_vec()));
+        assert!(read_f32(&p).is_err(), "f64 data is not read as f32");
+    }
+
+    #[test]
     fn truncated_file_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.npy");
-        let mut bytes = encode_f32(&[4], &[1.0; 4]);
+        let mut bytes = encode(&[4], &[1.0f32; 4]);
         bytes.truncate(bytes.len() - 3);
         std::fs::write(&p, bytes).unwrap();
         assert!(read_f32(&p).is_err());

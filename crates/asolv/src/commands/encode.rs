@@ -131,7 +131,7 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
-    asolv_formats::npy::write_f32(&args.out, &[paths.len(), dim], &all)?;
+    asolv_formats::npy::write(&args.out, &[paths.len(), dim], &all)?;
     let layout = if config.head.what_only {
         format!("{} slots x what({})", config.head.k, config.slots.slot_dim)
     } else {
