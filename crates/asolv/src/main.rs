@@ -18,6 +18,10 @@ enum Command {
     Encode(commands::encode::EncodeArgs),
     /// The main job: make sample frames, encode them, write representations and mask overlays.
     Demo(commands::demo::DemoArgs),
+    /// Record scripted-expert demonstrations until N successes and M failures are kept.
+    Collect(commands::collect::CollectArgs),
+    /// Evaluate the scripted expert over random initial states.
+    Expert(commands::collect::ExpertArgs),
     /// Render the pouring task's camera for a seed (PNG), optionally with object ids.
     Render(commands::render::RenderArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
@@ -37,6 +41,8 @@ fn main() -> std::process::ExitCode {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
         Command::Render(args) => commands::render::run(&args),
+        Command::Collect(args) => commands::collect::run(&args),
+        Command::Expert(args) => commands::collect::run_expert(&args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
