@@ -14,6 +14,7 @@
 //! ```
 
 pub mod collect;
+pub mod toto;
 
 pub use collect::{CollectConfig, Collected, DatasetIndex, EpisodeRecord, collect};
 

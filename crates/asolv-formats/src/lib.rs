@@ -5,6 +5,7 @@
 mod error;
 mod host_tensor;
 pub mod npy;
+pub mod numpy_pickle;
 pub mod pickle;
 pub mod safetensors_io;
 mod state_dict;
