@@ -27,6 +27,12 @@ pub const ARM_JOINTS: [&str; 7] =
 pub const FINGER_JOINTS: [&str; 2] = ["panda0_finger_joint1", "panda0_finger_joint2"];
 const FINGER_OPEN: f64 = 0.04;
 
+/// The normalised action that sends the servos to joint targets `q` (inverse of TOTO's
+/// `ctrl = mid + a * range`), clipped to [-1, 1].
+pub fn action_for_targets(q: &[f64; 7]) -> [f64; 7] {
+    std::array::from_fn(|i| ((q[i] - ACTION_MID[i]) / ACTION_RANGE[i]).clamp(-1.0, 1.0))
+}
+
 /// Where an episode starts: what TOTO's `_reset_with_states` takes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InitialState {

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::env::{ACTION_MID, ACTION_RANGE, ARM_JOINTS};
+use crate::env::{ACTION_MID, ACTION_RANGE, ARM_JOINTS, action_for_targets};
 use crate::{PourEnv, SimError};
 
 /// The cup's opening in the mug frame (its axis is +z; rim at z = 0.042, radius about 4 cm).
@@ -100,7 +100,7 @@ impl Expert {
     pub fn act(&mut self) -> [f64; 7] {
         let q = self.targets[self.t.min(self.targets.len() - 1)];
         self.t += 1;
-        std::array::from_fn(|i| ((q[i] - ACTION_MID[i]) / ACTION_RANGE[i]).clamp(-1.0, 1.0))
+        action_for_targets(&q)
     }
 
     pub fn len(&self) -> usize {

@@ -2,6 +2,7 @@
 //! them into a container on a table. The scene, the environment (TOTO's action normalisation,
 //! reset distribution and reward) and, in later modules, the scripted expert and the renderer.
 
+pub mod checks;
 pub mod env;
 pub mod expert;
 mod mjcf;

@@ -22,6 +22,8 @@ enum Command {
     Collect(commands::collect::CollectArgs),
     /// Evaluate the scripted expert over random initial states.
     Expert(commands::collect::ExpertArgs),
+    /// Check a scene against the figures measured on TOTO's original.
+    SimCheck(commands::render::SimCheckArgs),
     /// Render the pouring task's camera for a seed (PNG), optionally with object ids.
     Render(commands::render::RenderArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
@@ -41,6 +43,7 @@ fn main() -> std::process::ExitCode {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
         Command::Render(args) => commands::render::run(&args),
+        Command::SimCheck(args) => commands::render::run_sim_check(&args),
         Command::Collect(args) => commands::collect::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };

@@ -75,8 +75,32 @@ fn encode_reports_undecodable_images_by_name() {
 
 #[test]
 fn every_subcommand_has_help() {
-    for sub in ["encode", "demo", "bench", "render", "collect", "expert"] {
+    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check"] {
         let o = asolv(&[sub, "--help"]);
         assert!(o.status.success() && !o.stdout.is_empty(), "{sub} --help");
     }
+}
+
+#[test]
+fn sim_check_passes_on_asolvs_scene_and_prints_json() {
+    let o = asolv(&["sim-check", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["ok"], true);
+    let names: Vec<_> = v["checks"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect();
+    assert_eq!(names, ["drop_in", "hold", "servo_step_response", "reward_counting", "reset_ranges", "determinism"]);
+}
+
+#[test]
+fn render_writes_a_png_of_the_task_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let (img, ids) = (dir.path().join("f.png"), dir.path().join("ids.png"));
+    let o = asolv(&["render", "--seed", "2", "--out", img.to_str().unwrap(), "--ids", ids.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for p in [&img, &ids] {
+        let i = image::open(p).unwrap();
+        assert_eq!((i.width(), i.height()), (320, 240));
+    }
+    let bad = asolv(&["render", "--scene", "toto:/nonexistent"]);
+    assert!(!bad.status.success());
 }

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use asolv_encoders::masks::PALETTE;
-use asolv_sim::env::{ACTION_MID, ACTION_RANGE};
+use asolv_sim::env::action_for_targets;
 use asolv_sim::render::{CAMERA, HEIGHT, WIDTH};
 use asolv_sim::{PourEnv, Renderer, Scene};
 use clap::Args;
@@ -50,7 +50,7 @@ struct Rendered {
 pub fn run(args: &RenderArgs) -> Result<()> {
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let q = env.reset(args.seed)?;
-    let hold: [f64; 7] = std::array::from_fn(|i| (q[i] - ACTION_MID[i]) / ACTION_RANGE[i]);
+    let hold = action_for_targets(&q);
     for _ in 0..args.steps {
         env.step(&hold)?;
     }
@@ -85,6 +85,42 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!("wrote {} ({}x{}, camera {}, seed {}, MuJoCo {})", args.out.display(), w, h, args.camera, args.seed, out.mujoco);
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct SimCheckArgs {
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+    /// Print `{"ok", "checks": [{"name", "ok", "value", "expected"}]}`.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct SimCheckReport {
+    ok: bool,
+    scene: String,
+    mujoco: &'static str,
+    checks: Vec<asolv_sim::checks::Check>,
+}
+
+/// Runs the scene checks (drop-in, hold, servo step responses, reward counting, reset ranges,
+/// determinism); fails when any check fails.
+pub fn run_sim_check(args: &SimCheckArgs) -> Result<()> {
+    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+    let checks = asolv_sim::checks::run_all(&mut env)?;
+    let report = SimCheckReport { ok: checks.iter().all(|c| c.ok), scene: args.scene.clone(), mujoco: asolv_sim::mujoco_version(), checks };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for c in &report.checks {
+            println!("{} {:<20} {} (expected {})", if c.ok { "ok  " } else { "FAIL" }, c.name, c.value, c.expected);
+        }
+    }
+    if !report.ok {
+        anyhow::bail!("sim-check failed on scene {}", args.scene);
     }
     Ok(())
 }
