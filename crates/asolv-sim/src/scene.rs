@@ -45,6 +45,20 @@ impl Scene {
         Ok(model)
     }
 
+    /// The MJCF file of this scene for other tools (e.g. MuJoCo's Python bindings): asolv's
+    /// scene is written to `scratch`, TOTO's is its own file.
+    pub fn xml_file(&self, scratch: &Path) -> Result<PathBuf, SimError> {
+        match self {
+            Scene::Asolv => {
+                let path = scratch.join("asolv_pouring.xml");
+                std::fs::write(&path, crate::mjcf::pouring_scene())
+                    .map_err(|e| SimError::Load { what: path.display().to_string(), reason: e.to_string() })?;
+                Ok(path)
+            }
+            Scene::Toto(dir) => Ok(dir.join(TOTO_XML)),
+        }
+    }
+
     fn load_as_authored(&self) -> Result<MjModel, SimError> {
         match self {
             Scene::Asolv => MjModel::from_xml_string(&crate::mjcf::pouring_scene())

@@ -28,6 +28,8 @@ enum Command {
     Render(commands::render::RenderArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
     Bench(commands::bench::BenchArgs),
+    /// Benchmark the simulator (env steps/s, ms per frame), beside MuJoCo's Python bindings.
+    BenchSim(commands::bench_sim::BenchSimArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -42,6 +44,7 @@ fn main() -> std::process::ExitCode {
         Command::Encode(args) => commands::encode::run(&args).map(|_| ()),
         Command::Demo(args) => commands::demo::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
+        Command::BenchSim(args) => commands::bench_sim::run(&args),
         Command::Render(args) => commands::render::run(&args),
         Command::SimCheck(args) => commands::render::run_sim_check(&args),
         Command::Collect(args) => commands::collect::run(&args),

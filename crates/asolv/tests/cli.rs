@@ -75,7 +75,7 @@ fn encode_reports_undecodable_images_by_name() {
 
 #[test]
 fn every_subcommand_has_help() {
-    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check"] {
+    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim"] {
         let o = asolv(&[sub, "--help"]);
         assert!(o.status.success() && !o.stdout.is_empty(), "{sub} --help");
     }
