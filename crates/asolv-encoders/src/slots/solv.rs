@@ -9,11 +9,9 @@ use burn::tensor::{Bool, Int, Tensor, TensorData};
 use super::SlotConfig;
 use super::decoder::Decoder;
 use super::merger::{complete_linkage, labels_threshold, merge, slot_vectors};
-use super::spatial::SpatialBinder;
+use super::spatial::{SpatialBinder, position_and_spread, relative};
 use super::temporal::TemporalBinder;
 use crate::weights::{Init, LoadError, ParamLoader};
-
-const SIGMA: f32 = 5.0;
 
 /// How the middle frame's slots are merged before decoding.
 #[derive(Debug, Clone, PartialEq)]
@@ -150,9 +148,8 @@ impl Solv {
         let [b, s, n_kept] = attn.dims();
         let grid = self.s_bind.token_grid(b, Some(token_indices)).expand([b, s, n_kept, 2]);
         let a = attn.unsqueeze_dim::<4>(2); // (B, S, 1, N')
-        let s_p = a.clone().matmul(grid.clone()); // (B, S, 1, 2)
-        let s_s = a.matmul((grid - s_p.clone()).powi_scalar(2)).sqrt();
-        let rel = (self.s_bind.full_grid() - s_p) / (s_s * SIGMA); // (B, S, N, 2)
+        let (s_p, s_s) = position_and_spread(a, grid);
+        let rel = relative(self.s_bind.full_grid(), s_p, s_s); // (B, S, N, 2)
         self.s_bind.h.forward(rel)
     }
 }

@@ -66,6 +66,19 @@ impl ResidualMlp {
     }
 }
 
+/// Each slot's attention-weighted mean position on the grid (`S_p`) and spread (`S_s`):
+/// attn (B, S, 1, N'), grid (B, S, N', 2) -> both (B, S, 1, 2).
+pub(crate) fn position_and_spread(attn: Tensor<4>, grid: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+    let s_p = attn.clone().matmul(grid.clone());
+    let s_s = attn.matmul((grid - s_p.clone()).powi_scalar(2)).sqrt();
+    (s_p, s_s)
+}
+
+/// Grid positions relative to each slot, in units of `sigma * S_s`: `(grid - S_p) / (S_s * 5)`.
+pub(crate) fn relative(grid: Tensor<4>, s_p: Tensor<4>, s_s: Tensor<4>) -> Tensor<4> {
+    (grid - s_p) / (s_s * SIGMA)
+}
+
 #[derive(Module, Debug)]
 pub struct SpatialBinder {
     abs_grid: Param<Tensor<4>>,
@@ -175,7 +188,7 @@ impl SpatialBinder {
         for t in 0..=self.iters {
             let prev = slots.clone();
             slots = self.norm.forward(slots);
-            let rel = self.g.forward((grid.clone() - s_p.clone()) / (s_s.clone() * SIGMA)); // (B, S, N', D)
+            let rel = self.g.forward(relative(grid.clone(), s_p.clone(), s_s.clone())); // (B, S, N', D)
             let k = self.f(kx.clone() + rel.clone());
             let v = self.f(vx.clone() + rel);
             let q = self.q.forward(slots.clone()).unsqueeze_dim::<4>(3); // (B, S, D, 1)
@@ -184,9 +197,7 @@ impl SpatialBinder {
             let a = a.clone() / a.sum_dim(2); // (B, S, N')
             let a4 = a.clone().unsqueeze_dim::<4>(2); // (B, S, 1, N')
             let updates = a4.clone().matmul(v).reshape([b, s, d]);
-            let grid_s = grid.clone().expand([b, s, n, 2]);
-            s_p = a4.clone().matmul(grid_s.clone()); // (B, S, 1, 2)
-            s_s = a4.matmul((grid_s - s_p.clone()).powi_scalar(2)).sqrt();
+            (s_p, s_s) = position_and_spread(a4, grid.clone().expand([b, s, n, 2]));
             if t != self.iters {
                 slots = self.gru.forward(updates, prev);
                 slots = self.mlp.forward(slots);
