@@ -1,5 +1,5 @@
 //! File formats asolv reads and writes, with no ML framework attached:
-//! a safe pickle reader (no code execution), PyTorch `torch.save` archives, safetensors,
+//! a safe pickle reader (no code execution) and a plain-data pickle writer, PyTorch `torch.save` archives, safetensors,
 //! `.npy`, and [`StateDict`], the name -> tensor map every model loads its weights from.
 
 mod error;
@@ -7,6 +7,7 @@ mod host_tensor;
 pub mod npy;
 pub mod numpy_pickle;
 pub mod pickle;
+pub mod pickle_write;
 pub mod safetensors_io;
 mod state_dict;
 pub mod torch;

@@ -25,6 +25,13 @@ impl NpyElement for f64 {
     }
 }
 
+impl NpyElement for u8 {
+    const DESCR: &'static str = "|u1";
+    fn put(self, out: &mut Vec<u8>) {
+        out.push(self);
+    }
+}
+
 /// Encodes a C-order array.
 pub fn encode<T: NpyElement>(shape: &[usize], data: &[T]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
@@ -63,6 +70,15 @@ pub fn read_f64(path: &Path) -> Result<(Vec<usize>, Vec<f64>), FormatError> {
     Ok((shape, data))
 }
 
+/// Reads a C-order `.npy` of bytes (frames).
+pub fn read_u8(path: &Path) -> Result<(Vec<usize>, Vec<u8>), FormatError> {
+    let (shape, descr, body) = read_raw(path)?;
+    if descr != "|u1" {
+        return Err(FormatError::Npy(format!("{}: dtype {descr}, expected |u1", path.display())));
+    }
+    Ok((shape, body))
+}
+
 /// Reads a `.npy` holding little-endian f32 in C order.
 pub fn read_f32(path: &Path) -> Result<HostTensor, FormatError> {
     let (shape, descr, body) = read_raw(path)?;
@@ -99,6 +115,7 @@ fn read_raw(path: &Path) -> Result<(Vec<usize>, String, Vec<u8>), FormatError> {
     let width = match descr.as_str() {
         "<f4" => 4,
         "<f8" => 8,
+        "|u1" => 1,
         d => return Err(bad(&format!("unsupported dtype {d}"))),
     };
     let shape_txt = header
@@ -113,9 +130,9 @@ fn read_raw(path: &Path) -> Result<(Vec<usize>, String, Vec<u8>), FormatError> {
         .map(|s| s.parse().map_err(|_| bad("bad shape")))
         .collect::<Result<_, _>>()?;
     let body = &bytes[start + hlen..];
-    let n: usize = shape.iter().product();
-    if body.len() != n * width {
-        return Err(bad(&format!("shape {shape:?} needs {} bytes of data, found {}", n * width, body.len())));
+    let needed = shape.iter().try_fold(width, |a: usize, &d| a.checked_mul(d)).ok_or_else(|| bad("shape overflows"))?;
+    if body.len() != needed {
+        return Err(bad(&format!("shape {shape:?} needs {needed} bytes of data, found {}", body.len())));
     }
     Ok((shape, descr, body.to_vec()))
 }
@@ -145,6 +162,16 @@ mod tests {
         write(&p, &[3], &v).unwrap();
         assert_eq!(read_f64(&p).unwrap(), (vec![3], v.to_vec()));
         assert!(read_f32(&p).is_err(), "f64 data is not read as f32");
+    }
+
+    #[test]
+    fn u8_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.npy");
+        let v: Vec<u8> = (0..24).collect();
+        write(&p, &[2, 2, 2, 3], &v).unwrap();
+        assert_eq!(read_u8(&p).unwrap(), (vec![2, 2, 2, 3], v));
+        assert!(read_f64(&p).is_err());
     }
 
     #[test]

@@ -59,7 +59,7 @@ pub fn ndarray(value: &Value) -> Result<Option<NdArray>, FormatError> {
         return err("Fortran-ordered arrays are not supported");
     }
     let (kind, order) = dtype_of(dtype)?;
-    let Value::Bytes(raw) = raw else { return err("ndarray data is not raw bytes (object arrays are not supported)") };
+    let raw = raw_bytes(raw)?;
     let n = shape.iter().try_fold(1usize, |a, &b| a.checked_mul(b)).ok_or_else(|| FormatError::Pickle { offset: 0, reason: "ndarray size overflows".into() })?;
     if order == '>' {
         return err("big-endian arrays are not supported");
@@ -78,9 +78,31 @@ pub fn ndarray(value: &Value) -> Result<Option<NdArray>, FormatError> {
         "f4" => NdData::F64(raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()),
         "i8" => NdData::I64(raw.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()),
         "i4" => NdData::I64(raw.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64).collect()),
-        _ => NdData::U8(raw.clone()),
+        _ => NdData::U8(raw),
     };
     Ok(Some(NdArray { shape, data }))
+}
+
+/// An array's data: bytes (protocol 3+), or a Latin-1 string, as Python 2 pickles (read with
+/// `encoding='latin1'`) and protocol-2 pickles (`_codecs.encode(s, 'latin1')`) hold it.
+fn raw_bytes(raw: &Value) -> Result<Vec<u8>, FormatError> {
+    let latin1 = |s: &str| -> Result<Vec<u8>, FormatError> {
+        s.chars()
+            .map(|c| u8::try_from(c as u32).map_err(|_| FormatError::Pickle { offset: 0, reason: "ndarray data string is not Latin-1".into() }))
+            .collect()
+    };
+    match raw {
+        Value::Bytes(b) => Ok(b.clone()),
+        Value::Str(s) => latin1(s),
+        Value::Object(o) => {
+            let o = o.borrow();
+            match (o.module.as_str(), o.name.as_str(), &o.args[..]) {
+                ("_codecs", "encode", [Value::Str(s), Value::Str(enc)]) if enc == "latin1" || enc == "latin-1" => latin1(s),
+                _ => err(format!("ndarray data is {}.{}(...), not raw bytes", o.module, o.name)),
+            }
+        }
+        _ => err("ndarray data is not raw bytes (object arrays are not supported)"),
+    }
 }
 
 /// `numpy.dtype('f8', False, True)` with state `(3, '<', ...)` -> ("f8", '<').
