@@ -6,11 +6,12 @@
 //! folder and renamed into place, then `dataset.json` is rewritten atomically: a kill loses at
 //! most the episode in flight.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use asolv_formats::{npy, write_atomic};
 use asolv_sim::expert::{Expert, ExpertConfig};
-use asolv_sim::{InitialState, PourEnv, Scene};
+use asolv_sim::render::{HEIGHT, WIDTH};
+use asolv_sim::{InitialState, PourEnv, Renderer, Scene};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -18,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::DataError;
 
 pub const FORMAT: &str = "asolv-pouring-dataset";
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CollectConfig {
@@ -31,11 +32,15 @@ pub struct CollectConfig {
     pub max_noise: f64,
     /// Give up after this many candidates (e.g. when the noise never produces failures).
     pub max_candidates: usize,
+    /// Store the camera frame of every `frame_every`-th step (0: none; frames can always be
+    /// re-rendered exactly from the stored states).
+    #[serde(default)]
+    pub frame_every: usize,
 }
 
 impl Default for CollectConfig {
     fn default() -> Self {
-        CollectConfig { scene: "asolv".into(), seed: 0, successes: 82, failures: 21, max_noise: 4.0, max_candidates: 2000 }
+        CollectConfig { scene: "asolv".into(), seed: 0, successes: 82, failures: 21, max_noise: 4.0, max_candidates: 2000, frame_every: 0 }
     }
 }
 
@@ -50,6 +55,8 @@ pub struct EpisodeRecord {
     pub final_reward: f64,
     pub success: bool,
     pub length: usize,
+    /// Values per row of `states.npy` (MuJoCo's integration state).
+    pub state_size: usize,
 }
 
 /// `dataset.json`.
@@ -108,24 +115,36 @@ struct Recording {
     actions: Vec<[f64; 7]>,
     joints: Vec<[f64; 7]>,
     rewards: Vec<f64>,
-    qpos: Vec<f64>,
-    nq: usize,
+    states: Vec<f64>,
+    state_size: usize,
+    frames: Vec<u8>,
 }
 
-fn record(env: &mut PourEnv, seed: u64, noise: f64) -> Result<(InitialState, Recording), DataError> {
+/// Runs the expert from `seed`'s initial state; with a renderer, keeps every `every`-th frame.
+fn record(env: &mut PourEnv, seed: u64, noise: f64, mut camera: Option<(&mut Renderer, usize)>) -> Result<(InitialState, Recording), DataError> {
     let initial = InitialState::from_seed(seed);
     env.reset_to(&initial)?;
     let config = ExpertConfig { noise, ..Default::default() };
     let mut expert = Expert::plan(env, &config, seed)?;
-    let nq = env.model().nq() as usize;
-    let mut rec = Recording { actions: vec![], joints: vec![env.joints()], rewards: vec![], qpos: env.data().qpos().to_vec(), nq };
+    let first = env.state().physics;
+    let mut rec = Recording { actions: vec![], joints: vec![env.joints()], rewards: vec![], state_size: first.len(), states: first, frames: vec![] };
+    let mut keep_frame = |env: &mut PourEnv, t: usize, frames: &mut Vec<u8>| -> Result<(), DataError> {
+        if let Some((renderer, every)) = camera.as_mut() {
+            if t % *every == 0 {
+                frames.extend_from_slice(&renderer.render(env)?.rgb);
+            }
+        }
+        Ok(())
+    };
+    keep_frame(env, 0, &mut rec.frames)?;
     loop {
         let action = expert.act();
         let step = env.step(&action)?;
         rec.actions.push(action);
         rec.joints.push(step.joints);
         rec.rewards.push(step.reward);
-        rec.qpos.extend_from_slice(env.data().qpos());
+        rec.states.extend_from_slice(&env.state().physics);
+        keep_frame(env, rec.actions.len(), &mut rec.frames)?;
         if step.done {
             break;
         }
@@ -145,7 +164,11 @@ fn write_episode(dir: &Path, record: &EpisodeRecord, rec: &Recording) -> Result<
     npy::write(&tmp.join("actions.npy"), &[t, 7], &rec.actions.concat())?;
     npy::write(&tmp.join("joints.npy"), &[t + 1, 7], &rec.joints.concat())?;
     npy::write(&tmp.join("rewards.npy"), &[t], &rec.rewards)?;
-    npy::write(&tmp.join("qpos.npy"), &[t + 1, rec.nq], &rec.qpos)?;
+    npy::write(&tmp.join("states.npy"), &[t + 1, rec.state_size], &rec.states)?;
+    if !rec.frames.is_empty() {
+        let n = rec.frames.len() / (HEIGHT * WIDTH * 3);
+        npy::write(&tmp.join("frames.npy"), &[n, HEIGHT, WIDTH, 3], &rec.frames)?;
+    }
     let meta = serde_json::to_string_pretty(record).map_err(|e| DataError::Invalid(e.to_string()))?;
     write_atomic(&tmp.join("episode.json"), meta.as_bytes())?;
     if target.exists() {
@@ -187,6 +210,7 @@ pub fn collect(dir: &Path, config: &CollectConfig, mut progress: impl FnMut(&Dat
         }
     };
     let mut env = PourEnv::new(&Scene::parse(&config.scene)?)?;
+    let mut renderer = if config.frame_every > 0 { Some(Renderer::task_camera(&env)?) } else { None };
     let mut tried = 0;
     while !index.done() {
         let i = index.next_candidate;
@@ -201,7 +225,7 @@ pub fn collect(dir: &Path, config: &CollectConfig, mut progress: impl FnMut(&Dat
             )));
         }
         let (seed, noise) = candidate(config, i);
-        let (initial_state, rec) = record(&mut env, seed, noise)?;
+        let (initial_state, rec) = record(&mut env, seed, noise, renderer.as_mut().map(|r| (r, config.frame_every)))?;
         let final_reward = *rec.rewards.last().unwrap_or(&0.0);
         let success = final_reward > 0.0;
         let record = EpisodeRecord {
@@ -213,6 +237,7 @@ pub fn collect(dir: &Path, config: &CollectConfig, mut progress: impl FnMut(&Dat
             final_reward,
             success,
             length: rec.actions.len(),
+            state_size: rec.state_size,
         };
         let wanted = if success { index.successes() < config.successes } else { index.failures() < config.failures };
         if wanted {
@@ -225,9 +250,4 @@ pub fn collect(dir: &Path, config: &CollectConfig, mut progress: impl FnMut(&Dat
         progress(&index, &record, wanted);
     }
     Ok(Collected { index, tried })
-}
-
-/// Where an episode's files are.
-pub fn episode_dir(dataset: &Path, record: &EpisodeRecord) -> PathBuf {
-    dataset.join(&record.dir)
 }

@@ -9,14 +9,19 @@
 //!   actions.npy   (T, 7)   normalised joint targets sent
 //!   joints.npy    (T+1, 7) arm joint angles before each action, and after the last
 //!   rewards.npy   (T,)     reward after each action
-//!   qpos.npy      (T+1, nq) full MuJoCo positions (with the container position in episode.json,
-//!                          enough to re-render any frame exactly)
+//!   states.npy    (T+1, S) MuJoCo's integration state (mj_getState, mjSTATE_INTEGRATION: time,
+//!                          qpos, qvel, act, qacc_warmstart, ctrl, ...) before each action and
+//!                          after the last; with the container position in episode.json it puts
+//!                          the simulation back exactly, to re-render or to continue
+//!   frames.npy    (F, 240, 320, 3) uint8, optional: camera frames of steps 0, k, 2k, ...
 //! ```
 
 pub mod collect;
+pub mod episode;
 pub mod toto;
 
 pub use collect::{CollectConfig, Collected, DatasetIndex, EpisodeRecord, collect};
+pub use episode::Episode;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use asolv_data::{CollectConfig, DatasetIndex, collect};
+use asolv_data::{CollectConfig, DatasetIndex, Episode, collect};
 use asolv_formats::npy;
 use asolv_sim::{PourEnv, Scene};
 
@@ -39,7 +39,7 @@ fn collects_counts_deterministically_and_resumes_to_the_same_dataset() {
     assert_eq!(resumed.index, full);
     assert_eq!(resumed.tried, full.next_candidate - first.candidate - 1);
     for e in &full.episodes {
-        for f in ["actions.npy", "joints.npy", "rewards.npy", "qpos.npy", "episode.json"] {
+        for f in ["actions.npy", "joints.npy", "rewards.npy", "states.npy", "episode.json"] {
             assert_eq!(std::fs::read(a.join(&e.dir).join(f)).unwrap(), std::fs::read(b.join(&e.dir).join(f)).unwrap(), "{} {f}", e.dir);
         }
     }
@@ -50,28 +50,45 @@ fn collects_counts_deterministically_and_resumes_to_the_same_dataset() {
 }
 
 #[test]
-fn stored_episodes_replay_exactly() {
+fn stored_episodes_replay_exactly_from_the_start_or_any_stored_state() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("d");
     let config = CollectConfig { successes: 1, failures: 0, ..config() };
     let index = collect(&dir, &config, |_, _, _| {}).unwrap().index;
     let e = &index.episodes[0];
-    let ep = dir.join(&e.dir);
-    let (ashape, actions) = npy::read_f64(&ep.join("actions.npy")).unwrap();
-    let (jshape, joints) = npy::read_f64(&ep.join("joints.npy")).unwrap();
-    let (_, rewards) = npy::read_f64(&ep.join("rewards.npy")).unwrap();
-    let (qshape, qpos) = npy::read_f64(&ep.join("qpos.npy")).unwrap();
-    assert_eq!((ashape.clone(), jshape[0], qshape[0]), (vec![e.length, 7], e.length + 1, e.length + 1));
-    assert_eq!(*rewards.last().unwrap(), e.final_reward);
+    let episode = Episode::load(&dir, e).unwrap();
+    assert_eq!((episode.len(), episode.joints.len()), (e.length, e.length + 1));
+    assert_eq!(*episode.rewards.last().unwrap(), e.final_reward);
+    assert!(episode.frames.is_none());
     let mut env = PourEnv::new(&Scene::Asolv).unwrap();
     env.reset_to(&e.initial_state).unwrap();
-    let nq = qshape[1];
-    assert_eq!(env.data().qpos(), &qpos[..nq]);
-    for t in 0..e.length {
-        let a: [f64; 7] = actions[t * 7..t * 7 + 7].try_into().unwrap();
-        let s = env.step(&a).unwrap();
-        assert_eq!(&s.joints[..], &joints[(t + 1) * 7..(t + 2) * 7], "step {t}");
-        assert_eq!(s.reward, rewards[t]);
-    }
-    assert_eq!(env.data().qpos(), &qpos[e.length * nq..]);
+    assert_eq!(env.state(), episode.sim_state(0));
+    let replay = |env: &mut PourEnv, from: usize| {
+        for t in from..e.length {
+            let s = env.step(&episode.actions[t]).unwrap();
+            assert_eq!(s.joints, episode.joints[t + 1], "step {t}");
+            assert_eq!(s.reward, episode.rewards[t]);
+            assert_eq!(env.state(), episode.sim_state(t + 1), "state after step {t}");
+        }
+    };
+    replay(&mut env, 0);
+    // Restarting from a stored state halfway continues identically.
+    let half = e.length / 2;
+    let mut fresh = PourEnv::new(&Scene::Asolv).unwrap();
+    fresh.set_state(&episode.sim_state(half)).unwrap();
+    replay(&mut fresh, half);
+}
+
+#[test]
+fn damaged_episode_files_are_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("d");
+    let config = CollectConfig { successes: 1, failures: 0, ..config() };
+    let index = collect(&dir, &config, |_, _, _| {}).unwrap().index;
+    let e = &index.episodes[0];
+    npy::write(&dir.join(&e.dir).join("rewards.npy"), &[3], &[0.0f64; 3]).unwrap();
+    let err = Episode::load(&dir, e).err().unwrap().to_string();
+    assert!(err.contains("rewards.npy") && err.contains("shape [3]"), "{err}");
+    std::fs::write(dir.join(&e.dir).join("states.npy"), b"garbage").unwrap();
+    assert!(Episode::load(&dir, e).is_err());
 }

@@ -157,6 +157,12 @@ impl PourEnv {
         &mut self.data
     }
 
+    /// Recomputes positions, contacts and forces from the state (`mj_forward`). The next step
+    /// recomputes them anyway, so this never changes a trajectory.
+    pub(crate) fn sync_derived(&mut self) {
+        self.data.forward();
+    }
+
     /// Resets to the initial state drawn for `seed`; returns the joint angles.
     pub fn reset(&mut self, seed: u64) -> Result<[f64; 7], SimError> {
         self.reset_to(&InitialState::from_seed(seed))

@@ -49,7 +49,11 @@ impl Renderer {
         Self::new(env, CAMERA, WIDTH, HEIGHT)
     }
 
+    /// The current state as seen by the camera. The positions drawn are recomputed from the
+    /// state first: after `mj_step` MuJoCo's body poses are those of the last substep's start,
+    /// and a frame must be the same whether rendered live or re-rendered from a stored state.
     pub fn render(&mut self, env: &mut PourEnv) -> Result<Frame, SimError> {
+        env.sync_derived();
         self.inner.sync_data(env.data_mut()).map_err(|e| SimError::Render(e.to_string()))?;
         self.inner.render().map_err(|e| SimError::Render(e.to_string()))?;
         let rgb = self.inner.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?.to_vec();
@@ -66,6 +70,7 @@ impl Renderer {
 /// Ground-truth segmentation without GL: one ray per pixel centre from the camera through the
 /// visible geom groups (0-2), giving the body hit at each pixel.
 pub fn object_ids(env: &mut PourEnv, camera: usize, width: usize, height: usize) -> Vec<Option<usize>> {
+    env.sync_derived();
     let model = env.model();
     let fovy = model.cam_fovy()[camera].to_radians();
     let data = env.data();

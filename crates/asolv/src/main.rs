@@ -20,6 +20,8 @@ enum Command {
     Demo(commands::demo::DemoArgs),
     /// Record scripted-expert demonstrations until N successes and M failures are kept.
     Collect(commands::collect::CollectArgs),
+    /// Export a dataset folder as a TOTO-format pickle (list of dicts of NumPy arrays).
+    ExportToto(commands::collect::ExportArgs),
     /// Evaluate the scripted expert over random initial states.
     Expert(commands::collect::ExpertArgs),
     /// Check a scene against the figures measured on TOTO's original.
@@ -48,6 +50,7 @@ fn main() -> std::process::ExitCode {
         Command::Render(args) => commands::render::run(&args),
         Command::SimCheck(args) => commands::render::run_sim_check(&args),
         Command::Collect(args) => commands::collect::run(&args),
+        Command::ExportToto(args) => commands::collect::run_export(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };
     match result {

@@ -28,6 +28,10 @@ pub struct CollectArgs {
     pub max_noise: f64,
     #[arg(long, default_value_t = 2000)]
     pub max_candidates: usize,
+    /// Also store the camera frame of every K-th step in frames.npy (230 kB a frame; frames can
+    /// always be re-rendered exactly from the stored states instead).
+    #[arg(long, value_name = "K", default_value_t = 0)]
+    pub frame_every: usize,
     /// Print the dataset summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -45,6 +49,31 @@ struct DatasetSummary {
     mean_final_reward: f64,
 }
 
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// asolv dataset folder (made by `asolv collect`).
+    #[arg(long, default_value = "out/dataset")]
+    pub dataset: PathBuf,
+    /// TOTO-format pickle to write.
+    #[arg(long, default_value = "out/dataset.pickle")]
+    pub out: PathBuf,
+    /// Include every step's camera frame as `images` (re-rendered exactly from the stored states;
+    /// about 370 MB per 1,600-step episode).
+    #[arg(long)]
+    pub images: bool,
+}
+
+pub fn run_export(args: &ExportArgs) -> Result<()> {
+    let bar = ProgressBar::new(0).with_style(ProgressStyle::with_template("export [{bar:30}] {pos}/{len} episodes, eta {eta}").expect("valid template"));
+    let n = asolv_data::toto::export_dataset(&args.dataset, &args.out, args.images, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    println!("{}: {n} trajectories in TOTO's format{}", args.out.display(), if args.images { ", with images" } else { "" });
+    Ok(())
+}
+
 pub fn run(args: &CollectArgs) -> Result<()> {
     let config = CollectConfig {
         scene: args.scene.clone(),
@@ -53,6 +82,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         failures: args.failures,
         max_noise: args.max_noise,
         max_candidates: args.max_candidates,
+        frame_every: args.frame_every,
     };
     let bar = ProgressBar::new((args.successes + args.failures) as u64).with_style(
         ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} kept, {elapsed} elapsed, eta {eta}").expect("valid template"),
