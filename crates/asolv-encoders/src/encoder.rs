@@ -23,8 +23,15 @@ pub trait Encoder {
     fn name(&self) -> String;
     /// Floats per frame.
     fn dim(&self) -> usize;
+    /// Everything that determines the output (configuration, weight-file hashes), for cache
+    /// keys and reports; file locations are left out, so moving a file changes nothing.
+    fn identity(&self) -> serde_json::Value;
     /// Encodes a batch of RGB frames: B * dim floats, row-major.
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError>;
+    /// The representation plus, for slot encoders, each frame with its slot masks overlaid.
+    fn encode_with_overlays(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<Vec<RgbImage>>), EncoderError> {
+        Ok((self.encode(frames)?, None))
+    }
 }
 
 /// A weight file an encoder was built from, for sidecars and caches.
@@ -169,10 +176,31 @@ impl Encoder for AsolvEncoder {
         self.config.dim()
     }
 
+    fn identity(&self) -> serde_json::Value {
+        let weights = match &self.weights {
+            WeightSource::Files(files) => serde_json::json!(files.iter().map(|f| (f.role.clone(), f.sha256.clone())).collect::<std::collections::BTreeMap<_, _>>()),
+            WeightSource::RandomInit { seed } => serde_json::json!({ "random_init": seed }),
+        };
+        serde_json::json!({ "encoder": self.name(), "config": self.config, "weights": weights })
+    }
+
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError> {
         let out = self.encode_images(frames)?;
-        out.representation.try_into_vec_as::<f32>().map_err(|e| EncoderError::Config(format!("reading the representation: {e:?}")))
+        read_floats(out.representation)
     }
+
+    fn encode_with_overlays(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<Vec<RgbImage>>), EncoderError> {
+        let out = self.encode_images(frames)?;
+        let masks = read_floats(out.masks)?;
+        let per = masks.len() / frames.len();
+        let (k, grid) = (self.config.head.k, self.config.slots.grid);
+        let overlays = frames.iter().enumerate().map(|(i, f)| crate::masks::overlay(f, &masks[i * per..(i + 1) * per], k, grid)).collect();
+        Ok((read_floats(out.representation)?, Some(overlays)))
+    }
+}
+
+fn read_floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, EncoderError> {
+    t.try_into_vec_as::<f32>().map_err(|e| EncoderError::Config(format!("reading encoder output: {e:?}")))
 }
 
 impl AsolvConfig {
