@@ -49,6 +49,12 @@ impl DinoV2Config {
         }
     }
 
+    /// A 4-block, 192-wide ViT/14: not a DINOv2 release, small enough for demos and tests on two
+    /// CPU cores (with random or self-trained weights).
+    pub fn vit_demo() -> Self {
+        Self { embed_dim: 192, depth: 4, num_heads: 3, ..Self::vit_s14() }
+    }
+
     /// Sizes read off an official-names state dict: width from `cls_token`, depth from the
     /// block count, patch from the convolution, 64-wide heads (every DINOv2 ViT).
     pub fn infer(dict: &StateDict) -> Result<Self, String> {
@@ -80,6 +86,7 @@ impl DinoV2Config {
         match name {
             "vits14" | "dinov2_vits14" => Some(Self::vit_s14()),
             "vitb14" | "dinov2_vitb14" => Some(Self::vit_b14()),
+            "demo" => Some(Self::vit_demo()),
             _ => None,
         }
     }

@@ -3,8 +3,10 @@
 //! policies rolled out in many environments in lock-step ([`rollout`]).
 
 pub mod cache;
+pub mod plot;
 pub mod repr;
 pub mod rollout;
+pub mod table;
 
 pub use repr::Representation;
 pub use rollout::{EvalConfig, RolloutResult, evaluate};

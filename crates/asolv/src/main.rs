@@ -1,7 +1,6 @@
 //! `asolv`: object-centric action-enhanced representations for robot visuo-motor policies.
 
 mod commands;
-mod samples;
 
 use clap::{Parser, Subcommand};
 
@@ -16,7 +15,7 @@ struct Cli {
 enum Command {
     /// Encode images (PNG/JPEG files or folders) into A-SOLV representations (.npy + JSON sidecar).
     Encode(commands::encode::EncodeArgs),
-    /// The main job: make sample frames, encode them, write representations and mask overlays.
+    /// The main job: collect, encode, train BC agents, evaluate, and write the report (small counts).
     Demo(commands::demo::DemoArgs),
     /// Record scripted-expert demonstrations until N successes and M failures are kept.
     Collect(commands::collect::CollectArgs),
@@ -28,6 +27,12 @@ enum Command {
     SimCheck(commands::render::SimCheckArgs),
     /// Render the pouring task's camera for a seed (PNG), optionally with object ids.
     Render(commands::render::RenderArgs),
+    /// Train TOTO's behaviour cloning on [joints, representation] from a dataset folder.
+    TrainBc(commands::policy::TrainBcArgs),
+    /// Roll a trained policy out from random (or TOTO's fixed) initial states.
+    Eval(commands::policy::EvalArgs),
+    /// The paper's protocol: A agents per encoder row x M rollouts -> table, JSON, CSV, plots.
+    BenchTable(commands::table::BenchTableArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
     Bench(commands::bench::BenchArgs),
     /// Benchmark the simulator (env steps/s, ms per frame), beside MuJoCo's Python bindings.
@@ -51,6 +56,9 @@ fn main() -> std::process::ExitCode {
         Command::SimCheck(args) => commands::render::run_sim_check(&args),
         Command::Collect(args) => commands::collect::run(&args),
         Command::ExportToto(args) => commands::collect::run_export(&args),
+        Command::TrainBc(args) => commands::policy::train(&args).map(|_| ()),
+        Command::Eval(args) => commands::policy::run_eval(&args).map(|_| ()),
+        Command::BenchTable(args) => commands::table::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };
     match result {

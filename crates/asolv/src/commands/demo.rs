@@ -1,53 +1,107 @@
+//! `asolv demo`, the README's main job: the whole pipeline at a size that runs on two CPU cores
+//! in minutes, with nothing but what asolv embeds. It collects a small expert dataset, encodes
+//! its frames, trains BC agents per representation, evaluates them in the simulator, and writes
+//! the report (table.md, report.json, table.csv, PNG plots, a rollout GIF with slot masks).
+//!
+//! Until asolv's self-trained default encoder exists, the A-SOLV row uses a randomly initialised
+//! encoder (a 4-block ViT/14 at 112x112), and the report says so. Joints-only and privileged
+//! (joints + the container's position, the expert's knowledge) rows frame it.
+
 use std::path::PathBuf;
+use std::time::Instant;
 
 use anyhow::Result;
+use asolv_data::{CollectConfig, collect};
 use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
 
-use super::encode::{self, EncodeArgs};
-use crate::samples;
+use super::encoder_args::EncoderArgs;
+use super::policy::BcArgs;
+use super::table::{self, BenchTableArgs};
 
 #[derive(Args, Debug)]
 pub struct DemoArgs {
-    /// Report folder.
+    /// Report folder (the dataset, cache and agents go inside it).
     #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
-    /// Number of sample frames.
-    #[arg(long, default_value_t = 6)]
-    pub frames: u32,
-    /// Print the encode summary as JSON.
+    /// Successful / failed demonstrations to collect (TOTO's set: 82 / 21).
+    #[arg(long, default_value_t = 16)]
+    pub successes: usize,
+    #[arg(long, default_value_t = 4)]
+    pub failures: usize,
+    /// Agents per representation (paper: 5).
+    #[arg(long, default_value_t = 2)]
+    pub agents: usize,
+    /// Rollouts per agent (paper: 100).
+    #[arg(long, default_value_t = 10)]
+    pub rollouts: usize,
+    /// BC epochs (TOTO: 80).
+    #[arg(long, default_value_t = 20)]
+    pub epochs: usize,
+    /// Print report.json instead of the table.
     #[arg(long)]
     pub json: bool,
 }
 
-/// For now: sample frames -> A-SOLV (randomly initialised: no trained weights can be
-/// downloaded here) -> representations and slot-mask overlays.
 pub fn run(args: &DemoArgs) -> Result<()> {
-    let frames = samples::write(&args.out.join("frames"), args.frames)?;
-    tracing::info!(frames = frames.len(), dir = %args.out.join("frames").display(), "wrote sample frames");
-    let encode = EncodeArgs {
-        inputs: vec![args.out.join("frames")],
-        out: args.out.join("representations.npy"),
+    let started = Instant::now();
+    let dataset = args.out.join("dataset");
+    let config = CollectConfig { successes: args.successes, failures: args.failures, ..Default::default() };
+    let bar = ProgressBar::new((args.successes + args.failures) as u64)
+        .with_style(ProgressStyle::with_template("collect [{bar:30}] {pos}/{len} episodes kept, eta {eta}").expect("valid template"));
+    let collected = collect(&dataset, &config, |index, _, _| bar.set_position(index.episodes.len() as u64))?;
+    bar.finish_and_clear();
+    tracing::info!(episodes = collected.index.episodes.len(), dir = %dataset.display(), "dataset");
+    let encoder = EncoderArgs {
         backbone_weights: None,
         slot_weights: None,
         random_init: Some(0),
-        backbone: "vitb14".into(),
+        backbone: "demo".into(),
+        image_size: "112x112".into(),
         slots: 4,
         what_only: false,
         where_scale: None,
-        batch: 8,
-        save_masks: Some(args.out.join("masks")),
-        json: args.json,
     };
-    let sidecar = encode::run(&encode)?;
-    if !args.json {
+    let bc = BcArgs { stride: 10, horizon: 10, hidden: 2048, dropout: 0.1, lr: 1e-3, batch_size: 128, epochs: args.epochs };
+    let table_args = BenchTableArgs {
+        dataset,
+        rows: "joints,privileged,asolv-k4".into(),
+        encoder,
+        bc,
+        agents: args.agents,
+        first_agent_seed: 0,
+        rollouts: args.rollouts,
+        first_seed: 1_000_000,
+        init_positions: None,
+        scene: "asolv".into(),
+        workers: None,
+        cache: args.out.join("cache"),
+        out: args.out.clone(),
+        json: false,
+    };
+    let mut report = table::run_quiet(&table_args)?;
+    report.wall_seconds = started.elapsed().as_secs_f64();
+    report.settings["demo"] = serde_json::json!({
+        "successes": args.successes, "failures": args.failures,
+        "note": "smaller than the paper's protocol (103 trajectories, 5 agents x 100 rollouts, 80 epochs, every step observed) to run on 2 CPU cores; \
+                 the A-SOLV row's encoder is RANDOMLY INITIALISED (seed 0, a 4-block ViT/14 at 112x112): no trained weights yet",
+    });
+    table::write_reports(&args.out, &report)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", asolv_eval::table::markdown(&report.rows));
         println!(
-            "A-SOLV ({}): {} frames -> {} floats each ({}); weights: randomly initialised (seed 0), \
-             not trained: the masks show the pipeline, not a segmentation.\nmask overlays: {}",
-            sidecar.encoder,
-            sidecar.shape[0],
-            sidecar.shape[1],
-            sidecar.layout,
-            args.out.join("masks").display()
+            "\nweights: A-SOLV row RANDOMLY INITIALISED (seed 0; 4-block ViT/14, 112x112): it shows the pipeline, not trained features.\n\
+             counts: {} + {} demonstrations, {} agents x {} rollouts, {} epochs, observations every 10 steps (the paper: 82 + 21, 5 x 100, 80, every step).\n\
+             report: {}/table.md, report.json, table.csv, success_rate.png, reward.png, rollout.gif, masks.png ({:.0} s)",
+            args.successes,
+            args.failures,
+            args.agents,
+            args.rollouts,
+            args.epochs,
+            args.out.display(),
+            report.wall_seconds
         );
     }
     Ok(())

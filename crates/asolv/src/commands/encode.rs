@@ -2,15 +2,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
-use asolv_encoders::dinov2::DinoV2Config;
-use asolv_encoders::head::HeadConfig;
 use asolv_encoders::masks::overlay;
 use asolv_encoders::preprocess::{collect_image_paths, load_image};
-use asolv_encoders::slots::SlotConfig;
-use asolv_encoders::{AsolvConfig, AsolvEncoder, Encoder, WeightSource};
+use asolv_encoders::{AsolvConfig, Encoder, WeightSource};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
+
+use super::encoder_args::EncoderArgs;
 
 #[derive(Args, Debug, Clone)]
 pub struct EncodeArgs {
@@ -20,28 +19,8 @@ pub struct EncodeArgs {
     /// Output `.npy` of shape (frames, dim); a JSON sidecar is written beside it.
     #[arg(long)]
     pub out: PathBuf,
-    /// DINOv2 weights: the official `dinov2_vitb14_pretrain.pth`, or safetensors (official or
-    /// Hugging Face names).
-    #[arg(long, requires = "slot_weights")]
-    pub backbone_weights: Option<PathBuf>,
-    /// SOLV checkpoint (`torch.save` with `module.`-prefixed keys, or safetensors).
-    #[arg(long, requires = "backbone_weights")]
-    pub slot_weights: Option<PathBuf>,
-    /// Use randomly initialised weights with this seed (tests and demos: the features mean nothing).
-    #[arg(long, conflicts_with_all = ["backbone_weights", "slot_weights"])]
-    pub random_init: Option<u64>,
-    /// Backbone size for --random-init: vits14 or vitb14.
-    #[arg(long, default_value = "vitb14")]
-    pub backbone: String,
-    /// Merged slots K (paper: 4; ablations 6, 8).
-    #[arg(long, default_value_t = 4)]
-    pub slots: usize,
-    /// Ablation: "what" vectors only (K * 128).
-    #[arg(long)]
-    pub what_only: bool,
-    /// Softmax scale of the "where" grid (default: the number of tokens, 864).
-    #[arg(long)]
-    pub where_scale: Option<f32>,
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
     /// Frames per forward pass.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
@@ -66,23 +45,6 @@ pub struct Sidecar {
     pub masks_dir: Option<PathBuf>,
 }
 
-fn build_encoder(args: &EncodeArgs, device: &Device) -> Result<AsolvEncoder> {
-    let head = HeadConfig { k: args.slots, where_scale: args.where_scale, what_only: args.what_only, ..Default::default() };
-    match (&args.backbone_weights, &args.slot_weights, args.random_init) {
-        (Some(b), Some(s), None) => Ok(AsolvEncoder::from_files(b, s, head, device)?),
-        (None, None, Some(seed)) => {
-            let backbone = DinoV2Config::named(&args.backbone)
-                .with_context(|| format!("unknown backbone {:?} (vits14 or vitb14)", args.backbone))?;
-            let slots = SlotConfig { input_dim: backbone.embed_dim, ..SlotConfig::solv() };
-            Ok(AsolvEncoder::random(AsolvConfig { backbone, slots, head }, seed, device)?)
-        }
-        _ => bail!(
-            "no weights given: pass --backbone-weights DINOV2 --slot-weights SOLV_CHECKPOINT, \
-             or --random-init SEED for a randomly initialised encoder"
-        ),
-    }
-}
-
 pub fn sidecar_path(out: &Path) -> PathBuf {
     out.with_extension("json")
 }
@@ -96,10 +58,7 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     if paths.is_empty() {
         bail!("no PNG or JPEG images in {:?}", args.inputs);
     }
-    let encoder = build_encoder(args, &device)?;
-    if let WeightSource::RandomInit { seed } = encoder.weights() {
-        tracing::warn!("encoder weights are RANDOM (seed {seed}): the representation is for testing only");
-    }
+    let encoder = args.encoder.build(&device)?;
     let config = *encoder.config();
     let dim = encoder.dim();
     tracing::info!(frames = paths.len(), dim, encoder = %encoder.name(), "encoding");

@@ -4,3 +4,6 @@ pub mod collect;
 pub mod demo;
 pub mod encode;
 pub mod render;
+pub mod encoder_args;
+pub mod policy;
+pub mod table;

@@ -1,0 +1,116 @@
+//! The encoder options every command that encodes frames shares, and what a policy records
+//! about its representation so that `eval` rebuilds the same one.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::dinov2::DinoV2Config;
+use asolv_encoders::head::HeadConfig;
+use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::{AsolvConfig, AsolvEncoder, Encoder};
+use asolv_eval::Representation;
+use clap::Args;
+use serde::{Deserialize, Serialize};
+
+#[derive(Args, Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EncoderArgs {
+    /// DINOv2 weights: the official `dinov2_vitb14_pretrain.pth`, or safetensors (official or
+    /// Hugging Face names).
+    #[arg(long, requires = "slot_weights")]
+    pub backbone_weights: Option<PathBuf>,
+    /// SOLV checkpoint (`torch.save` with `module.`-prefixed keys, or safetensors).
+    #[arg(long, requires = "backbone_weights")]
+    pub slot_weights: Option<PathBuf>,
+    /// Use randomly initialised weights with this seed (tests and demos: the features mean nothing).
+    #[arg(long, conflicts_with_all = ["backbone_weights", "slot_weights"])]
+    pub random_init: Option<u64>,
+    /// Backbone size for --random-init: vits14, vitb14, or demo (4 blocks of 192, for 2 cores).
+    #[arg(long, default_value = "vitb14")]
+    pub backbone: String,
+    /// Input size HxW for --random-init (multiples of 14; SOLV's is 336x504).
+    #[arg(long, default_value = "336x504")]
+    pub image_size: String,
+    /// Merged slots K (paper: 4; ablations 6, 8).
+    #[arg(long, default_value_t = 4)]
+    pub slots: usize,
+    /// Ablation: "what" vectors only (K * 128).
+    #[arg(long)]
+    pub what_only: bool,
+    /// Softmax scale of the "where" grid (default: the number of tokens, 864 at 336x504).
+    #[arg(long)]
+    pub where_scale: Option<f32>,
+}
+
+fn parse_size(s: &str, patch: usize) -> Result<(usize, usize)> {
+    let (h, w) = s.split_once('x').with_context(|| format!("--image-size {s:?} is not HxW"))?;
+    let (h, w): (usize, usize) = (h.trim().parse()?, w.trim().parse()?);
+    if h == 0 || w == 0 || h % patch != 0 || w % patch != 0 {
+        bail!("--image-size {s}: both sides must be positive multiples of the patch size {patch}");
+    }
+    Ok((h / patch, w / patch))
+}
+
+impl EncoderArgs {
+    pub fn build(&self, device: &Device) -> Result<AsolvEncoder> {
+        let head = HeadConfig { k: self.slots, where_scale: self.where_scale, what_only: self.what_only, ..Default::default() };
+        match (&self.backbone_weights, &self.slot_weights, self.random_init) {
+            (Some(b), Some(s), None) => Ok(AsolvEncoder::from_files(b, s, head, device)?),
+            (None, None, Some(seed)) => {
+                let backbone = DinoV2Config::named(&self.backbone)
+                    .with_context(|| format!("unknown backbone {:?} (vits14, vitb14 or demo)", self.backbone))?;
+                let grid = parse_size(&self.image_size, backbone.patch_size)?;
+                let slots = SlotConfig { input_dim: backbone.embed_dim, grid, ..SlotConfig::solv() };
+                let encoder = AsolvEncoder::random(AsolvConfig { backbone, slots, head }, seed, device)?;
+                tracing::warn!("encoder weights are RANDOM (seed {seed}): its features carry no learned meaning");
+                Ok(encoder)
+            }
+            _ => bail!(
+                "no weights given: pass --backbone-weights DINOV2 --slot-weights SOLV_CHECKPOINT, \
+                 or --random-init SEED for a randomly initialised encoder"
+            ),
+        }
+    }
+}
+
+/// What a policy observes, as given on the command line and recorded in its checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReprSpec {
+    /// joints, privileged or asolv.
+    pub kind: String,
+    pub encoder: Option<EncoderArgs>,
+}
+
+/// A built representation (owning its encoder).
+pub struct Built {
+    kind: String,
+    encoder: Option<AsolvEncoder>,
+}
+
+impl Built {
+    pub fn representation(&self) -> Representation<'_> {
+        match (self.kind.as_str(), &self.encoder) {
+            ("privileged", _) => Representation::Privileged,
+            (_, Some(e)) => Representation::Encoded(e as &dyn Encoder),
+            _ => Representation::JointsOnly,
+        }
+    }
+}
+
+impl ReprSpec {
+    pub fn new(kind: &str, encoder: &EncoderArgs) -> Result<Self> {
+        match kind {
+            "joints" | "privileged" => Ok(ReprSpec { kind: kind.into(), encoder: None }),
+            "asolv" => Ok(ReprSpec { kind: kind.into(), encoder: Some(encoder.clone()) }),
+            other => bail!("unknown representation {other:?}: joints, privileged or asolv"),
+        }
+    }
+
+    pub fn build(&self, device: &Device) -> Result<Built> {
+        let encoder = match &self.encoder {
+            Some(e) => Some(e.build(device)?),
+            None => None,
+        };
+        Ok(Built { kind: self.kind.clone(), encoder })
+    }
+}

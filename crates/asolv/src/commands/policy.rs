@@ -1,0 +1,310 @@
+//! `asolv train-bc` and `asolv eval`: a policy on [joints, representation] trained offline on a
+//! dataset folder, then rolled out in the pouring task.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::Device;
+use asolv_eval::cache::dataset_trajectories;
+use asolv_eval::rollout::{EvalConfig, Evaluation, RolloutResult, Start, evaluate};
+use asolv_policy::bc::TrainProgress;
+use asolv_policy::{BcConfig, BcPolicy, bc_samples, train_bc};
+use asolv_sim::Scene;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use super::encoder_args::{Built, EncoderArgs, ReprSpec};
+
+#[derive(Args, Debug, Clone)]
+pub struct TrainBcArgs {
+    /// Dataset folder (made by `asolv collect`).
+    #[arg(long, default_value = "out/dataset")]
+    pub dataset: PathBuf,
+    /// What the policy sees beside the joints: joints (nothing), privileged (the container
+    /// position) or asolv (the encoder's representation of the camera frame).
+    #[arg(long, default_value = "asolv")]
+    pub repr: String,
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+    #[command(flatten)]
+    pub bc: BcArgs,
+    /// Seed of the initialisation, shuffling and dropout (one agent per seed).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Policy folder: policy.safetensors + policy.json, and train/ (resumable checkpoints).
+    #[arg(long, default_value = "out/policy")]
+    pub out: PathBuf,
+    /// Representation cache (frames encoded once per encoder and dataset).
+    #[arg(long, default_value = "out/cache")]
+    pub cache: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// TOTO's BC settings (DESIGN §7 defaults) and the observation stride.
+#[derive(Args, Debug, Clone)]
+pub struct BcArgs {
+    /// Observe every N-th step: training windows start there (1 = TOTO's every step; the
+    /// policy queries every H steps, so N = H keeps exactly the query steps).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    #[arg(long, default_value_t = 10)]
+    pub horizon: usize,
+    #[arg(long, default_value_t = 2048)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = 0.1)]
+    pub dropout: f32,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 128)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 80)]
+    pub epochs: usize,
+}
+
+impl BcArgs {
+    pub fn config(&self, seed: u64) -> BcConfig {
+        BcConfig {
+            horizon: self.horizon,
+            hidden: self.hidden,
+            dropout: self.dropout,
+            lr: self.lr,
+            batch_size: self.batch_size,
+            epochs: self.epochs,
+            seed,
+        }
+    }
+}
+
+/// What a trained policy records about its inputs (`policy.json`'s `meta`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyMeta {
+    pub representation: ReprSpec,
+    /// The encoder's identity (configuration, weight hashes) at training time.
+    pub identity: serde_json::Value,
+    pub dataset: PathBuf,
+    pub stride: usize,
+}
+
+#[derive(Serialize)]
+pub struct TrainReport {
+    pub policy: PathBuf,
+    pub representation: String,
+    pub repr_dim: usize,
+    pub samples: usize,
+    pub epochs: usize,
+    pub final_loss: Option<f32>,
+    pub losses: Vec<f32>,
+    pub frames_encoded: usize,
+    pub wall_seconds: f64,
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let style = format!("{what} [{{bar:30}}] {{pos}}/{{len}} {{msg}}, {{elapsed}}, eta {{eta}}");
+    ProgressBar::new(len).with_style(ProgressStyle::with_template(&style).expect("valid template"))
+}
+
+/// Trains one BC policy on the dataset seen through `built` (the representation `spec`
+/// describes) into `out`, resuming an interrupted run there.
+pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usize, config: &BcConfig, out: &Path, cache: &Path) -> Result<TrainReport> {
+    let started = Instant::now();
+    let device = Device::flex();
+    let repr = built.representation();
+    let progress = bar(0, "representations");
+    let (trajectories, used) = dataset_trajectories(dataset, &repr, stride, cache, |done, total| {
+        progress.set_length(total as u64);
+        progress.set_position(done as u64);
+    })?;
+    progress.finish_and_clear();
+    if used.frames_encoded > 0 {
+        tracing::info!(frames = used.frames_encoded, cache = ?used.dir, "encoded dataset frames");
+    }
+    let samples = bc_samples(&trajectories, config.horizon)?;
+    let meta = PolicyMeta { representation: spec.clone(), identity: repr.identity(), dataset: dataset.to_owned(), stride };
+    let epochs = bar(config.epochs as u64, "train-bc");
+    epochs.set_message(format!("epochs ({} samples)", samples.len()));
+    let (policy, done): (BcPolicy, TrainProgress) = train_bc(&samples, config, serde_json::to_value(&meta)?, Some(&out.join("train")), &device, |r| {
+        epochs.set_position(r.epoch as u64);
+        epochs.set_message(format!("epochs ({} samples), loss {:.5}", samples.len(), r.loss));
+    })?;
+    epochs.finish_and_clear();
+    policy.save(out)?;
+    Ok(TrainReport {
+        policy: out.to_owned(),
+        representation: repr.name(),
+        repr_dim: repr.dim(),
+        samples: samples.len(),
+        epochs: done.epochs_done,
+        final_loss: done.losses.last().copied(),
+        losses: done.losses,
+        frames_encoded: used.frames_encoded,
+        wall_seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+pub fn train(args: &TrainBcArgs) -> Result<TrainReport> {
+    let spec = ReprSpec::new(&args.repr, &args.encoder)?;
+    let built = spec.build(&Device::flex())?;
+    let report = train_policy(&args.dataset, &spec, &built, args.bc.stride, &args.bc.config(args.seed), &args.out, &args.cache)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: BC on joints + {} ({} floats), {} samples, {} epochs, final loss {:.5}, {:.0} s",
+            report.policy.display(),
+            report.representation,
+            report.repr_dim,
+            report.samples,
+            report.epochs,
+            report.final_loss.unwrap_or(f32::NAN),
+            report.wall_seconds
+        );
+    }
+    Ok(report)
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// Policy folder (made by `asolv train-bc`).
+    #[arg(long, default_value = "out/policy")]
+    pub policy: PathBuf,
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+    /// Rollouts, each from its own random initial state (seeds first-seed, first-seed + 1, ...).
+    #[arg(long, default_value_t = 100)]
+    pub rollouts: usize,
+    /// Seeds of the initial states (kept apart from collection seeds, which are drawn from the
+    /// collection's own generator).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub first_seed: u64,
+    /// Start from TOTO's fixed evaluation states (`init_positions.pickle`) instead of seeds.
+    #[arg(long)]
+    pub init_positions: Option<PathBuf>,
+    /// Threads stepping the environments (default: all cores).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Write a GIF of the first rollout (with slot masks for A-SOLV) here.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+    /// Write the evaluation JSON here (always printed with --json).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+pub struct EvalReport {
+    pub policy: PathBuf,
+    pub representation: String,
+    pub mujoco: &'static str,
+    pub success_rate: f64,
+    pub mean_reward: f64,
+    pub rollouts: Vec<RolloutResult>,
+    pub gif: Option<PathBuf>,
+    pub wall_seconds: f64,
+}
+
+/// `rollouts` starts: seeds from `first_seed`, or the first states of TOTO's
+/// `init_positions.pickle`.
+pub fn starts(rollouts: usize, first_seed: u64, init_positions: Option<&Path>) -> Result<Vec<Start>> {
+    if rollouts == 0 {
+        bail!("--rollouts must be at least 1");
+    }
+    match init_positions {
+        None => Ok(Start::from_seeds(first_seed, rollouts)),
+        Some(path) => {
+            let states = asolv_data::toto::load_init_positions(path)?;
+            if states.len() < rollouts {
+                bail!("{} holds {} initial states, {rollouts} rollouts asked for", path.display(), states.len());
+            }
+            Ok(states.into_iter().take(rollouts).map(|s| Start { seed: None, initial_state: s }).collect())
+        }
+    }
+}
+
+/// Loads a policy and rebuilds the representation it was trained on, refusing an encoder
+/// whose identity (configuration, weights) differs from the recorded one.
+pub fn load_policy(dir: &Path, device: &Device) -> Result<(BcPolicy, PolicyMeta, Built)> {
+    let policy = BcPolicy::load(dir, device)?;
+    let meta: PolicyMeta = serde_json::from_value(policy.meta.clone()).with_context(|| format!("{}: no representation recorded", dir.display()))?;
+    let built = meta.representation.build(device)?;
+    let identity = built.representation().identity();
+    if identity != meta.identity {
+        bail!("{}: the representation rebuilt now differs from the one the policy was trained on\n  now:     {identity}\n  trained: {}", dir.display(), meta.identity);
+    }
+    Ok((policy, meta, built))
+}
+
+/// Rolls a policy out from `starts` with a progress bar.
+pub fn evaluate_policy(policy: &BcPolicy, built: &Built, scene: &str, starts: &[Start], workers: Option<usize>, record_first: bool) -> Result<Evaluation> {
+    let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let progress = bar(0, "eval");
+    progress.set_message(format!("policy queries ({} rollouts)", starts.len()));
+    let config = EvalConfig { workers, record_first };
+    let evaluation = evaluate(policy, &built.representation(), &Scene::parse(scene)?, starts, &config, |round, rounds| {
+        progress.set_length(rounds as u64);
+        progress.set_position(round as u64);
+    })?;
+    progress.finish_and_clear();
+    Ok(evaluation)
+}
+
+pub fn run_eval(args: &EvalArgs) -> Result<EvalReport> {
+    let started = Instant::now();
+    let (policy, _, built) = load_policy(&args.policy, &Device::flex())?;
+    let evaluation = evaluate_policy(&policy, &built, &args.scene, &starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?, args.workers, args.gif.is_some())?;
+    if let Some(path) = &args.gif {
+        write_gif(path, &evaluation)?;
+    }
+    let report = EvalReport {
+        policy: args.policy.clone(),
+        representation: built.representation().name(),
+        mujoco: asolv_sim::mujoco_version(),
+        success_rate: evaluation.success_rate(),
+        mean_reward: evaluation.mean_reward(),
+        rollouts: evaluation.rollouts,
+        gif: args.gif.clone(),
+        wall_seconds: started.elapsed().as_secs_f64(),
+    };
+    let text = serde_json::to_string_pretty(&report)?;
+    if let Some(out) = &args.out {
+        asolv_formats::write_atomic(out, text.as_bytes())?;
+    }
+    if args.json {
+        println!("{text}");
+    } else {
+        println!(
+            "{} on joints + {}: success rate {:.2}, mean final reward {:.1} over {} rollouts ({:.0} s)",
+            report.policy.display(),
+            report.representation,
+            report.success_rate,
+            report.mean_reward,
+            report.rollouts.len(),
+            report.wall_seconds
+        );
+    }
+    Ok(report)
+}
+
+/// The first rollout's frames at its policy queries (every H steps), 10 frames a second.
+pub fn write_gif(path: &Path, evaluation: &Evaluation) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame};
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let tmp = path.with_extension("gif.tmp");
+    let file = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let mut gif = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
+    gif.set_repeat(Repeat::Infinite)?;
+    for f in &evaluation.first_frames {
+        let rgba = image::DynamicImage::ImageRgb8(f.clone()).into_rgba8();
+        gif.encode_frame(Frame::from_parts(rgba, 0, 0, Delay::from_numer_denom_ms(100, 1)))?;
+    }
+    drop(gif);
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}

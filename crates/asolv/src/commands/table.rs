@@ -1,0 +1,235 @@
+//! `asolv bench-table`: the paper's protocol. For each encoder row, A agents (BC policies with
+//! seeds s, s+1, ...) are trained on the same dataset and each is evaluated on the same M
+//! rollouts; the table gives success rate and reward as mean +- std over agents. Every agent's
+//! policy and evaluation are kept under `OUT/agents/ROW/seed_S/`, so a killed run resumes where
+//! it stopped. Reports: `table.md`, `table.csv`, `report.json`, `success_rate.png`,
+//! `reward.png`, and for the first slot-encoder row `rollout.gif` and `masks.png`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::masks::PALETTE;
+use asolv_eval::plot::bar_plot;
+use asolv_eval::table::{AgentResult, Row, csv, markdown};
+use asolv_policy::BcPolicy;
+use clap::Args;
+use serde::Serialize;
+
+use super::encoder_args::{EncoderArgs, ReprSpec};
+use super::policy::{BcArgs, evaluate_policy, starts, train_policy, write_gif};
+
+#[derive(Args, Debug, Clone)]
+pub struct BenchTableArgs {
+    /// Dataset folder (made by `asolv collect`).
+    #[arg(long, default_value = "out/dataset")]
+    pub dataset: PathBuf,
+    /// Comma-separated rows: joints, privileged, asolv-kK (K = 4/6/8) and asolv-kK-what
+    /// (what vectors only); the asolv rows share the encoder options below.
+    #[arg(long, default_value = "joints,asolv-k4")]
+    pub rows: String,
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+    #[command(flatten)]
+    pub bc: BcArgs,
+    /// Agents per row (paper: 5), with seeds first-agent-seed, +1, ...
+    #[arg(long, default_value_t = 5)]
+    pub agents: usize,
+    #[arg(long, default_value_t = 0)]
+    pub first_agent_seed: u64,
+    /// Rollouts per agent (paper: 100), from random initial states with seeds first-seed, ...
+    #[arg(long, default_value_t = 100)]
+    pub rollouts: usize,
+    #[arg(long, default_value_t = 1_000_000)]
+    pub first_seed: u64,
+    /// Start from TOTO's fixed evaluation states instead (`init_positions.pickle`).
+    #[arg(long)]
+    pub init_positions: Option<PathBuf>,
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+    #[arg(long)]
+    pub workers: Option<usize>,
+    #[arg(long, default_value = "out/cache")]
+    pub cache: PathBuf,
+    /// Report folder.
+    #[arg(long, default_value = "out/table")]
+    pub out: PathBuf,
+    /// Print report.json instead of the Markdown table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A row as asked for: its label and representation.
+fn parse_rows(rows: &str, encoder: &EncoderArgs) -> Result<Vec<(String, ReprSpec)>> {
+    let mut out = Vec::new();
+    for name in rows.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        let spec = match name {
+            "joints" | "privileged" => ReprSpec::new(name, encoder)?,
+            _ => {
+                let rest = name.strip_prefix("asolv-k").with_context(|| format!("unknown row {name:?}: joints, privileged, asolv-kK or asolv-kK-what"))?;
+                let (k, what_only) = match rest.strip_suffix("-what") {
+                    Some(k) => (k, true),
+                    None => (rest, false),
+                };
+                let k: usize = k.parse().with_context(|| format!("row {name:?}: K is not a number"))?;
+                ReprSpec::new("asolv", &EncoderArgs { slots: k, what_only, ..encoder.clone() })?
+            }
+        };
+        out.push((name.to_string(), spec));
+    }
+    if out.is_empty() {
+        bail!("no rows in --rows {rows:?}");
+    }
+    Ok(out)
+}
+
+#[derive(Serialize)]
+pub struct TableReport {
+    pub rows: Vec<Row>,
+    /// Each row's encoder identity: configuration and weight hashes, or `random_init`.
+    pub weights: serde_json::Map<String, serde_json::Value>,
+    pub wall_seconds: f64,
+    pub mujoco: &'static str,
+    pub dataset: PathBuf,
+    pub settings: serde_json::Value,
+    /// Initial-state seeds of the rollouts (null entries: TOTO's fixed states).
+    pub rollout_seeds: Vec<Option<u64>>,
+}
+
+pub fn run(args: &BenchTableArgs) -> Result<()> {
+    let report = run_quiet(args)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", markdown(&report.rows));
+        println!("reports in {} ({:.0} s)", args.out.display(), report.wall_seconds);
+    }
+    Ok(())
+}
+
+/// Runs the protocol and writes the reports, printing nothing.
+pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
+    let started = Instant::now();
+    let device = Device::flex();
+    let rows = parse_rows(&args.rows, &args.encoder)?;
+    if args.agents == 0 {
+        bail!("--agents must be at least 1");
+    }
+    let starts = starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut table = Vec::new();
+    let mut weights = serde_json::Map::new();
+    let mut recorded_video = false;
+    for (label, spec) in &rows {
+        let built = spec.build(&device)?;
+        let repr = built.representation();
+        weights.insert(label.clone(), repr.identity());
+        let mut agents = Vec::new();
+        for a in 0..args.agents {
+            let seed = args.first_agent_seed + a as u64;
+            let dir = args.out.join("agents").join(label).join(format!("seed_{seed}"));
+            let eval_path = dir.join("eval.json");
+            let record = !recorded_video && repr.needs_frames() && a == 0;
+            tracing::info!(row = %label, seed, "agent");
+            let train = if dir.join("policy.json").is_file() {
+                None
+            } else {
+                Some(train_policy(&args.dataset, spec, &built, args.bc.stride, &args.bc.config(seed), &dir, &args.cache)?)
+            };
+            let result = match read_eval(&eval_path)? {
+                Some(r) if !record || args.out.join("rollout.gif").is_file() => r,
+                _ => {
+                    let eval_started = Instant::now();
+                    let policy = BcPolicy::load(&dir, &device)?;
+                    let evaluation = evaluate_policy(&policy, &built, &args.scene, &starts, args.workers, record)?;
+                    if record {
+                        write_gif(&args.out.join("rollout.gif"), &evaluation)?;
+                        if let Some(first) = evaluation.first_frames.first() {
+                            first.save(args.out.join("masks.png")).context("writing masks.png")?;
+                        }
+                    }
+                    let r = SavedEval {
+                        success_rate: evaluation.success_rate(),
+                        mean_reward: evaluation.mean_reward(),
+                        eval_seconds: eval_started.elapsed().as_secs_f64(),
+                        train_seconds: train.as_ref().map_or(0.0, |t| t.wall_seconds),
+                        rollouts: evaluation.rollouts,
+                    };
+                    asolv_formats::write_atomic(&eval_path, serde_json::to_string_pretty(&r)?.as_bytes())?;
+                    r
+                }
+            };
+            recorded_video |= record;
+            agents.push(AgentResult { seed, success_rate: result.success_rate, mean_reward: result.mean_reward, train_seconds: result.train_seconds, eval_seconds: result.eval_seconds });
+        }
+        table.push(Row::new(repr.name(), repr.dim(), starts.len(), agents));
+    }
+    let report = TableReport {
+        rows: table,
+        weights,
+        wall_seconds: started.elapsed().as_secs_f64(),
+        mujoco: asolv_sim::mujoco_version(),
+        dataset: args.dataset.clone(),
+        settings: serde_json::json!({
+            "agents": args.agents, "first_agent_seed": args.first_agent_seed, "rollouts": args.rollouts,
+            "first_seed": args.first_seed, "init_positions": args.init_positions, "scene": args.scene,
+            "bc": args.bc.config(args.first_agent_seed), "stride": args.bc.stride,
+        }),
+        rollout_seeds: starts.iter().map(|s| s.seed).collect(),
+    };
+    write_reports(&args.out, &report)?;
+    Ok(report)
+}
+
+/// An agent's evaluation as stored in its folder.
+#[derive(Serialize, serde::Deserialize)]
+struct SavedEval {
+    success_rate: f64,
+    mean_reward: f64,
+    train_seconds: f64,
+    eval_seconds: f64,
+    rollouts: Vec<asolv_eval::RolloutResult>,
+}
+
+fn read_eval(path: &Path) -> Result<Option<SavedEval>> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(path)?;
+    Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: not an evaluation", path.display()))?))
+}
+
+pub fn write_reports(out: &Path, report: &TableReport) -> Result<()> {
+    let rows = &report.rows;
+    let mut md = format!("# A-SOLV evaluation table\n\n{}\n", markdown(rows));
+    md += &format!(
+        "\nSuccess: final reward > 0. Mean ± std over agents (population std); each agent is evaluated on the same {} rollouts. \
+         MuJoCo {}; dataset `{}`; wall time {:.0} s.\n\n## Weights\n\n",
+        rows.first().map_or(0, |r| r.rollouts),
+        report.mujoco,
+        report.dataset.display(),
+        report.wall_seconds
+    );
+    for (row, identity) in &report.weights {
+        md += &format!("- `{row}`: `{}`\n", identity.get("weights").unwrap_or(identity));
+    }
+    md += "\n## Per agent\n\n| Encoder | Seed | Success rate | Reward | Train s | Eval s |\n|---|---:|---:|---:|---:|---:|\n";
+    for r in rows {
+        for a in &r.per_agent {
+            md += &format!("| {} | {} | {:.2} | {:.1} | {:.0} | {:.0} |\n", r.encoder, a.seed, a.success_rate, a.mean_reward, a.train_seconds, a.eval_seconds);
+        }
+    }
+    asolv_formats::write_atomic(&out.join("table.md"), md.as_bytes())?;
+    asolv_formats::write_atomic(&out.join("table.csv"), csv(rows).as_bytes())?;
+    asolv_formats::write_atomic(&out.join("report.json"), serde_json::to_string_pretty(report)?.as_bytes())?;
+    let labels: Vec<String> = rows.iter().map(|r| r.encoder.clone()).collect();
+    let pct = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| 100.0 * f(r)).collect::<Vec<_>>();
+    bar_plot("SUCCESS RATE (%)", &labels, &pct(&|r| r.success_rate_mean), &pct(&|r| r.success_rate_std), 100.0, &PALETTE)
+        .save(out.join("success_rate.png"))
+        .context("writing success_rate.png")?;
+    let rewards: Vec<f64> = rows.iter().map(|r| r.reward_mean).collect();
+    let reward_std: Vec<f64> = rows.iter().map(|r| r.reward_std).collect();
+    bar_plot("FINAL REWARD", &labels, &rewards, &reward_std, 100.0, &PALETTE).save(out.join("reward.png")).context("writing reward.png")?;
+    Ok(())
+}
