@@ -6,7 +6,7 @@
 //! demonstrations). A simulation that goes unstable ends that rollout as a failure, with the
 //! reason recorded; the others continue.
 
-use asolv_policy::BcPolicy;
+use asolv_policy::Policy;
 use asolv_policy::chunk::ChunkPlayer;
 use asolv_sim::{InitialState, PourEnv, Renderer, Scene};
 use image::RgbImage;
@@ -95,7 +95,7 @@ fn play_chunk(r: &mut Running, horizon: usize) {
 
 /// Rolls `policy` out from every start. `progress(round, rounds)` after each policy query.
 pub fn evaluate(
-    policy: &BcPolicy,
+    policy: &dyn Policy,
     repr: &Representation,
     scene: &Scene,
     starts: &[Start],

@@ -22,8 +22,8 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::PolicyError;
-use crate::mlp::{Dropout, Mlp};
+use crate::{Policy, PolicyError};
+use crate::mlp::{Dropout, Mlp, WeightInit};
 use crate::norm::Stats;
 use crate::samples::Samples;
 
@@ -85,31 +85,7 @@ fn stats_tensors(prefix: &str, s: &Stats, dict: &mut StateDict) {
 
 impl BcPolicy {
     fn build(loader: &mut ParamLoader, config: &BcConfig, in_dim: usize) -> Mlp {
-        Mlp::build(loader, in_dim, config.hidden, 7 * config.horizon)
-    }
-
-    pub fn in_dim(&self) -> usize {
-        self.inp.dim()
-    }
-
-    pub fn horizon(&self) -> usize {
-        self.config.horizon
-    }
-
-    /// Actions for a batch of observations: (B, in_dim) -> (B, H, 7) flattened.
-    pub fn predict(&self, observations: &[f32]) -> Result<Vec<f32>, PolicyError> {
-        let d = self.in_dim();
-        if observations.len() % d != 0 || observations.is_empty() {
-            return Err(PolicyError::Invalid(format!("{} observation floats is not a batch of {d}-value rows", observations.len())));
-        }
-        if observations.iter().any(|x| !x.is_finite()) {
-            return Err(PolicyError::Invalid("non-finite observation".into()));
-        }
-        let b = observations.len() / d;
-        let x = normalise(observations, &self.inp);
-        let x = Tensor::<2>::from_data(TensorData::new(x, [b, d]), &self.device);
-        let h = self.net.forward::<ChaCha8Rng>(x, None);
-        Ok(denormalise(h, &self.out, &self.device).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 output"))
+        Mlp::build(loader, in_dim, config.hidden, 7 * config.horizon, WeightInit::XavierNormal, 1)
     }
 
     fn state_dict(&self) -> StateDict {
@@ -138,7 +114,12 @@ impl BcPolicy {
     pub fn load(dir: &Path, device: &Device) -> Result<Self, PolicyError> {
         let path = dir.join("policy.json");
         let text = std::fs::read_to_string(&path).map_err(|e| checkpoint_err(&path, e))?;
-        let file: PolicyFile = serde_json::from_str(&text).map_err(|e| PolicyError::Checkpoint { path: path.clone(), reason: e.to_string() })?;
+        Self::load_from(dir, &text, device)
+    }
+
+    pub(crate) fn load_from(dir: &Path, text: &str, device: &Device) -> Result<Self, PolicyError> {
+        let path = dir.join("policy.json");
+        let file: PolicyFile = serde_json::from_str(text).map_err(|e| PolicyError::Checkpoint { path: path.clone(), reason: e.to_string() })?;
         if file.format != FORMAT {
             return Err(PolicyError::Checkpoint { path, reason: format!("format {}, expected {FORMAT}", file.format) });
         }
@@ -167,11 +148,35 @@ impl BcPolicy {
     }
 }
 
+impl Policy for BcPolicy {
+    fn in_dim(&self) -> usize {
+        self.inp.dim()
+    }
+
+    fn horizon(&self) -> usize {
+        self.config.horizon
+    }
+
+    fn meta(&self) -> &serde_json::Value {
+        &self.meta
+    }
+
+    /// Actions for a batch of observations: (B, in_dim) -> (B, H, 7) flattened.
+    fn predict(&self, observations: &[f32]) -> Result<Vec<f32>, PolicyError> {
+        let d = self.in_dim();
+        let x = crate::check_and_normalise(observations, &self.inp)?;
+        let b = observations.len() / d;
+        let x = Tensor::<2>::from_data(TensorData::new(x, [b, d]), &self.device);
+        let h = self.net.forward::<ChaCha8Rng>(x, None);
+        Ok(denormalise(h, &self.out, &self.device).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 output"))
+    }
+}
+
 fn checkpoint_err(path: &Path, e: impl ToString) -> PolicyError {
     PolicyError::Checkpoint { path: path.to_owned(), reason: e.to_string() }
 }
 
-fn normalise(x: &[f32], s: &Stats) -> Vec<f32> {
+pub(crate) fn normalise(x: &[f32], s: &Stats) -> Vec<f32> {
     let d = s.dim();
     x.iter().enumerate().map(|(i, &v)| (v - s.mean[i % d]) / s.std[i % d]).collect()
 }
@@ -226,7 +231,7 @@ pub fn train_bc(
 
     let mut progress = TrainProgress { config: config.clone(), samples: n, epochs_done: 0, losses: vec![] };
     let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
-    let mut net = Mlp::build(&mut ParamLoader::random(config.seed, &ad), in_dim, config.hidden, out_dim);
+    let mut net = BcPolicy::build(&mut ParamLoader::random(config.seed, &ad), config, in_dim);
     if let Some(dir) = checkpoint {
         std::fs::create_dir_all(dir).map_err(|e| checkpoint_err(dir, e))?;
         if let Some(found) = read_progress(dir)? {

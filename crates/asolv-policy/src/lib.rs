@@ -1,17 +1,54 @@
 //! Policies trained offline on `[7 joint angles, representation]` (the paper's Section III):
-//! TOTO's behaviour cloning with H-step action chunks ([`bc`]), on samples built by
-//! [`samples`] and normalised as TOTO does ([`norm`]).
+//! TOTO's behaviour cloning with H-step action chunks ([`bc`]) and implicit Q-learning
+//! ([`iql`]), on samples built by [`samples`] and normalised as TOTO does ([`norm`]).
 
 pub mod bc;
 pub mod chunk;
+pub mod iql;
 pub mod mlp;
 pub mod norm;
 pub mod samples;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
 
 pub use bc::{BcConfig, BcPolicy, train_bc};
+pub use iql::{IqlConfig, IqlPolicy, iql_transitions, train_iql};
 pub use samples::{Trajectory, bc_samples};
+
+/// What evaluation needs from a trained policy: every `horizon()` steps it maps observations
+/// `[joints, representation]` (B rows) to B chunks of `horizon()` actions (7 values each).
+pub trait Policy {
+    fn in_dim(&self) -> usize;
+    fn horizon(&self) -> usize;
+    /// What the policy was trained on, as its trainer recorded it.
+    fn meta(&self) -> &serde_json::Value;
+    fn predict(&self, observations: &[f32]) -> Result<Vec<f32>, PolicyError>;
+}
+
+/// Loads a BC or IQL policy folder (`policy.json` says which).
+pub fn load_policy(dir: &Path, device: &Device) -> Result<Box<dyn Policy>, PolicyError> {
+    let path = dir.join("policy.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| PolicyError::Checkpoint { path: path.clone(), reason: e.to_string() })?;
+    if IqlPolicy::is_format(&text) {
+        Ok(Box::new(IqlPolicy::load(dir, &text, device)?))
+    } else {
+        Ok(Box::new(BcPolicy::load_from(dir, &text, device)?))
+    }
+}
+
+/// Checks a batch of observation rows and standardises it with the training statistics.
+fn check_and_normalise(observations: &[f32], stats: &norm::Stats) -> Result<Vec<f32>, PolicyError> {
+    let d = stats.dim();
+    if observations.is_empty() || observations.len() % d != 0 {
+        return Err(PolicyError::Invalid(format!("{} observation floats is not a batch of {d}-value rows", observations.len())));
+    }
+    if observations.iter().any(|x| !x.is_finite()) {
+        return Err(PolicyError::Invalid("non-finite observation".into()));
+    }
+    Ok(bc::normalise(observations, stats))
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {

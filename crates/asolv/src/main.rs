@@ -29,6 +29,8 @@ enum Command {
     Render(commands::render::RenderArgs),
     /// Train TOTO's behaviour cloning on [joints, representation] from a dataset folder.
     TrainBc(commands::policy::TrainBcArgs),
+    /// Train implicit Q-learning (d3rlpy's defaults) on all trajectories of a dataset folder.
+    TrainIql(commands::policy::TrainIqlArgs),
     /// Roll a trained policy out from random (or TOTO's fixed) initial states.
     Eval(commands::policy::EvalArgs),
     /// The paper's protocol: A agents per encoder row x M rollouts -> table, JSON, CSV, plots.
@@ -56,7 +58,8 @@ fn main() -> std::process::ExitCode {
         Command::SimCheck(args) => commands::render::run_sim_check(&args),
         Command::Collect(args) => commands::collect::run(&args),
         Command::ExportToto(args) => commands::collect::run_export(&args),
-        Command::TrainBc(args) => commands::policy::train(&args).map(|_| ()),
+        Command::TrainBc(args) => commands::policy::run_train_bc(&args),
+        Command::TrainIql(args) => commands::policy::run_train_iql(&args),
         Command::Eval(args) => commands::policy::run_eval(&args).map(|_| ()),
         Command::BenchTable(args) => commands::table::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),

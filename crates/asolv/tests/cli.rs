@@ -75,7 +75,7 @@ fn encode_reports_undecodable_images_by_name() {
 
 #[test]
 fn every_subcommand_has_help() {
-    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim"] {
+    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim", "export-toto", "train-bc", "eval", "bench-table"] {
         let o = asolv(&[sub, "--help"]);
         assert!(o.status.success() && !o.stdout.is_empty(), "{sub} --help");
     }
@@ -103,4 +103,60 @@ fn render_writes_a_png_of_the_task_camera() {
     }
     let bad = asolv(&["render", "--scene", "toto:/nonexistent"]);
     assert!(!bad.status.success());
+}
+
+/// collect -> bench-table (joints and a random demo-sized A-SOLV, 2 agents x 2 rollouts) ->
+/// the reports; a second run resumes from the agents' folders; `eval` of a stored policy agrees
+/// with the table's evaluation.
+#[test]
+fn bench_table_writes_the_reports_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, out) = (dir.path().join("data"), dir.path().join("table"));
+    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "2", "--failures", "1", "--max-noise", "8"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = || {
+        asolv(&[
+            "bench-table", "--dataset", data.to_str().unwrap(), "--rows", "joints,asolv-k4", "--random-init", "0",
+            "--backbone", "demo", "--image-size", "112x112", "--stride", "100", "--epochs", "1", "--hidden", "64",
+            "--agents", "2", "--rollouts", "2", "--cache", dir.path().join("cache").to_str().unwrap(),
+            "--out", out.to_str().unwrap(), "--json",
+        ])
+    };
+    let o = table();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("--json prints report.json");
+    let rows = report["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!((rows[0]["encoder"].as_str(), rows[0]["repr_dim"].as_u64()), (Some("joints-only"), Some(0)));
+    assert_eq!((rows[1]["encoder"].as_str(), rows[1]["repr_dim"].as_u64()), (Some("asolv-k4"), Some(912)));
+    for r in rows {
+        for key in ["agents", "rollouts", "success_rate_mean", "success_rate_std", "reward_mean", "reward_std"] {
+            assert!(r[key].is_number(), "{key}");
+        }
+        assert_eq!((r["agents"].as_u64(), r["rollouts"].as_u64()), (Some(2), Some(2)));
+    }
+    assert_eq!(report["weights"]["asolv-k4"]["weights"]["random_init"], 0);
+    assert!(report["wall_seconds"].is_number());
+    for f in ["table.md", "table.csv", "report.json", "success_rate.png", "reward.png", "rollout.gif", "masks.png"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(md.contains("| asolv-k4 | 912 | 2 x 2 |"), "{md}");
+
+    // Resumed: the agents' policies are reused, the table is the same.
+    let policy = out.join("agents/asolv-k4/seed_1/policy.safetensors");
+    let before = std::fs::metadata(&policy).unwrap().modified().unwrap();
+    let again = table();
+    assert!(again.status.success());
+    let report2: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
+    assert_eq!(report2["rows"], report["rows"]);
+    assert_eq!(std::fs::metadata(&policy).unwrap().modified().unwrap(), before);
+
+    // `eval` of one stored agent reproduces its row entry.
+    let o = asolv(&["eval", "--policy", out.join("agents/joints/seed_0").to_str().unwrap(), "--rollouts", "2", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(e["success_rate"], rows[0]["per_agent"][0]["success_rate"]);
+    assert_eq!(e["mean_reward"], rows[0]["per_agent"][0]["mean_reward"]);
+    assert_eq!(e["rollouts"].as_array().unwrap().len(), 2);
 }

@@ -16,7 +16,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::encoder_args::EncoderArgs;
-use super::policy::BcArgs;
+use super::policy::{BcArgs, ChunkArgs, IqlArgs};
 use super::table::{self, BenchTableArgs};
 
 #[derive(Args, Debug)]
@@ -62,12 +62,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         what_only: false,
         where_scale: None,
     };
-    let bc = BcArgs { stride: 10, horizon: 10, hidden: 2048, dropout: 0.1, lr: 1e-3, batch_size: 128, epochs: args.epochs };
+    let bc = BcArgs { hidden: 2048, dropout: 0.1, lr: 1e-3, batch_size: 128, epochs: args.epochs };
     let table_args = BenchTableArgs {
         dataset,
         rows: "joints,privileged,asolv-k4".into(),
         encoder,
+        algo: "bc".into(),
+        chunk: ChunkArgs { stride: 10, horizon: 10 },
         bc,
+        iql: IqlArgs::defaults(),
         agents: args.agents,
         first_agent_seed: 0,
         rollouts: args.rollouts,

@@ -8,8 +8,7 @@ use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
 use asolv_eval::cache::dataset_trajectories;
 use asolv_eval::rollout::{EvalConfig, Evaluation, RolloutResult, Start, evaluate};
-use asolv_policy::bc::TrainProgress;
-use asolv_policy::{BcConfig, BcPolicy, bc_samples, train_bc};
+use asolv_policy::{BcConfig, IqlConfig, Policy, bc_samples, iql_transitions, train_bc, train_iql};
 use asolv_sim::Scene;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -17,8 +16,9 @@ use serde::{Deserialize, Serialize};
 
 use super::encoder_args::{Built, EncoderArgs, ReprSpec};
 
+/// What `train-bc` and `train-iql` share: the data, the representation, the chunks.
 #[derive(Args, Debug, Clone)]
-pub struct TrainBcArgs {
+pub struct TrainCommon {
     /// Dataset folder (made by `asolv collect`).
     #[arg(long, default_value = "out/dataset")]
     pub dataset: PathBuf,
@@ -29,7 +29,7 @@ pub struct TrainBcArgs {
     #[command(flatten)]
     pub encoder: EncoderArgs,
     #[command(flatten)]
-    pub bc: BcArgs,
+    pub chunk: ChunkArgs,
     /// Seed of the initialisation, shuffling and dropout (one agent per seed).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -43,15 +43,113 @@ pub struct TrainBcArgs {
     pub json: bool,
 }
 
-/// TOTO's BC settings (DESIGN §7 defaults) and the observation stride.
 #[derive(Args, Debug, Clone)]
-pub struct BcArgs {
-    /// Observe every N-th step: training windows start there (1 = TOTO's every step; the
-    /// policy queries every H steps, so N = H keeps exactly the query steps).
+pub struct TrainBcArgs {
+    #[command(flatten)]
+    pub common: TrainCommon,
+    #[command(flatten)]
+    pub bc: BcArgs,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct TrainIqlArgs {
+    #[command(flatten)]
+    pub common: TrainCommon,
+    #[command(flatten)]
+    pub iql: IqlArgs,
+}
+
+/// Observation stride and action chunks.
+#[derive(Args, Debug, Clone)]
+pub struct ChunkArgs {
+    /// Observe every N-th step: training samples start there (1 = TOTO's every step; the
+    /// policy queries every H steps, so N = H keeps exactly the query steps; IQL needs N | H).
     #[arg(long, default_value_t = 1)]
     pub stride: usize,
+    /// Actions per chunk H (a policy query every H steps).
     #[arg(long, default_value_t = 10)]
     pub horizon: usize,
+}
+
+/// IQL's settings (d3rlpy's defaults, DESIGN §7).
+#[derive(Args, Debug, Clone)]
+pub struct IqlArgs {
+    #[arg(long, default_value_t = 256)]
+    pub iql_hidden: usize,
+    #[arg(long, default_value_t = 3e-4)]
+    pub actor_lr: f64,
+    #[arg(long, default_value_t = 3e-4)]
+    pub critic_lr: f64,
+    #[arg(long, default_value_t = 256)]
+    pub iql_batch_size: usize,
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f32,
+    #[arg(long, default_value_t = 0.005)]
+    pub tau: f32,
+    #[arg(long, default_value_t = 0.7)]
+    pub expectile: f32,
+    /// Inverse temperature of the advantage weights.
+    #[arg(long, default_value_t = 3.0)]
+    pub beta: f32,
+    #[arg(long, default_value_t = 100.0)]
+    pub max_weight: f32,
+    /// Gradient steps.
+    #[arg(long, default_value_t = 100_000)]
+    pub iql_steps: usize,
+    /// Steps between checkpoints (the resume granularity).
+    #[arg(long, default_value_t = 5_000)]
+    pub checkpoint_every: usize,
+}
+
+impl IqlArgs {
+    /// The command-line defaults.
+    pub fn defaults() -> Self {
+        #[derive(clap::Parser)]
+        struct Only {
+            #[command(flatten)]
+            iql: IqlArgs,
+        }
+        <Only as clap::Parser>::parse_from(["asolv"]).iql
+    }
+
+    pub fn config(&self, horizon: usize, seed: u64) -> IqlConfig {
+        IqlConfig {
+            horizon,
+            hidden: self.iql_hidden,
+            actor_lr: self.actor_lr,
+            critic_lr: self.critic_lr,
+            batch_size: self.iql_batch_size,
+            gamma: self.gamma,
+            tau: self.tau,
+            expectile: self.expectile,
+            beta: self.beta,
+            max_weight: self.max_weight,
+            steps: self.iql_steps,
+            checkpoint_every: self.checkpoint_every,
+            seed,
+        }
+    }
+}
+
+/// A training algorithm with its settings.
+#[derive(Debug, Clone)]
+pub enum Algo {
+    Bc(BcConfig),
+    Iql(IqlConfig),
+}
+
+impl Algo {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Algo::Bc(_) => "bc",
+            Algo::Iql(_) => "iql",
+        }
+    }
+}
+
+/// TOTO's BC settings (DESIGN §7 defaults).
+#[derive(Args, Debug, Clone)]
+pub struct BcArgs {
     #[arg(long, default_value_t = 2048)]
     pub hidden: usize,
     #[arg(long, default_value_t = 0.1)]
@@ -65,9 +163,9 @@ pub struct BcArgs {
 }
 
 impl BcArgs {
-    pub fn config(&self, seed: u64) -> BcConfig {
+    pub fn config(&self, horizon: usize, seed: u64) -> BcConfig {
         BcConfig {
-            horizon: self.horizon,
+            horizon,
             hidden: self.hidden,
             dropout: self.dropout,
             lr: self.lr,
@@ -93,10 +191,12 @@ pub struct TrainReport {
     pub policy: PathBuf,
     pub representation: String,
     pub repr_dim: usize,
+    pub algo: &'static str,
     pub samples: usize,
-    pub epochs: usize,
-    pub final_loss: Option<f32>,
-    pub losses: Vec<f32>,
+    /// Epochs (BC) or gradient steps (IQL) done.
+    pub trained: usize,
+    /// Final loss (BC: MSE; IQL: [value, Q, actor]).
+    pub final_loss: serde_json::Value,
     pub frames_encoded: usize,
     pub wall_seconds: f64,
 }
@@ -106,9 +206,9 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     ProgressBar::new(len).with_style(ProgressStyle::with_template(&style).expect("valid template"))
 }
 
-/// Trains one BC policy on the dataset seen through `built` (the representation `spec`
+/// Trains one policy on the dataset seen through `built` (the representation `spec`
 /// describes) into `out`, resuming an interrupted run there.
-pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usize, config: &BcConfig, out: &Path, cache: &Path) -> Result<TrainReport> {
+pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usize, algo: &Algo, out: &Path, cache: &Path) -> Result<TrainReport> {
     let started = Instant::now();
     let device = Device::flex();
     let repr = built.representation();
@@ -121,48 +221,78 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
     if used.frames_encoded > 0 {
         tracing::info!(frames = used.frames_encoded, cache = ?used.dir, "encoded dataset frames");
     }
-    let samples = bc_samples(&trajectories, config.horizon)?;
-    let meta = PolicyMeta { representation: spec.clone(), identity: repr.identity(), dataset: dataset.to_owned(), stride };
-    let epochs = bar(config.epochs as u64, "train-bc");
-    epochs.set_message(format!("epochs ({} samples)", samples.len()));
-    let (policy, done): (BcPolicy, TrainProgress) = train_bc(&samples, config, serde_json::to_value(&meta)?, Some(&out.join("train")), &device, |r| {
-        epochs.set_position(r.epoch as u64);
-        epochs.set_message(format!("epochs ({} samples), loss {:.5}", samples.len(), r.loss));
-    })?;
-    epochs.finish_and_clear();
-    policy.save(out)?;
+    let meta = serde_json::to_value(PolicyMeta { representation: spec.clone(), identity: repr.identity(), dataset: dataset.to_owned(), stride })?;
+    let checkpoint = out.join("train");
+    let (samples, trained, final_loss) = match algo {
+        Algo::Bc(config) => {
+            let samples = bc_samples(&trajectories, config.horizon)?;
+            let epochs = bar(config.epochs as u64, "train-bc");
+            epochs.set_message(format!("epochs ({} samples)", samples.len()));
+            let (policy, done) = train_bc(&samples, config, meta, Some(&checkpoint), &device, |r| {
+                epochs.set_position(r.epoch as u64);
+                epochs.set_message(format!("epochs ({} samples), loss {:.5}", samples.len(), r.loss));
+            })?;
+            epochs.finish_and_clear();
+            policy.save(out)?;
+            (samples.len(), done.epochs_done, serde_json::json!(done.losses.last()))
+        }
+        Algo::Iql(config) => {
+            let data = iql_transitions(&trajectories, config.horizon)?;
+            let steps = bar(config.steps as u64, "train-iql");
+            steps.set_message(format!("steps ({} transitions)", data.len()));
+            let (policy, done) = train_iql(&data, config, meta, Some(&checkpoint), &device, |p| {
+                steps.set_position(p.steps_done as u64);
+                if let Some([v, q, a]) = p.losses.last() {
+                    steps.set_message(format!("steps ({} transitions), losses V {v:.4} Q {q:.4} actor {a:.2}", data.len()));
+                }
+            })?;
+            steps.finish_and_clear();
+            policy.save(out)?;
+            (data.len(), done.steps_done, serde_json::json!(done.losses.last()))
+        }
+    };
     Ok(TrainReport {
         policy: out.to_owned(),
         representation: repr.name(),
         repr_dim: repr.dim(),
-        samples: samples.len(),
-        epochs: done.epochs_done,
-        final_loss: done.losses.last().copied(),
-        losses: done.losses,
+        algo: algo.name(),
+        samples,
+        trained,
+        final_loss,
         frames_encoded: used.frames_encoded,
         wall_seconds: started.elapsed().as_secs_f64(),
     })
 }
 
-pub fn train(args: &TrainBcArgs) -> Result<TrainReport> {
-    let spec = ReprSpec::new(&args.repr, &args.encoder)?;
+fn train(common: &TrainCommon, algo: &Algo) -> Result<TrainReport> {
+    let spec = ReprSpec::new(&common.repr, &common.encoder)?;
     let built = spec.build(&Device::flex())?;
-    let report = train_policy(&args.dataset, &spec, &built, args.bc.stride, &args.bc.config(args.seed), &args.out, &args.cache)?;
-    if args.json {
+    let report = train_policy(&common.dataset, &spec, &built, common.chunk.stride, algo, &common.out, &common.cache)?;
+    if common.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "{}: BC on joints + {} ({} floats), {} samples, {} epochs, final loss {:.5}, {:.0} s",
+            "{}: {} on joints + {} ({} floats), {} samples, {} {}, final loss {}, {:.0} s",
             report.policy.display(),
+            report.algo,
             report.representation,
             report.repr_dim,
             report.samples,
-            report.epochs,
-            report.final_loss.unwrap_or(f32::NAN),
+            report.trained,
+            if matches!(algo, Algo::Bc(_)) { "epochs" } else { "steps" },
+            report.final_loss,
             report.wall_seconds
         );
     }
     Ok(report)
+}
+
+pub fn run_train_bc(args: &TrainBcArgs) -> Result<()> {
+    train(&args.common, &Algo::Bc(args.bc.config(args.common.chunk.horizon, args.common.seed))).map(|_| ())
+}
+
+pub fn run_train_iql(args: &TrainIqlArgs) -> Result<()> {
+    train(&args.common, &Algo::Iql(args.iql.config(args.common.chunk.horizon, args.common.seed))).map(|_| ())
 }
 
 #[derive(Args, Debug, Clone)]
@@ -227,9 +357,9 @@ pub fn starts(rollouts: usize, first_seed: u64, init_positions: Option<&Path>) -
 
 /// Loads a policy and rebuilds the representation it was trained on, refusing an encoder
 /// whose identity (configuration, weights) differs from the recorded one.
-pub fn load_policy(dir: &Path, device: &Device) -> Result<(BcPolicy, PolicyMeta, Built)> {
-    let policy = BcPolicy::load(dir, device)?;
-    let meta: PolicyMeta = serde_json::from_value(policy.meta.clone()).with_context(|| format!("{}: no representation recorded", dir.display()))?;
+pub fn load_policy(dir: &Path, device: &Device) -> Result<(Box<dyn Policy>, PolicyMeta, Built)> {
+    let policy = asolv_policy::load_policy(dir, device)?;
+    let meta: PolicyMeta = serde_json::from_value(policy.meta().clone()).with_context(|| format!("{}: no representation recorded", dir.display()))?;
     let built = meta.representation.build(device)?;
     let identity = built.representation().identity();
     if identity != meta.identity {
@@ -239,7 +369,7 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<(BcPolicy, PolicyMeta,
 }
 
 /// Rolls a policy out from `starts` with a progress bar.
-pub fn evaluate_policy(policy: &BcPolicy, built: &Built, scene: &str, starts: &[Start], workers: Option<usize>, record_first: bool) -> Result<Evaluation> {
+pub fn evaluate_policy(policy: &dyn Policy, built: &Built, scene: &str, starts: &[Start], workers: Option<usize>, record_first: bool) -> Result<Evaluation> {
     let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let progress = bar(0, "eval");
     progress.set_message(format!("policy queries ({} rollouts)", starts.len()));
@@ -255,7 +385,7 @@ pub fn evaluate_policy(policy: &BcPolicy, built: &Built, scene: &str, starts: &[
 pub fn run_eval(args: &EvalArgs) -> Result<EvalReport> {
     let started = Instant::now();
     let (policy, _, built) = load_policy(&args.policy, &Device::flex())?;
-    let evaluation = evaluate_policy(&policy, &built, &args.scene, &starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?, args.workers, args.gif.is_some())?;
+    let evaluation = evaluate_policy(policy.as_ref(), &built, &args.scene, &starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?, args.workers, args.gif.is_some())?;
     if let Some(path) = &args.gif {
         write_gif(path, &evaluation)?;
     }

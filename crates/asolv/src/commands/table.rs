@@ -13,12 +13,11 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::PALETTE;
 use asolv_eval::plot::bar_plot;
 use asolv_eval::table::{AgentResult, Row, csv, markdown};
-use asolv_policy::BcPolicy;
 use clap::Args;
 use serde::Serialize;
 
 use super::encoder_args::{EncoderArgs, ReprSpec};
-use super::policy::{BcArgs, evaluate_policy, starts, train_policy, write_gif};
+use super::policy::{Algo, BcArgs, ChunkArgs, IqlArgs, evaluate_policy, starts, train_policy, write_gif};
 
 #[derive(Args, Debug, Clone)]
 pub struct BenchTableArgs {
@@ -31,8 +30,15 @@ pub struct BenchTableArgs {
     pub rows: String,
     #[command(flatten)]
     pub encoder: EncoderArgs,
+    /// Policy learning: bc (TOTO's behaviour cloning) or iql (implicit Q-learning).
+    #[arg(long, default_value = "bc")]
+    pub algo: String,
+    #[command(flatten)]
+    pub chunk: ChunkArgs,
     #[command(flatten)]
     pub bc: BcArgs,
+    #[command(flatten)]
+    pub iql: IqlArgs,
     /// Agents per row (paper: 5), with seeds first-agent-seed, +1, ...
     #[arg(long, default_value_t = 5)]
     pub agents: usize,
@@ -116,6 +122,12 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
     if args.agents == 0 {
         bail!("--agents must be at least 1");
     }
+    let algo = |seed: u64| match args.algo.as_str() {
+        "bc" => Ok(Algo::Bc(args.bc.config(args.chunk.horizon, seed))),
+        "iql" => Ok(Algo::Iql(args.iql.config(args.chunk.horizon, seed))),
+        other => bail!("unknown --algo {other:?}: bc or iql"),
+    };
+    algo(0)?;
     let starts = starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut table = Vec::new();
@@ -135,14 +147,14 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
             let train = if dir.join("policy.json").is_file() {
                 None
             } else {
-                Some(train_policy(&args.dataset, spec, &built, args.bc.stride, &args.bc.config(seed), &dir, &args.cache)?)
+                Some(train_policy(&args.dataset, spec, &built, args.chunk.stride, &algo(seed)?, &dir, &args.cache)?)
             };
             let result = match read_eval(&eval_path)? {
                 Some(r) if !record || args.out.join("rollout.gif").is_file() => r,
                 _ => {
                     let eval_started = Instant::now();
-                    let policy = BcPolicy::load(&dir, &device)?;
-                    let evaluation = evaluate_policy(&policy, &built, &args.scene, &starts, args.workers, record)?;
+                    let policy = asolv_policy::load_policy(&dir, &device)?;
+                    let evaluation = evaluate_policy(policy.as_ref(), &built, &args.scene, &starts, args.workers, record)?;
                     if record {
                         write_gif(&args.out.join("rollout.gif"), &evaluation)?;
                         if let Some(first) = evaluation.first_frames.first() {
@@ -174,7 +186,8 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
         settings: serde_json::json!({
             "agents": args.agents, "first_agent_seed": args.first_agent_seed, "rollouts": args.rollouts,
             "first_seed": args.first_seed, "init_positions": args.init_positions, "scene": args.scene,
-            "bc": args.bc.config(args.first_agent_seed), "stride": args.bc.stride,
+            "algo": args.algo, "stride": args.chunk.stride, "horizon": args.chunk.horizon,
+            "training": match algo(args.first_agent_seed)? { Algo::Bc(c) => serde_json::to_value(c)?, Algo::Iql(c) => serde_json::to_value(c)? },
         }),
         rollout_seeds: starts.iter().map(|s| s.seed).collect(),
     };
