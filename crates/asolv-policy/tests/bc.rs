@@ -2,6 +2,7 @@
 //! to the same weights, and its checkpoints round-trip and refuse damaged files.
 
 use asolv_policy::bc::{BcConfig, BcPolicy, train_bc};
+use asolv_policy::Policy;
 use asolv_policy::samples::{Trajectory, bc_samples};
 use burn::tensor::Device;
 
