@@ -114,7 +114,7 @@ fn bench_table_writes_the_reports_and_resumes() {
     let (data, out) = (dir.path().join("data"), dir.path().join("table"));
     let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "2", "--failures", "1", "--max-noise", "8"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let table = || {
+    let table_in = |out: &Path| {
         asolv(&[
             "bench-table", "--dataset", data.to_str().unwrap(), "--rows", "joints,asolv-k4", "--random-init", "0",
             "--backbone", "demo", "--image-size", "112x112", "--stride", "100", "--epochs", "1", "--hidden", "64",
@@ -122,6 +122,7 @@ fn bench_table_writes_the_reports_and_resumes() {
             "--out", out.to_str().unwrap(), "--json",
         ])
     };
+    let table = || table_in(&out);
     let o = table();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("--json prints report.json");
@@ -151,6 +152,20 @@ fn bench_table_writes_the_reports_and_resumes() {
     let report2: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
     assert_eq!(report2["rows"], report["rows"]);
     assert_eq!(std::fs::metadata(&policy).unwrap().modified().unwrap(), before);
+
+    // The same seeds in another folder give the same table (timings aside).
+    let other = table_in(&dir.path().join("other"));
+    assert!(other.status.success());
+    let without_timings = |v: &serde_json::Value| {
+        let mut rows = v["rows"].clone();
+        for r in rows.as_array_mut().unwrap() {
+            for a in r["per_agent"].as_array_mut().unwrap() {
+                a.as_object_mut().unwrap().retain(|k, _| !k.ends_with("_seconds"));
+            }
+        }
+        rows
+    };
+    assert_eq!(without_timings(&serde_json::from_slice(&other.stdout).unwrap()), without_timings(&report));
 
     // `eval` of one stored agent reproduces its row entry.
     let o = asolv(&["eval", "--policy", out.join("agents/joints/seed_0").to_str().unwrap(), "--rollouts", "2", "--json"]);
