@@ -163,12 +163,9 @@ impl Policy for BcPolicy {
 
     /// Actions for a batch of observations: (B, in_dim) -> (B, H, 7) flattened.
     fn predict(&self, observations: &[f32]) -> Result<Vec<f32>, PolicyError> {
-        let d = self.in_dim();
-        let x = crate::check_and_normalise(observations, &self.inp)?;
-        let b = observations.len() / d;
-        let x = Tensor::<2>::from_data(TensorData::new(x, [b, d]), &self.device);
+        let x = crate::observation_batch(observations, &self.inp, &self.device)?;
         let h = self.net.forward::<ChaCha8Rng>(x, None);
-        Ok(denormalise(h, &self.out, &self.device).into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 output"))
+        Ok(crate::floats(denormalise(h, &self.out, &self.device)))
     }
 }
 

@@ -387,7 +387,7 @@ impl IqlPolicy {
             dict.insert(format!("actor.{name}"), HostTensor::f32(shape, v));
         }
         let ls = self.actor.log_std.val();
-        dict.insert("actor.log_std", HostTensor::f32(ls.dims().to_vec(), ls.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32")));
+        dict.insert("actor.log_std", HostTensor::f32(ls.dims().to_vec(), crate::floats(ls)));
         dict.insert("inp_mean", HostTensor::f32(vec![self.inp.dim()], self.inp.mean.clone()));
         dict.insert("inp_std", HostTensor::f32(vec![self.inp.dim()], self.inp.std.clone()));
         dict
@@ -439,11 +439,7 @@ impl Policy for IqlPolicy {
 
     /// The actor's mean chunk, `tanh(mu(s))`.
     fn predict(&self, observations: &[f32]) -> Result<Vec<f32>, PolicyError> {
-        let d = self.in_dim();
-        let x = crate::check_and_normalise(observations, &self.inp)?;
-        let b = observations.len() / d;
-        let x = Tensor::<2>::from_data(TensorData::new(x, [b, d]), &self.device);
-        let (mean, _) = self.actor.forward(x);
-        Ok(mean.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 output"))
+        let (mean, _) = self.actor.forward(crate::observation_batch(observations, &self.inp, &self.device)?);
+        Ok(crate::floats(mean))
     }
 }

@@ -38,8 +38,9 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<Box<dyn Policy>, Polic
     }
 }
 
-/// Checks a batch of observation rows and standardises it with the training statistics.
-fn check_and_normalise(observations: &[f32], stats: &norm::Stats) -> Result<Vec<f32>, PolicyError> {
+/// Checks a batch of observation rows and standardises it with the training statistics:
+/// (B, in_dim) on `device`.
+fn observation_batch(observations: &[f32], stats: &norm::Stats, device: &Device) -> Result<burn::tensor::Tensor<2>, PolicyError> {
     let d = stats.dim();
     if observations.is_empty() || observations.len() % d != 0 {
         return Err(PolicyError::Invalid(format!("{} observation floats is not a batch of {d}-value rows", observations.len())));
@@ -47,7 +48,13 @@ fn check_and_normalise(observations: &[f32], stats: &norm::Stats) -> Result<Vec<
     if observations.iter().any(|x| !x.is_finite()) {
         return Err(PolicyError::Invalid("non-finite observation".into()));
     }
-    Ok(bc::normalise(observations, stats))
+    let data = burn::tensor::TensorData::new(bc::normalise(observations, stats), [observations.len() / d, d]);
+    Ok(burn::tensor::Tensor::from_data(data, device))
+}
+
+/// A tensor's values, row-major.
+fn floats<const D: usize>(t: burn::tensor::Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor")
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -16,7 +16,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::encoder_args::EncoderArgs;
-use super::policy::{BcArgs, ChunkArgs, IqlArgs};
+use super::policy::{BcArgs, ChunkArgs, IqlArgs, RolloutArgs};
 use super::table::{self, BenchTableArgs};
 
 #[derive(Args, Debug)]
@@ -73,11 +73,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         iql: IqlArgs::defaults(),
         agents: args.agents,
         first_agent_seed: 0,
-        rollouts: args.rollouts,
-        first_seed: 1_000_000,
-        init_positions: None,
-        scene: "asolv".into(),
-        workers: None,
+        rollout: RolloutArgs { scene: "asolv".into(), rollouts: args.rollouts, first_seed: 1_000_000, init_positions: None, workers: None },
         cache: args.out.join("cache"),
         out: args.out.clone(),
         json: false,

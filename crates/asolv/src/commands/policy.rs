@@ -300,9 +300,25 @@ pub struct EvalArgs {
     /// Policy folder (made by `asolv train-bc`).
     #[arg(long, default_value = "out/policy")]
     pub policy: PathBuf,
+    #[command(flatten)]
+    pub rollout: RolloutArgs,
+    /// Write a GIF of the first rollout (with slot masks for A-SOLV) here.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+    /// Write the evaluation JSON here (always printed with --json).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Where and how policies are rolled out.
+#[derive(Args, Debug, Clone)]
+pub struct RolloutArgs {
     #[arg(long, default_value = "asolv")]
     pub scene: String,
-    /// Rollouts, each from its own random initial state (seeds first-seed, first-seed + 1, ...).
+    /// Rollouts (per agent), each from its own random initial state (seeds first-seed,
+    /// first-seed + 1, ...; paper: 100).
     #[arg(long, default_value_t = 100)]
     pub rollouts: usize,
     /// Seeds of the initial states (kept apart from collection seeds, which are drawn from the
@@ -315,14 +331,26 @@ pub struct EvalArgs {
     /// Threads stepping the environments (default: all cores).
     #[arg(long)]
     pub workers: Option<usize>,
-    /// Write a GIF of the first rollout (with slot masks for A-SOLV) here.
-    #[arg(long)]
-    pub gif: Option<PathBuf>,
-    /// Write the evaluation JSON here (always printed with --json).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    #[arg(long)]
-    pub json: bool,
+}
+
+impl RolloutArgs {
+    /// The starts: seeds from `first_seed`, or the first states of TOTO's
+    /// `init_positions.pickle`.
+    pub fn starts(&self) -> Result<Vec<Start>> {
+        if self.rollouts == 0 {
+            bail!("--rollouts must be at least 1");
+        }
+        match &self.init_positions {
+            None => Ok(Start::from_seeds(self.first_seed, self.rollouts)),
+            Some(path) => {
+                let states = asolv_data::toto::load_init_positions(path)?;
+                if states.len() < self.rollouts {
+                    bail!("{} holds {} initial states, {} rollouts asked for", path.display(), states.len(), self.rollouts);
+                }
+                Ok(states.into_iter().take(self.rollouts).map(|s| Start { seed: None, initial_state: s }).collect())
+            }
+        }
+    }
 }
 
 #[derive(Serialize)]
@@ -335,24 +363,6 @@ pub struct EvalReport {
     pub rollouts: Vec<RolloutResult>,
     pub gif: Option<PathBuf>,
     pub wall_seconds: f64,
-}
-
-/// `rollouts` starts: seeds from `first_seed`, or the first states of TOTO's
-/// `init_positions.pickle`.
-pub fn starts(rollouts: usize, first_seed: u64, init_positions: Option<&Path>) -> Result<Vec<Start>> {
-    if rollouts == 0 {
-        bail!("--rollouts must be at least 1");
-    }
-    match init_positions {
-        None => Ok(Start::from_seeds(first_seed, rollouts)),
-        Some(path) => {
-            let states = asolv_data::toto::load_init_positions(path)?;
-            if states.len() < rollouts {
-                bail!("{} holds {} initial states, {rollouts} rollouts asked for", path.display(), states.len());
-            }
-            Ok(states.into_iter().take(rollouts).map(|s| Start { seed: None, initial_state: s }).collect())
-        }
-    }
 }
 
 /// Loads a policy and rebuilds the representation it was trained on, refusing an encoder
@@ -369,12 +379,12 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<(Box<dyn Policy>, Poli
 }
 
 /// Rolls a policy out from `starts` with a progress bar.
-pub fn evaluate_policy(policy: &dyn Policy, built: &Built, scene: &str, starts: &[Start], workers: Option<usize>, record_first: bool) -> Result<Evaluation> {
-    let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+pub fn evaluate_policy(policy: &dyn Policy, built: &Built, rollout: &RolloutArgs, starts: &[Start], record_first: bool) -> Result<Evaluation> {
+    let workers = rollout.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let progress = bar(0, "eval");
     progress.set_message(format!("policy queries ({} rollouts)", starts.len()));
     let config = EvalConfig { workers, record_first };
-    let evaluation = evaluate(policy, &built.representation(), &Scene::parse(scene)?, starts, &config, |round, rounds| {
+    let evaluation = evaluate(policy, &built.representation(), &Scene::parse(&rollout.scene)?, starts, &config, |round, rounds| {
         progress.set_length(rounds as u64);
         progress.set_position(round as u64);
     })?;
@@ -385,7 +395,7 @@ pub fn evaluate_policy(policy: &dyn Policy, built: &Built, scene: &str, starts: 
 pub fn run_eval(args: &EvalArgs) -> Result<EvalReport> {
     let started = Instant::now();
     let (policy, _, built) = load_policy(&args.policy, &Device::flex())?;
-    let evaluation = evaluate_policy(policy.as_ref(), &built, &args.scene, &starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?, args.workers, args.gif.is_some())?;
+    let evaluation = evaluate_policy(policy.as_ref(), &built, &args.rollout, &args.rollout.starts()?, args.gif.is_some())?;
     if let Some(path) = &args.gif {
         write_gif(path, &evaluation)?;
     }

@@ -17,7 +17,7 @@ use clap::Args;
 use serde::Serialize;
 
 use super::encoder_args::{EncoderArgs, ReprSpec};
-use super::policy::{Algo, BcArgs, ChunkArgs, IqlArgs, evaluate_policy, starts, train_policy, write_gif};
+use super::policy::{Algo, BcArgs, ChunkArgs, IqlArgs, RolloutArgs, evaluate_policy, train_policy, write_gif};
 
 #[derive(Args, Debug, Clone)]
 pub struct BenchTableArgs {
@@ -44,18 +44,8 @@ pub struct BenchTableArgs {
     pub agents: usize,
     #[arg(long, default_value_t = 0)]
     pub first_agent_seed: u64,
-    /// Rollouts per agent (paper: 100), from random initial states with seeds first-seed, ...
-    #[arg(long, default_value_t = 100)]
-    pub rollouts: usize,
-    #[arg(long, default_value_t = 1_000_000)]
-    pub first_seed: u64,
-    /// Start from TOTO's fixed evaluation states instead (`init_positions.pickle`).
-    #[arg(long)]
-    pub init_positions: Option<PathBuf>,
-    #[arg(long, default_value = "asolv")]
-    pub scene: String,
-    #[arg(long)]
-    pub workers: Option<usize>,
+    #[command(flatten)]
+    pub rollout: RolloutArgs,
     #[arg(long, default_value = "out/cache")]
     pub cache: PathBuf,
     /// Report folder.
@@ -128,7 +118,7 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
         other => bail!("unknown --algo {other:?}: bc or iql"),
     };
     algo(0)?;
-    let starts = starts(args.rollouts, args.first_seed, args.init_positions.as_deref())?;
+    let starts = args.rollout.starts()?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut table = Vec::new();
     let mut weights = serde_json::Map::new();
@@ -154,7 +144,7 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
                 _ => {
                     let eval_started = Instant::now();
                     let policy = asolv_policy::load_policy(&dir, &device)?;
-                    let evaluation = evaluate_policy(policy.as_ref(), &built, &args.scene, &starts, args.workers, record)?;
+                    let evaluation = evaluate_policy(policy.as_ref(), &built, &args.rollout, &starts, record)?;
                     if record {
                         write_gif(&args.out.join("rollout.gif"), &evaluation)?;
                         if let Some(first) = evaluation.first_frames.first() {
@@ -184,8 +174,8 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
         mujoco: asolv_sim::mujoco_version(),
         dataset: args.dataset.clone(),
         settings: serde_json::json!({
-            "agents": args.agents, "first_agent_seed": args.first_agent_seed, "rollouts": args.rollouts,
-            "first_seed": args.first_seed, "init_positions": args.init_positions, "scene": args.scene,
+            "agents": args.agents, "first_agent_seed": args.first_agent_seed, "rollouts": args.rollout.rollouts,
+            "first_seed": args.rollout.first_seed, "init_positions": args.rollout.init_positions, "scene": args.rollout.scene,
             "algo": args.algo, "stride": args.chunk.stride, "horizon": args.chunk.horizon,
             "training": match algo(args.first_agent_seed)? { Algo::Bc(c) => serde_json::to_value(c)?, Algo::Iql(c) => serde_json::to_value(c)? },
         }),
