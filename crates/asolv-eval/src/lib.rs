@@ -6,6 +6,7 @@ pub mod cache;
 pub mod plot;
 pub mod repr;
 pub mod rollout;
+pub mod seg;
 pub mod table;
 
 pub use repr::Representation;
