@@ -86,10 +86,27 @@ struct Sphere {
     origin: [f64; 3],
 }
 
+/// What a body belongs to, for ground-truth segmentation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum SceneObject {
+    /// World, floor, table: scenery.
+    Background,
+    Robot,
+    Cup,
+    Container,
+    Spheres,
+}
+
+impl SceneObject {
+    pub const ALL: [SceneObject; 5] = [SceneObject::Background, SceneObject::Robot, SceneObject::Cup, SceneObject::Container, SceneObject::Spheres];
+}
+
 pub struct PourEnv {
     data: MjData<Box<MjModel>>,
     arm_qpos: [usize; 7],
     arm_dof: [usize; 7],
+    /// The first arm joint (its body's kinematic tree is the robot).
+    arm_joint0: usize,
     finger_qpos: [usize; 2],
     tank_body: usize,
     mug_body: usize,
@@ -132,6 +149,7 @@ impl PourEnv {
             return Err(SimError::Invalid(format!("the scene has {} actuators, expected 7 arm servos", model.nu())));
         }
         let env = PourEnv {
+            arm_joint0: arm[0],
             arm_qpos: std::array::from_fn(|i| qposadr(arm[i])),
             arm_dof: std::array::from_fn(|i| dofadr(arm[i])),
             finger_qpos: [qposadr(fingers[0]), qposadr(fingers[1])],
@@ -286,6 +304,29 @@ impl PourEnv {
         self.clear_warnings();
         self.steps = s.steps;
         Ok(())
+    }
+
+    /// The object a body is part of: the spheres, the container, the cup (the mug body and
+    /// everything attached below it), the robot (the rest of the arm's kinematic tree), or
+    /// background.
+    pub fn object_of_body(&self, body: usize) -> SceneObject {
+        let m = self.model();
+        let parent = |b: usize| m.body_parentid()[b] as usize;
+        if self.spheres.iter().any(|s| s.body == body) {
+            return SceneObject::Spheres;
+        }
+        let mut b = body;
+        while b != 0 {
+            if b == self.tank_body {
+                return SceneObject::Container;
+            }
+            if b == self.mug_body {
+                return SceneObject::Cup;
+            }
+            b = parent(b);
+        }
+        let arm_root = m.body_rootid()[m.jnt_bodyid()[self.arm_joint0] as usize];
+        if body != 0 && m.body_rootid()[body] == arm_root { SceneObject::Robot } else { SceneObject::Background }
     }
 
     /// Places a sphere's centre (for tests and tools: e.g. dropping spheres into the container).

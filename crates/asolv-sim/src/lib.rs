@@ -9,7 +9,7 @@ mod mjcf;
 pub mod render;
 pub mod scene;
 
-pub use env::{InitialState, PourEnv, SimState, Step};
+pub use env::{InitialState, PourEnv, SceneObject, SimState, Step};
 pub use render::{Frame, Renderer};
 pub use scene::Scene;
 

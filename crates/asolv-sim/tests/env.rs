@@ -149,3 +149,30 @@ fn rendered_frames_agree_with_ray_cast_object_ids() {
         }
     }
 }
+
+#[test]
+fn bodies_map_to_the_objects_of_the_scene() {
+    use asolv_sim::SceneObject;
+    for (name, mut env) in scenes() {
+        env.reset(4).unwrap();
+        let body = |n: &str| env.model().body(n).unwrap().id;
+        assert_eq!(env.object_of_body(body("water_tank")), SceneObject::Container, "{name}");
+        assert_eq!(env.object_of_body(body("mug_0")), SceneObject::Cup, "{name}");
+        assert_eq!(env.object_of_body(body("panda0_link3")), SceneObject::Robot, "{name}");
+        assert_eq!(env.object_of_body(body("table")), SceneObject::Background, "{name}");
+        assert_eq!(env.object_of_body(0), SceneObject::Background, "{name}");
+        let spheres = (0..env.model().nbody() as usize).filter(|&b| env.object_of_body(b) == SceneObject::Spheres).count();
+        assert_eq!(spheres, 12, "{name}");
+        // Halfway through an expert episode, the camera sees the robot, the cup, the container
+        // and the table.
+        let mut expert = asolv_sim::expert::Expert::plan(&env, &Default::default(), 4).unwrap();
+        for _ in 0..700 {
+            env.step(&expert.act()).unwrap();
+        }
+        let r = asolv_sim::Renderer::task_camera(&env).unwrap();
+        let seen: std::collections::HashSet<SceneObject> = r.object_ids(&mut env).into_iter().flatten().map(|b| env.object_of_body(b)).collect();
+        for o in [SceneObject::Background, SceneObject::Robot, SceneObject::Cup, SceneObject::Container] {
+            assert!(seen.contains(&o), "{name}: {o:?} not seen");
+        }
+    }
+}
