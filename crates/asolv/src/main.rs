@@ -35,6 +35,8 @@ enum Command {
     Eval(commands::policy::EvalArgs),
     /// The paper's protocol: A agents per encoder row x M rollouts -> table, JSON, CSV, plots.
     BenchTable(commands::table::BenchTableArgs),
+    /// Segmentation quality of the slot masks on held-out sim frames (FG-ARI, mIoU).
+    EvalSeg(commands::seg::EvalSegArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
     Bench(commands::bench::BenchArgs),
     /// Benchmark the simulator (env steps/s, ms per frame), beside MuJoCo's Python bindings.
@@ -62,6 +64,7 @@ fn main() -> std::process::ExitCode {
         Command::TrainIql(args) => commands::policy::run_train_iql(&args),
         Command::Eval(args) => commands::policy::run_eval(&args).map(|_| ()),
         Command::BenchTable(args) => commands::table::run(&args),
+        Command::EvalSeg(args) => commands::seg::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };
     match result {

@@ -75,7 +75,7 @@ fn encode_reports_undecodable_images_by_name() {
 
 #[test]
 fn every_subcommand_has_help() {
-    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim", "export-toto", "train-bc", "eval", "bench-table"] {
+    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim", "export-toto", "train-bc", "train-iql", "eval", "bench-table", "eval-seg"] {
         let o = asolv(&[sub, "--help"]);
         assert!(o.status.success() && !o.stdout.is_empty(), "{sub} --help");
     }
@@ -174,4 +174,23 @@ fn bench_table_writes_the_reports_and_resumes() {
     assert_eq!(e["success_rate"], rows[0]["per_agent"][0]["success_rate"]);
     assert_eq!(e["mean_reward"], rows[0]["per_agent"][0]["mean_reward"]);
     assert_eq!(e["rollouts"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn eval_seg_prints_its_scores_and_writes_overlays() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("seg");
+    let o = asolv(&["eval-seg", "--random-init", "0", "--backbone", "demo", "--image-size", "112x112", "--frames", "2", "--out", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((v["frames"].as_u64(), v["encoder"].as_str()), (Some(2), Some("asolv-k4")));
+    for key in ["fg_ari", "miou"] {
+        let x = v[key].as_f64().unwrap();
+        assert!((-1.0..=1.0).contains(&x), "{key} {x}");
+    }
+    assert_eq!(v["weights"]["random_init"], 0);
+    for i in 0..2 {
+        let img = image::open(out.join(format!("frame_{i:03}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (320, 240));
+    }
 }

@@ -7,3 +7,4 @@ pub mod render;
 pub mod encoder_args;
 pub mod policy;
 pub mod table;
+pub mod seg;

@@ -1,0 +1,116 @@
+//! `asolv eval-seg`: how well the merged slot masks segment held-out simulator frames into the
+//! scene's objects (robot, cup, container, spheres; table and floor are background), by FG-ARI
+//! and Hungarian-matched mIoU against the ray-cast ground truth, with mask-overlay PNGs.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::masks::{assign_pixels, overlay};
+use asolv_encoders::Encoder;
+use asolv_eval::repr::render;
+use asolv_eval::seg::{fg_ari, matched_miou};
+use asolv_sim::expert::Expert;
+use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
+use clap::Args;
+use serde::Serialize;
+
+use super::encoder_args::EncoderArgs;
+
+#[derive(Args, Debug)]
+pub struct EvalSegArgs {
+    #[command(flatten)]
+    pub encoder: EncoderArgs,
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+    /// Held-out frames: frame i is step (i * 97) mod 1400 of the clean expert's episode from seed
+    /// first-seed + i (seeds far from the collection's and the evaluation's).
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 3_000_000)]
+    pub first_seed: u64,
+    /// Mask overlays are written here.
+    #[arg(long, default_value = "out/eval-seg")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct FrameScore {
+    seed: u64,
+    step: usize,
+    fg_ari: Option<f64>,
+    miou: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct SegReport {
+    fg_ari: f64,
+    miou: f64,
+    frames: usize,
+    encoder: String,
+    weights: serde_json::Value,
+    per_frame: Vec<FrameScore>,
+}
+
+fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
+    let v: Vec<f64> = xs.flatten().collect();
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+pub fn run(args: &EvalSegArgs) -> Result<()> {
+    let encoder = args.encoder.build(&Device::flex())?;
+    let config = *encoder.config();
+    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+    let mut renderer = Renderer::task_camera(&env)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let background = |t: u32| t == 0;
+    let mut scores = Vec::with_capacity(args.frames);
+    for i in 0..args.frames {
+        let seed = args.first_seed + i as u64;
+        let step = (i * 97) % 1400;
+        env.reset(seed)?;
+        let mut expert = Expert::plan(&env, &Default::default(), seed)?;
+        for _ in 0..step {
+            if env.step(&expert.act())?.done {
+                break;
+            }
+        }
+        let frame = render(&mut renderer, &mut env)?;
+        let truth: Vec<u32> = renderer
+            .object_ids(&mut env)
+            .into_iter()
+            .map(|b| b.map_or(0, |b| SceneObject::ALL.iter().position(|&o| o == env.object_of_body(b)).unwrap_or(0) as u32))
+            .collect();
+        let out = encoder.encode_images(std::slice::from_ref(&frame))?;
+        let masks: Vec<f32> = out.masks.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let pred: Vec<u32> = assign_pixels(&masks, config.head.k, config.slots.grid, frame.width(), frame.height()).into_iter().map(u32::from).collect();
+        overlay(&frame, &masks, config.head.k, config.slots.grid).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
+        scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou: matched_miou(&truth, &pred, background) });
+    }
+    let report = SegReport {
+        fg_ari: mean(scores.iter().map(|s| s.fg_ari)),
+        miou: mean(scores.iter().map(|s| s.miou)),
+        frames: scores.len(),
+        encoder: encoder.name(),
+        weights: encoder.identity()["weights"].clone(),
+        per_frame: scores,
+    };
+    let text = serde_json::to_string_pretty(&report)?;
+    asolv_formats::write_atomic(&args.out.join("eval-seg.json"), text.as_bytes())?;
+    if args.json {
+        println!("{text}");
+    } else {
+        println!(
+            "{} (weights {}): FG-ARI {:.3}, mIoU {:.3} over {} held-out frames; overlays in {}",
+            report.encoder,
+            report.weights,
+            report.fg_ari,
+            report.miou,
+            report.frames,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
