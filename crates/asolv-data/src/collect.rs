@@ -225,7 +225,18 @@ pub fn collect(dir: &Path, config: &CollectConfig, mut progress: impl FnMut(&Dat
             )));
         }
         let (seed, noise) = candidate(config, i);
-        let (initial_state, rec) = record(&mut env, seed, noise, renderer.as_mut().map(|r| (r, config.frame_every)))?;
+        let (initial_state, rec) = match record(&mut env, seed, noise, renderer.as_mut().map(|r| (r, config.frame_every))) {
+            Ok(r) => r,
+            // A noisy plan the arm cannot reach gives no demonstration: the candidate is skipped
+            // (deterministically, so resuming skips it too).
+            Err(DataError::Sim(asolv_sim::SimError::Unreachable(_))) => {
+                index.next_candidate = i + 1;
+                index.save(dir)?;
+                tried += 1;
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let final_reward = *rec.rewards.last().unwrap_or(&0.0);
         let success = final_reward > 0.0;
         let record = EpisodeRecord {

@@ -92,3 +92,14 @@ fn damaged_episode_files_are_errors() {
     std::fs::write(dir.join(&e.dir).join("states.npy"), b"garbage").unwrap();
     assert!(Episode::load(&dir, e).is_err());
 }
+
+#[test]
+fn candidates_whose_noisy_plan_is_out_of_reach_are_skipped_not_fatal() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Noise this large pushes many targets out of the arm's reach.
+    let config = CollectConfig { successes: 1, failures: 1, max_noise: 40.0, max_candidates: 12, ..config() };
+    match collect(&tmp.path().join("d"), &config, |_, _, _| {}) {
+        Ok(done) => assert_eq!((done.index.successes(), done.index.failures()), (1, 1)),
+        Err(e) => assert!(e.to_string().contains("candidates gave"), "{e}"),
+    }
+}

@@ -188,7 +188,7 @@ impl Ik {
                 best = (miss, q);
             }
         }
-        Err(SimError::Invalid(format!("inverse kinematics did not reach {target:?} (off by {:.3} m)", best.0)))
+        Err(SimError::Unreachable(format!("inverse kinematics did not reach {target:?} (off by {:.3} m)", best.0)))
     }
 
     fn descend(&mut self, mut q: [f64; 7], target: [f64; 3], axis: [f64; 3], weight: f64) -> [f64; 7] {

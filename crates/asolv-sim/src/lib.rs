@@ -22,6 +22,9 @@ pub enum SimError {
     Missing(String),
     #[error("the simulation became unstable at t = {time:.3} s: {reason}")]
     Unstable { time: f64, reason: String },
+    /// The scripted expert cannot plan (e.g. noise pushed a target out of the arm's reach).
+    #[error("the expert cannot plan: {0}")]
+    Unreachable(String),
     #[error("rendering failed: {0}")]
     Render(String),
     #[error("{0}")]

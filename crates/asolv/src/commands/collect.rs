@@ -171,7 +171,14 @@ pub fn run_expert(args: &ExpertArgs) -> Result<()> {
                     let mut out = Vec::new();
                     for &seed in seeds.iter().skip(w).step_by(workers) {
                         env.reset(seed)?;
-                        let (reward, len) = run_episode(&mut env, config, seed)?;
+                        // An expert that cannot plan (noise pushed a target out of reach) failed.
+                        let (reward, len) = match run_episode(&mut env, config, seed) {
+                            Err(asolv_sim::SimError::Unreachable(why)) => {
+                                tracing::warn!(seed, "{why}");
+                                (0.0, 0)
+                            }
+                            other => other?,
+                        };
                         out.push((seed, reward, len));
                         bar.inc(1);
                     }
