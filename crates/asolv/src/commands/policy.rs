@@ -297,7 +297,7 @@ pub fn run_train_iql(args: &TrainIqlArgs) -> Result<()> {
 
 #[derive(Args, Debug, Clone)]
 pub struct EvalArgs {
-    /// Policy folder (made by `asolv train-bc`).
+    /// Policy folder (made by `asolv train-bc` or `asolv train-iql`).
     #[arg(long, default_value = "out/policy")]
     pub policy: PathBuf,
     #[command(flatten)]
