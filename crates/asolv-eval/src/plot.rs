@@ -126,6 +126,54 @@ pub fn bar_plot(title: &str, labels: &[String], means: &[f64], stds: &[f64], y_m
     img
 }
 
+/// A loss curve: `values[i]` at x = i + 1, on a log10 y axis when every value is positive
+/// (training losses span decades), linear otherwise.
+pub fn line_plot(title: &str, values: &[f64], x_label: &str) -> RgbImage {
+    let (left, top, plot_w, plot_h) = (80i64, 50i64, 480i64, 260i64);
+    let mut img = RgbImage::from_pixel((left + plot_w + 30) as u32, (top + plot_h + 50) as u32, WHITE);
+    text(&mut img, left, 15, title, 2, BLACK);
+    let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if finite.is_empty() {
+        return img;
+    }
+    let log = finite.iter().all(|&v| v > 0.0);
+    let f = |v: f64| if log { v.log10() } else { v };
+    let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(f(v)), b.max(f(v))));
+    let (lo, hi) = if hi - lo < 1e-12 { (lo - 0.5, hi + 0.5) } else { (lo, hi) };
+    let y_of = |v: f64| top + plot_h - ((f(v) - lo) / (hi - lo) * plot_h as f64).round() as i64;
+    let n = values.len().max(2) as f64;
+    let x_of = |i: usize| left + (i as f64 / (n - 1.0) * plot_w as f64).round() as i64;
+    for k in 0..=4 {
+        let t = lo + (hi - lo) * k as f64 / 4.0;
+        let y = top + plot_h - (plot_h as f64 * k as f64 / 4.0).round() as i64;
+        fill(&mut img, left, y, plot_w, 1, GREY);
+        let label = if log { format!("{:.1e}", 10f64.powf(t)) } else { format!("{t:.3}") };
+        text(&mut img, left - 6 - text_width(&label, 1), y - 3, &label, 1, BLACK);
+    }
+    fill(&mut img, left, top, 1, plot_h + 1, BLACK);
+    fill(&mut img, left, top + plot_h, plot_w, 1, BLACK);
+    let label = format!("{x_label} 1-{}", values.len());
+    text(&mut img, left + (plot_w - text_width(&label, 1)) / 2, top + plot_h + 15, &label, 1, BLACK);
+    let colour = Rgb(LINE);
+    let points: Vec<(i64, i64)> = values.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(i, &v)| (x_of(i), y_of(v))).collect();
+    for w in points.windows(2) {
+        let ((x0, y0), (x1, y1)) = (w[0], w[1]);
+        let steps = (x1 - x0).abs().max((y1 - y0).abs()).max(1);
+        for s in 0..=steps {
+            let x = x0 + (x1 - x0) * s / steps;
+            let y = y0 + (y1 - y0) * s / steps;
+            fill(&mut img, x - 1, y - 1, 3, 3, colour);
+        }
+    }
+    if let [(x, y)] = points[..] {
+        fill(&mut img, x - 2, y - 2, 5, 5, colour);
+    }
+    img
+}
+
+/// The colour of curves.
+pub const LINE: [u8; 3] = [0, 90, 200];
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -138,5 +186,19 @@ mod tests {
         let (first, second) = (70 + 40 + 10, 70 + 40 + 100 + 10);
         assert_eq!(count(first, [255, 0, 0]), 150);
         assert_eq!(count(second, [0, 0, 255]), 300);
+    }
+
+    #[test]
+    fn a_falling_loss_curve_runs_from_the_top_left_to_the_bottom_right() {
+        let img = line_plot("LOSS", &[1.0, 0.1, 0.01], "EPOCH");
+        let rows_at = |x: u32| (0..img.height()).filter(|&y| img.get_pixel(x, y).0 == LINE).collect::<Vec<_>>();
+        // First point at the top of the plot (y = 50), last at the bottom (y = 310); log axis:
+        // the middle point is half-way.
+        assert!(rows_at(80).contains(&50), "{:?}", rows_at(80));
+        assert!(rows_at(80 + 480).contains(&310), "{:?}", rows_at(560));
+        assert!(rows_at(80 + 240).contains(&180), "{:?}", rows_at(320));
+        // Nothing to draw is not an error.
+        let empty = line_plot("LOSS", &[f64::NAN], "EPOCH");
+        assert!(empty.pixels().all(|p| p.0 != LINE));
     }
 }

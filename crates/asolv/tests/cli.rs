@@ -138,7 +138,7 @@ fn bench_table_writes_the_reports_and_resumes() {
     }
     assert_eq!(report["weights"]["asolv-k4"]["weights"]["random_init"], 0);
     assert!(report["wall_seconds"].is_number());
-    for f in ["table.md", "table.csv", "report.json", "success_rate.png", "reward.png", "rollout.gif", "masks.png"] {
+    for f in ["table.md", "table.csv", "report.json", "success_rate.png", "reward.png", "rollout.gif", "masks.png", "agents/joints/seed_0/loss.png"] {
         assert!(out.join(f).is_file(), "{f}");
     }
     let md = std::fs::read_to_string(out.join("table.md")).unwrap();

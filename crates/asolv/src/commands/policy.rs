@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
 use asolv_eval::cache::dataset_trajectories;
+use asolv_eval::plot::line_plot;
 use asolv_eval::rollout::{EvalConfig, Evaluation, RolloutResult, Start, evaluate};
 use asolv_policy::{BcConfig, IqlConfig, Policy, bc_samples, iql_transitions, train_bc, train_iql};
 use asolv_sim::Scene;
@@ -234,6 +235,8 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
             })?;
             epochs.finish_and_clear();
             policy.save(out)?;
+            let curve: Vec<f64> = done.losses.iter().map(|&l| l as f64).collect();
+            line_plot("BC TRAINING LOSS (MSE)", &curve, "EPOCHS").save(out.join("loss.png")).context("writing loss.png")?;
             (samples.len(), done.epochs_done, serde_json::json!(done.losses.last()))
         }
         Algo::Iql(config) => {
@@ -248,6 +251,8 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
             })?;
             steps.finish_and_clear();
             policy.save(out)?;
+            let curve: Vec<f64> = done.losses.iter().map(|l| l[1] as f64).collect();
+            line_plot("IQL Q LOSS", &curve, "BLOCKS OF STEPS").save(out.join("loss.png")).context("writing loss.png")?;
             (data.len(), done.steps_done, serde_json::json!(done.losses.last()))
         }
     };
