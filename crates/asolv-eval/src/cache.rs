@@ -49,9 +49,10 @@ pub fn dataset_trajectories(
     let mut used = CacheUse { dir: None, episodes_read: 0, episodes_computed: 0, frames_encoded: 0 };
     let mut camera = None;
     if let Representation::Encoded(_) = repr {
-        let dir = cache_root.join(cache_key(dataset, repr, stride)?.0);
+        let (name, key) = cache_key(dataset, repr, stride)?;
+        let dir = cache_root.join(name);
         std::fs::create_dir_all(&dir).map_err(|e| EvalError::Invalid(format!("{}: {e}", dir.display())))?;
-        let key = serde_json::to_string_pretty(&cache_key(dataset, repr, stride)?.1).expect("JSON key");
+        let key = serde_json::to_string_pretty(&key).expect("JSON key");
         asolv_formats::write_atomic(&dir.join("key.json"), key.as_bytes())?;
         used.dir = Some(dir);
     }

@@ -22,6 +22,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::checkpoint::{check_stats, checkpoint_err, gather_rows, load_stats, save_optimizer, stats_tensors};
 use crate::{Policy, PolicyError};
 use crate::mlp::{Dropout, Mlp, WeightInit};
 use crate::norm::Stats;
@@ -78,11 +79,6 @@ pub struct TrainProgress {
     pub losses: Vec<f32>,
 }
 
-fn stats_tensors(prefix: &str, s: &Stats, dict: &mut StateDict) {
-    dict.insert(format!("{prefix}_mean"), HostTensor::f32(vec![s.dim()], s.mean.clone()));
-    dict.insert(format!("{prefix}_std"), HostTensor::f32(vec![s.dim()], s.std.clone()));
-}
-
 impl BcPolicy {
     fn build(loader: &mut ParamLoader, config: &BcConfig, in_dim: usize) -> Mlp {
         Mlp::build(loader, in_dim, config.hidden, 7 * config.horizon, WeightInit::XavierNormal, 1)
@@ -134,16 +130,10 @@ impl BcPolicy {
         let out_dim = 7 * config.horizon;
         let mut loader = ParamLoader::from_dict(&dict, device);
         let net = Self::build(&mut loader, &config, in_dim);
-        let stats = |l: &mut ParamLoader, prefix: &str, dim: usize| Stats {
-            mean: l.values(&format!("{prefix}_mean"), &[dim], asolv_encoders::weights::Init::Zeros),
-            std: l.values(&format!("{prefix}_std"), &[dim], asolv_encoders::weights::Init::Ones),
-        };
-        let inp = stats(&mut loader, "inp", in_dim);
-        let out = stats(&mut loader, "out", out_dim);
+        let inp = load_stats(&mut loader, "inp", in_dim);
+        let out = load_stats(&mut loader, "out", out_dim);
         loader.finish().map_err(|error| PolicyError::Load { path: path.to_owned(), error })?;
-        if inp.std.iter().chain(&out.std).any(|&s| s <= 0.0) {
-            return Err(PolicyError::Checkpoint { path: path.to_owned(), reason: "non-positive standard deviation".into() });
-        }
+        check_stats(path, &[&inp, &out])?;
         Ok(BcPolicy { net, inp, out, config, meta, device: device.clone() })
     }
 }
@@ -167,10 +157,6 @@ impl Policy for BcPolicy {
         let h = self.net.forward::<ChaCha8Rng>(x, None);
         Ok(crate::floats(denormalise(h, &self.out, &self.device)))
     }
-}
-
-fn checkpoint_err(path: &Path, e: impl ToString) -> PolicyError {
-    PolicyError::Checkpoint { path: path.to_owned(), reason: e.to_string() }
 }
 
 pub(crate) fn normalise(x: &[f32], s: &Stats) -> Vec<f32> {
@@ -255,8 +241,8 @@ pub fn train_bc(
         let (mut sum, mut count) = (0f64, 0usize);
         for (step, batch) in order.chunks(config.batch_size).enumerate() {
             let b = batch.len();
-            let x: Vec<f32> = batch.iter().flat_map(|&i| &x_all[i * in_dim..(i + 1) * in_dim]).copied().collect();
-            let y: Vec<f32> = batch.iter().flat_map(|&i| &samples.labels[i * out_dim..(i + 1) * out_dim]).copied().collect();
+            let x = gather_rows(&x_all, in_dim, batch);
+            let y = gather_rows(&samples.labels, out_dim, batch);
             let x = Tensor::<2>::from_data(TensorData::new(x, [b, in_dim]), &ad);
             let y = Tensor::<2>::from_data(TensorData::new(y, [b, out_dim]), &ad);
             let h = net.forward(x, Some(Dropout { prob: config.dropout, rng: &mut dropout_rng }));
@@ -296,10 +282,7 @@ fn read_progress(dir: &Path) -> Result<Option<TrainProgress>, PolicyError> {
 fn save_epoch(dir: &Path, policy: &BcPolicy, optim: &ModuleOptimizer, progress: &TrainProgress) -> Result<(), PolicyError> {
     let e = progress.epochs_done - 1;
     policy.save_weights(&epoch_file(dir, e, "safetensors"))?;
-    let optim_path = epoch_file(dir, e, "optim");
-    let tmp = dir.join(format!(".epoch_{e:04}.optim.tmp"));
-    optim.save(&tmp).map_err(|err| checkpoint_err(&tmp, format!("{err:?}")))?;
-    std::fs::rename(&tmp, &optim_path).map_err(|err| checkpoint_err(&optim_path, err))?;
+    save_optimizer(optim, &epoch_file(dir, e, "optim"))?;
     let text = serde_json::to_string_pretty(progress).map_err(|err| PolicyError::Invalid(err.to_string()))?;
     write_atomic(&dir.join("progress.json"), text.as_bytes())?;
     // The previous epoch's files are no longer needed once progress.json points past them.

@@ -32,6 +32,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::bc::normalise;
+use crate::checkpoint::{check_stats, checkpoint_err, gather_rows, load_stats, save_optimizer, stats_tensors};
 use crate::mlp::{Mlp, WeightInit};
 use crate::norm::Stats;
 use crate::samples::Trajectory;
@@ -247,14 +249,6 @@ struct PolicyFile {
     meta: serde_json::Value,
 }
 
-fn ckpt_err(path: &Path, e: impl ToString) -> PolicyError {
-    PolicyError::Checkpoint { path: path.to_owned(), reason: e.to_string() }
-}
-
-fn rows(data: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {
-    idx.iter().flat_map(|&i| &data[i * dim..(i + 1) * dim]).copied().collect()
-}
-
 /// Trains (or resumes, from `checkpoint`) IQL on chunk transitions.
 pub fn train_iql(
     data: &Transitions,
@@ -273,8 +267,7 @@ pub fn train_iql(
     let ad = device.clone().autodiff();
     let (d, a, n) = (data.obs_dim, data.act_dim, data.len());
     let inp = Stats::of(&data.obs, d);
-    let norm = |x: &[f32]| -> Vec<f32> { x.iter().enumerate().map(|(i, v)| (v - inp.mean[i % d]) / inp.std[i % d]).collect() };
-    let (obs, next_obs) = (norm(&data.obs), norm(&data.next_obs));
+    let (obs, next_obs) = (normalise(&data.obs, &inp), normalise(&data.next_obs, &inp));
 
     let mut l = Learner::build(&mut ParamLoader::random(config.seed, &ad), d, a, config.hidden);
     // Targets start as copies of the critics.
@@ -285,13 +278,13 @@ pub fn train_iql(
     let (mut value_opt, _) = adam(config.critic_lr);
     let mut progress = IqlProgress { config: config.clone(), transitions: n, steps_done: 0, losses: vec![] };
     if let Some(dir) = checkpoint {
-        std::fs::create_dir_all(dir).map_err(|e| ckpt_err(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| checkpoint_err(dir, e))?;
         let path = dir.join("progress.json");
         if path.exists() {
-            let text = std::fs::read_to_string(&path).map_err(|e| ckpt_err(&path, e))?;
-            let found: IqlProgress = serde_json::from_str(&text).map_err(|e| ckpt_err(&path, e))?;
+            let text = std::fs::read_to_string(&path).map_err(|e| checkpoint_err(&path, e))?;
+            let found: IqlProgress = serde_json::from_str(&text).map_err(|e| checkpoint_err(&path, e))?;
             if found.config != *config || found.transitions != n {
-                return Err(ckpt_err(dir, "holds a run with other settings or data; use another folder"));
+                return Err(checkpoint_err(dir, "holds a run with other settings or data; use another folder"));
             }
             if found.steps_done > 0 {
                 let dict = StateDict::load(&dir.join("learner.safetensors"))?;
@@ -300,7 +293,7 @@ pub fn train_iql(
                 loader.finish().map_err(|error| PolicyError::Load { path: dir.join("learner.safetensors"), error })?;
                 // Targets are not trained: rebuilt, they must not require gradients.
                 l.targets = Critics { q1: l.targets.q1.soft_update(&l.targets.q1, 0.0), q2: l.targets.q2.soft_update(&l.targets.q2, 0.0) };
-                let load = |o: ModuleOptimizer, name: &str| o.load(dir.join(name)).map_err(|e| ckpt_err(&dir.join(name), format!("{e:?}")));
+                let load = |o: ModuleOptimizer, name: &str| o.load(dir.join(name)).map_err(|e| checkpoint_err(&dir.join(name), format!("{e:?}")));
                 actor_opt = load(actor_opt, "actor.optim")?;
                 critic_opt = load(critic_opt, "critic.optim")?;
                 value_opt = load(value_opt, "value.optim")?;
@@ -320,11 +313,11 @@ pub fn train_iql(
         let steps = end - progress.steps_done;
         for _ in progress.steps_done..end {
             let idx: Vec<usize> = (0..config.batch_size).map(|_| rng.random_range(0..n)).collect();
-            let s = t(rows(&obs, d, &idx), d);
-            let s2 = t(rows(&next_obs, d, &idx), d);
-            let act = t(rows(&data.actions, a, &idx), a);
-            let r = t(rows(&data.rewards, 1, &idx), 1);
-            let done = t(rows(&data.dones, 1, &idx), 1);
+            let s = t(gather_rows(&obs, d, &idx), d);
+            let s2 = t(gather_rows(&next_obs, d, &idx), d);
+            let act = t(gather_rows(&data.actions, a, &idx), a);
+            let r = t(gather_rows(&data.rewards, 1, &idx), 1);
+            let done = t(gather_rows(&data.dones, 1, &idx), 1);
             let sa = cat(s.clone(), act.clone());
             let q_target = l.targets.q1.forward::<ChaCha8Rng>(sa.clone(), None).min_pair(l.targets.q2.forward::<ChaCha8Rng>(sa.clone(), None)).detach();
 
@@ -367,9 +360,7 @@ pub fn train_iql(
         if let Some(dir) = checkpoint {
             safetensors_io::write(&dir.join("learner.safetensors"), &l.state_dict(), HashMap::new())?;
             for (o, name) in [(&actor_opt, "actor.optim"), (&critic_opt, "critic.optim"), (&value_opt, "value.optim")] {
-                let tmp = dir.join(format!(".{name}.tmp"));
-                o.save(&tmp).map_err(|e| ckpt_err(&tmp, format!("{e:?}")))?;
-                std::fs::rename(&tmp, dir.join(name)).map_err(|e| ckpt_err(&dir.join(name), e))?;
+                save_optimizer(o, &dir.join(name))?;
             }
             let text = serde_json::to_string_pretty(&progress).map_err(|e| PolicyError::Invalid(e.to_string()))?;
             write_atomic(&dir.join("progress.json"), text.as_bytes())?;
@@ -388,14 +379,13 @@ impl IqlPolicy {
         }
         let ls = self.actor.log_std.val();
         dict.insert("actor.log_std", HostTensor::f32(ls.dims().to_vec(), crate::floats(ls)));
-        dict.insert("inp_mean", HostTensor::f32(vec![self.inp.dim()], self.inp.mean.clone()));
-        dict.insert("inp_std", HostTensor::f32(vec![self.inp.dim()], self.inp.std.clone()));
+        stats_tensors("inp", &self.inp, &mut dict);
         dict
     }
 
     /// `DIR/policy.safetensors` (the actor and input statistics) + `DIR/policy.json`.
     pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
-        std::fs::create_dir_all(dir).map_err(|e| ckpt_err(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| checkpoint_err(dir, e))?;
         safetensors_io::write(&dir.join("policy.safetensors"), &self.state_dict(), HashMap::from([("format".to_string(), FORMAT.to_string())]))?;
         let file = PolicyFile { format: FORMAT.into(), config: self.config.clone(), in_dim: self.inp.dim(), meta: self.meta.clone() };
         let text = serde_json::to_string_pretty(&file).map_err(|e| PolicyError::Invalid(e.to_string()))?;
@@ -405,17 +395,15 @@ impl IqlPolicy {
     /// Loads from a folder whose `policy.json` says IQL (see [`crate::load_policy`]).
     pub(crate) fn load(dir: &Path, text: &str, device: &Device) -> Result<Self, PolicyError> {
         let json = dir.join("policy.json");
-        let file: PolicyFile = serde_json::from_str(text).map_err(|e| ckpt_err(&json, e))?;
+        let file: PolicyFile = serde_json::from_str(text).map_err(|e| checkpoint_err(&json, e))?;
         let path = dir.join("policy.safetensors");
         let dict = StateDict::load(&path)?;
         let mut l = ParamLoader::from_dict(&dict, device);
         let (d, a) = (file.in_dim, 7 * file.config.horizon);
         let actor = Actor::build(&mut l, d, file.config.hidden, a);
-        let inp = Stats { mean: l.values("inp_mean", &[d], Init::Zeros), std: l.values("inp_std", &[d], Init::Ones) };
+        let inp = load_stats(&mut l, "inp", d);
         l.finish().map_err(|error| PolicyError::Load { path: path.clone(), error })?;
-        if inp.std.iter().any(|&s| s <= 0.0) {
-            return Err(ckpt_err(&path, "non-positive standard deviation"));
-        }
+        check_stats(&path, &[&inp])?;
         Ok(IqlPolicy { actor, inp, config: file.config, meta: file.meta, device: device.clone() })
     }
 

@@ -3,6 +3,7 @@
 //! ([`iql`]), on samples built by [`samples`] and normalised as TOTO does ([`norm`]).
 
 pub mod bc;
+mod checkpoint;
 pub mod chunk;
 pub mod iql;
 pub mod mlp;
