@@ -165,11 +165,9 @@ impl DinoV2 {
         let d = c.embed_dim;
         let p = c.patch_size;
         let n_pos = c.pos_grid * c.pos_grid + 1;
-        let conv = l.values("patch_embed.proj.weight", &[d, 3, p, p], Init::Uniform(1.0 / ((3 * p * p) as f32).sqrt()));
-        // (D, 3*p*p) row-major is the conv weight flattened; burn's Linear wants (in, out).
-        let w: Tensor<2> = Tensor::from_data(TensorData::new(conv, [d, 3 * p * p]), l.device());
-        let bias = l.param("patch_embed.proj.bias", [d], Init::Zeros);
-        let patch_proj = Linear { weight: Param::from_tensor(w.transpose()), bias: Some(bias) };
+        // The patch convolution (D, 3, p, p) is a linear map of flattened (3*p*p) patches.
+        let mut patch_proj = l.linear_stored("patch_embed.proj.weight", &[d, 3, p, p], None, 3 * p * p, d);
+        patch_proj.bias = Some(l.param("patch_embed.proj.bias", [d], Init::Zeros));
         // Present in every DINOv2 checkpoint, used only for masked-image training.
         l.ignore("mask_token");
         DinoV2 {
@@ -221,15 +219,11 @@ impl DinoV2 {
     /// images: (B, 3, H, W), normalised, H and W multiples of the patch size.
     /// keep: optional (B, N') sorted patch indices kept before the blocks (SOLV's token drop).
     pub fn tokens(&self, images: Tensor<4>, keep: Option<Tensor<2, Int>>) -> Tensor<3> {
-        let [b, c, hh, ww] = images.dims();
+        let [b, _, hh, ww] = images.dims();
         let p = self.patch_size;
         let (h, w) = (hh / p, ww / p);
         let d = self.embed_dim;
-        let patches = images
-            .reshape([b, c, h, p, w, p])
-            .permute([0, 2, 4, 1, 3, 5])
-            .reshape([b, h * w, c * p * p]);
-        let x = self.patch_proj.forward(patches);
+        let x = self.patch_proj.forward(patchify(images, p));
         let x = Tensor::cat(vec![self.cls_token.val().expand([b, 1, d]), x], 1) + self.position_embedding(h, w);
         let mut x = match keep {
             None => x,
@@ -259,6 +253,14 @@ impl DinoV2 {
             patch_postnorm: normed.narrow(1, 1, t - 1),
         }
     }
+}
+
+/// Images (B, C, H, W) -> their p x p patches in row-major grid order, each flattened as the
+/// patch convolution sees it (channel, row, column): (B, H/p * W/p, C*p*p).
+pub fn patchify(images: Tensor<4>, p: usize) -> Tensor<3> {
+    let [b, c, hh, ww] = images.dims();
+    let (h, w) = (hh / p, ww / p);
+    images.reshape([b, c, h, p, w, p]).permute([0, 2, 4, 1, 3, 5]).reshape([b, h * w, c * p * p])
 }
 
 /// Renames a Hugging Face `facebook/dinov2-*` state dict (`embeddings.*`, `encoder.layer.*`,

@@ -92,7 +92,12 @@ impl AsolvEncoder {
     /// size is read from the weights; the slot model's from the checkpoint's `args` when present.
     pub fn from_files(backbone: &Path, slots: &Path, head: HeadConfig, device: &Device) -> Result<Self, EncoderError> {
         let dino = from_hf_names(StateDict::load(backbone)?);
-        let backbone_config = DinoV2Config::infer(&dino).map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
+        // asolv's own files carry their configuration; official ones are read off the tensors.
+        let backbone_config = match dino.info.get("backbone_config") {
+            Some(v) => serde_json::from_value(v.clone()).map_err(|e| e.to_string()),
+            None => DinoV2Config::infer(&dino),
+        }
+        .map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
         let solv = StateDict::load(slots)?.strip_prefix("module.");
         let slot_config = match solv.info.get("args") {
             Some(args) => SlotConfig::from_solv_args(args, backbone_config.embed_dim)

@@ -9,6 +9,7 @@ pub mod masks;
 pub mod preprocess;
 pub mod resample;
 pub mod slots;
+pub mod training;
 pub mod weights;
 
 use std::path::PathBuf;
@@ -31,4 +32,8 @@ pub enum EncoderError {
     NonFinite(String),
     #[error("{0}")]
     Config(String),
+    #[error("checkpoint {}: {reason}", path.display())]
+    Checkpoint { path: PathBuf, reason: String },
+    #[error("training diverged at step {step}: loss {loss} (lower the learning rate, or check the data)")]
+    Diverged { step: usize, loss: f32 },
 }

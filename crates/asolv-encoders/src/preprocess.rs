@@ -30,23 +30,28 @@ pub fn load_image(path: &Path) -> Result<RgbImage, EncoderError> {
 /// (B, 3, H, W).
 pub fn to_tensor(images: &[RgbImage], size: (usize, usize), mean: [f32; 3], std: [f32; 3], device: &Device) -> Tensor<4> {
     let (h, w) = size;
-    let mut data = vec![0.0f32; images.len() * 3 * h * w];
-    for (i, img) in images.iter().enumerate() {
-        let resized;
-        let img = if img.dimensions() == (w as u32, h as u32) {
-            img
-        } else {
-            resized = image::imageops::resize(img, w as u32, h as u32, FilterType::Triangle);
-            &resized
-        };
-        for (x, y, px) in img.enumerate_pixels() {
-            for c in 0..3 {
-                let v = px.0[c] as f32 / 255.0;
-                data[((i * 3 + c) * h + y as usize) * w + x as usize] = (v - mean[c]) / std[c];
-            }
+    let data: Vec<f32> = images.iter().flat_map(|img| normalised(img, size, mean, std)).collect();
+    Tensor::from_data(TensorData::new(data, [images.len(), 3, h, w]), device)
+}
+
+/// One image resized to `size` (H, W) and normalised: 3 * H * W floats, channel-major.
+pub fn normalised(img: &RgbImage, size: (usize, usize), mean: [f32; 3], std: [f32; 3]) -> Vec<f32> {
+    let (h, w) = size;
+    let mut data = vec![0.0f32; 3 * h * w];
+    let resized;
+    let img = if img.dimensions() == (w as u32, h as u32) {
+        img
+    } else {
+        resized = image::imageops::resize(img, w as u32, h as u32, FilterType::Triangle);
+        &resized
+    };
+    for (x, y, px) in img.enumerate_pixels() {
+        for c in 0..3 {
+            let v = px.0[c] as f32 / 255.0;
+            data[(c * h + y as usize) * w + x as usize] = (v - mean[c]) / std[c];
         }
     }
-    Tensor::from_data(TensorData::new(data, [images.len(), 3, h, w]), device)
+    data
 }
 
 /// Image files under `inputs`: files as given, folders' PNG/JPEG files in name order.

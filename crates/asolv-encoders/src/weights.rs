@@ -5,12 +5,17 @@
 //! unexpected key, so one error lists them all with shapes; nothing falls back to random values.
 //! The same constructors build randomly initialised models (`ParamLoader::random`), so there is
 //! one code path from names to modules.
+//!
+//! Each parameter's id is derived from its full official name, so ids are the same in every
+//! run (optimizer state saved by one run loads in the next), and the loader records how each
+//! parameter is stored, so a trained module is written back under the same names
+//! ([`export_state_dict`]).
 
 use std::collections::BTreeSet;
 use std::fmt;
 
-use asolv_formats::{HostData, StateDict};
-use burn::module::Param;
+use asolv_formats::{HostData, HostTensor, StateDict};
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
@@ -67,8 +72,20 @@ enum Source<'a> {
     Random(ChaCha8Rng),
 }
 
+/// How one parameter is stored in the weight file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamRecord {
+    pub name: String,
+    pub id: ParamId,
+    /// Shape in the file (e.g. PyTorch's (out, in) for a linear weight).
+    pub shape: Vec<usize>,
+    /// The module holds the transpose of the file's (out, in) matrix (burn's `Linear`).
+    pub transposed: bool,
+}
+
 pub struct ParamLoader<'a> {
     source: Source<'a>,
+    records: Vec<ParamRecord>,
     device: Device,
     prefix: Vec<String>,
     used: BTreeSet<String>,
@@ -89,6 +106,7 @@ impl<'a> ParamLoader<'a> {
     fn new(source: Source<'a>, device: &Device) -> Self {
         ParamLoader {
             source,
+            records: Vec::new(),
             device: device.clone(),
             prefix: Vec::new(),
             used: BTreeSet::new(),
@@ -173,7 +191,18 @@ impl<'a> ParamLoader<'a> {
     }
 
     pub fn param<const D: usize>(&mut self, name: &str, shape: [usize; D], init: Init) -> Param<Tensor<D>> {
-        Param::from_tensor(self.tensor(name, shape, init))
+        let t = self.tensor(name, shape, init);
+        self.register(name, t, shape.to_vec(), false)
+    }
+
+    /// A parameter with the id of its full name, recorded for [`export_state_dict`].
+    fn register<const D: usize>(&mut self, name: &str, t: Tensor<D>, stored: Vec<usize>, transposed: bool) -> Param<Tensor<D>> {
+        let full = self.full_name(name);
+        let id = name_id(&full);
+        self.records.push(ParamRecord { name: full, id, shape: stored, transposed });
+        let mut p = Param::from_tensor(t);
+        p.id = id;
+        p
     }
 
     /// `nn.Linear(d_in, d_out)` stored PyTorch-style as `NAME.weight (out, in)`, `NAME.bias (out)`.
@@ -183,12 +212,23 @@ impl<'a> ParamLoader<'a> {
     }
 
     /// A linear layer whose weight and bias have names of their own (e.g. PyTorch attention's
-    /// `in_proj_weight`). burn's `Linear` keeps `(in, out)`, so the weight is transposed here.
+    /// `in_proj_weight`).
     pub fn linear_from(&mut self, weight: &str, bias: Option<&str>, d_in: usize, d_out: usize) -> Linear {
+        self.linear_stored(weight, &[d_out, d_in], bias, d_in, d_out)
+    }
+
+    /// A linear layer whose weight is stored as `stored`, a shape holding (out, in) row-major
+    /// (e.g. a patch convolution's (out, 3, p, p)). burn's `Linear` keeps (in, out): the weight
+    /// is transposed on the host so that it is contiguous, as it is after an optimizer step,
+    /// and a reloaded model computes exactly what the trained one did.
+    pub fn linear_stored(&mut self, weight: &str, stored: &[usize], bias: Option<&str>, d_in: usize, d_out: usize) -> Linear {
         let bound = 1.0 / (d_in as f32).sqrt();
-        let w: Tensor<2> = self.tensor(weight, [d_out, d_in], Init::Uniform(bound));
-        let b = bias.map(|b| self.param(b, [d_out], Init::Uniform(bound)));
-        Linear { weight: Param::from_tensor(w.transpose()), bias: b }
+        let w = self.values(weight, stored, Init::Uniform(bound));
+        let w_t: Vec<f32> = (0..d_in * d_out).map(|k| w[(k % d_out) * d_in + k / d_out]).collect();
+        let w_t = Tensor::<2>::from_data(TensorData::new(w_t, [d_in, d_out]), &self.device);
+        let weight = self.register(weight, w_t, stored.to_vec(), true);
+        let bias = bias.map(|b| self.param(b, [d_out], Init::Uniform(bound)));
+        Linear { weight, bias }
     }
 
     /// `nn.LayerNorm(dim, eps)`: `weight` and `bias`.
@@ -199,6 +239,11 @@ impl<'a> ParamLoader<'a> {
             ln.beta = Some(l.param("bias", [dim], Init::Zeros));
         });
         ln
+    }
+
+    /// Every parameter built so far, in order, with its name and stored layout.
+    pub fn records(&self) -> &[ParamRecord] {
+        &self.records
     }
 
     /// Reports every problem found, including keys of the dict under `root` that nothing asked for.
@@ -217,6 +262,41 @@ impl<'a> ParamLoader<'a> {
             Err(e)
         }
     }
+}
+
+/// A parameter id derived from its full name (FNV-1a), stable across runs and processes.
+pub fn name_id(name: &str) -> ParamId {
+    let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3));
+    ParamId::from(hash)
+}
+
+/// A module's current parameter values under the names and layouts of `records` (as
+/// [`ParamLoader::records`] gave them when the module was built).
+pub fn export_state_dict<M: Module>(module: &M, records: &[ParamRecord]) -> StateDict {
+    struct Collect(std::collections::HashMap<ParamId, (Vec<usize>, Vec<f32>)>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let t = param.val();
+            let shape = t.dims().to_vec();
+            let values = t.try_into_vec_as::<f32>().unwrap_or_default();
+            self.0.insert(param.id, (shape, values));
+        }
+    }
+    let mut c = Collect(Default::default());
+    module.visit(&mut c);
+    let mut dict = StateDict::default();
+    for r in records {
+        let Some((shape, values)) = c.0.get(&r.id) else { continue };
+        let values = if r.transposed {
+            // The module holds (in, out); the file (out, in).
+            let (d_in, d_out) = (shape[0], shape[1]);
+            (0..d_in * d_out).map(|k| values[(k % d_in) * d_out + k / d_in]).collect()
+        } else {
+            values.clone()
+        };
+        dict.insert(r.name.clone(), HostTensor::f32(r.shape.clone(), values));
+    }
+    dict
 }
 
 /// The names and shapes a model constructor asks for, in order: what a weight file for it

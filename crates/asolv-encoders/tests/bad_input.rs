@@ -19,7 +19,7 @@ fn tiny_backbone() -> DinoV2Config {
 }
 
 fn tiny_slots() -> SlotConfig {
-    SlotConfig { slot_dim: 16, input_dim: 64, decoder_hidden: 32, ..SlotConfig::solv() }
+    SlotConfig { slot_dim: 16, input_dim: 64, decoder_hidden: 32, target_dim: 64, ..SlotConfig::solv() }
 }
 
 /// A state dict with every parameter `build` asks for, filled with small positive values

@@ -180,6 +180,7 @@ fn asolv_head_matches_reference_labels_and_representations() {
             input_dim: features.shape[2],
             context_frames: 0,
             decoder_hidden: 1024,
+            target_dim: features.shape[2],
         };
         let weights = fx.sub("weights.s_bind.");
         let mut l = ParamLoader::from_dict(&weights, &device);

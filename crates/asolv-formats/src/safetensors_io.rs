@@ -9,10 +9,14 @@ use crate::{FormatError, HostData, HostTensor, StateDict, torch::f16_to_f32};
 
 pub fn read(path: &Path) -> Result<StateDict, FormatError> {
     let bytes = std::fs::read(path).map_err(|e| FormatError::io(path, e))?;
-    let (_, meta) = SafeTensors::read_metadata(&bytes)
-        .map_err(|e| FormatError::Safetensors(format!("{}: {e}", path.display())))?;
-    let st = SafeTensors::deserialize(&bytes)
-        .map_err(|e| FormatError::Safetensors(format!("{}: {e}", path.display())))?;
+    read_bytes(&bytes, &path.display().to_string())
+}
+
+/// A safetensors file already in memory (e.g. weights embedded in the binary); `label` names
+/// it in errors.
+pub fn read_bytes(bytes: &[u8], label: &str) -> Result<StateDict, FormatError> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| FormatError::Safetensors(format!("{label}: {e}")))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| FormatError::Safetensors(format!("{label}: {e}")))?;
     let mut out = StateDict::default();
     for (name, view) in st.tensors() {
         out.insert(name.clone(), convert(&name, &view)?);

@@ -16,10 +16,10 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    /// Loads `layer1..layer5` (SOLV's `dec.*`): slot_dim -> hidden x4 -> input_dim + 1.
+    /// Loads `layer1..layer5` (SOLV's `dec.*`): slot_dim -> hidden x4 -> target_dim + 1.
     pub fn load(l: &mut ParamLoader, c: &SlotConfig) -> Self {
         let h = c.decoder_hidden;
-        let dims = [(c.slot_dim, h), (h, h), (h, h), (h, h), (h, c.input_dim + 1)];
+        let dims = [(c.slot_dim, h), (h, h), (h, h), (h, h), (h, c.target_dim + 1)];
         Decoder {
             layers: dims
                 .iter()
@@ -29,7 +29,7 @@ impl Decoder {
         }
     }
 
-    /// slot_maps: (B*S, N, D_slot) -> (B*S, N, D_in + 1)
+    /// slot_maps: (B*S, N, D_slot) -> (B*S, N, D_target + 1)
     pub fn forward(&self, slot_maps: Tensor<3>) -> Tensor<3> {
         let last = self.layers.len() - 1;
         self.layers.iter().enumerate().fold(slot_maps, |x, (i, layer)| {

@@ -25,6 +25,9 @@ pub struct SlotConfig {
     pub context_frames: usize,
     /// Width of the decoder MLP's hidden layers (SOLV: 1024).
     pub decoder_hidden: usize,
+    /// Features per token the decoder reconstructs: the backbone's width for SOLV (frozen
+    /// DINOv2 features), 3 * patch^2 when trained from scratch on pixel patches.
+    pub target_dim: usize,
 }
 
 impl SlotConfig {
@@ -38,7 +41,14 @@ impl SlotConfig {
             input_dim: 768,
             context_frames: 2,
             decoder_hidden: 1024,
+            target_dim: 768,
         }
+    }
+
+    /// SOLV's slot model on another backbone (width `input_dim`, token grid `grid`),
+    /// reconstructing that backbone's features.
+    pub fn for_backbone(input_dim: usize, grid: (usize, usize)) -> Self {
+        SlotConfig { input_dim, grid, target_dim: input_dim, ..Self::solv() }
     }
 
     pub fn tokens(&self) -> usize {
@@ -82,20 +92,31 @@ impl SlotConfig {
             input_dim,
             context_frames: n("N", 2)?,
             decoder_hidden: 1024,
+            target_dim: input_dim,
         })
     }
 }
 
 impl SlotConfig {
-    /// Sizes read off a SOLV state dict that carries no `args` (e.g. safetensors): slots from
+    /// Sizes of a SOLV state dict that carries no `args` (e.g. safetensors): asolv's own files
+    /// carry the whole configuration (`slot_config` metadata); otherwise they are read off the
+    /// tensors: the decoder's widths from `dec.layer1`/`dec.layer5`, slots from
     /// `s_bind.slots`, window from `t_bind.pos_embed_temporal`, the token grid from the file's
     /// `grid` metadata, or SOLV's 24x36 when `abs_grid` has 864 rows.
     pub fn solv_for(dict: &asolv_formats::StateDict, input_dim: usize) -> Result<Self, String> {
+        if let Some(v) = dict.info.get("slot_config") {
+            let c: SlotConfig = serde_json::from_value(v.clone()).map_err(|e| format!("slot_config metadata: {e}"))?;
+            if c.input_dim != input_dim {
+                return Err(format!("slot model expects {}-d features, backbone gives {input_dim}", c.input_dim));
+            }
+            return Ok(c);
+        }
         let shape = |k: &str| dict.get(k).map(|t| t.shape.clone()).ok_or(format!("no {k}: not a SOLV state dict"));
         let slots = shape("s_bind.slots")?;
         let grid_rows = shape("s_bind.abs_grid")?.get(2).copied().unwrap_or(0);
         let window = shape("t_bind.pos_embed_temporal")?.get(1).copied().unwrap_or(5);
         let hidden = shape("dec.layer1.weight")?[0];
+        let target_dim = shape("dec.layer5.weight")?[0].saturating_sub(1);
         let grid = match dict.info.get("grid").and_then(|g| serde_json::from_value::<(usize, usize)>(g.clone()).ok()) {
             Some(g) => g,
             None if grid_rows == 864 => (24, 36),
@@ -105,7 +126,7 @@ impl SlotConfig {
             return Err(format!("grid {grid:?} does not hold abs_grid's {grid_rows} positions"));
         }
         let [_, num_slots, slot_dim] = slots[..] else { return Err(format!("s_bind.slots has shape {slots:?}")) };
-        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden })
+        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim })
     }
 }
 

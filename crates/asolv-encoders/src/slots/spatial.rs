@@ -122,7 +122,8 @@ impl SpatialBinder {
         let n = c.tokens();
         let bound = (6.0 / (s + d) as f32).sqrt(); // xavier_uniform_ on (1, S, D)
         SpatialBinder {
-            abs_grid: l.param("abs_grid", [1, 1, n, 2], Init::Values(abs_grid_values(c.grid.0, c.grid.1))),
+            // SOLV's abs_grid is a parameter with requires_grad=False: saved, never trained.
+            abs_grid: l.param("abs_grid", [1, 1, n, 2], Init::Values(abs_grid_values(c.grid.0, c.grid.1))).set_require_grad(false),
             slots: l.param("slots", [1, s, d], Init::Uniform(bound)),
             s_s: l.param("S_s", [1, s, 1, 2], Init::Normal(0.02)),
             s_p: l.param("S_p", [1, s, 1, 2], Init::Normal(0.02)),
@@ -205,5 +206,31 @@ impl SpatialBinder {
             attn = Some(a);
         }
         SpatialOutput { slots: self.final_layer.forward(slots), attn: attn.expect("at least one pass") }
+    }
+}
+
+#[cfg(test)]
+mod debug_tests {
+    use super::*;
+    use burn::tensor::{Device, Distribution};
+
+    fn sum<const D: usize>(t: Tensor<D>) -> f64 {
+        t.try_into_vec_as::<f32>().unwrap().iter().map(|&x| x as f64).sum()
+    }
+
+    #[test]
+    fn debug_ops() {
+        for dev in [Device::flex(), Device::flex().autodiff()] {
+            let a = Tensor::<4>::from_data(Tensor::<4>::random([2, 3, 1, 12], Distribution::Default, &Device::flex()).into_data(), &dev);
+            let g = Tensor::<4>::from_data(Tensor::<4>::random([1, 1, 12, 2], Distribution::Default, &Device::flex()).into_data(), &dev);
+            for _ in 0..3 {
+                let ge = g.clone().expand([2, 3, 12, 2]);
+                let (p, s) = position_and_spread(a.clone(), ge.clone());
+                let m = a.clone().matmul(ge.clone());
+                let sq = (ge.clone() - p.clone()).powi_scalar(2);
+                let r = relative(g.clone(), p.clone(), s.clone());
+                eprintln!("{} matmul {} sq {} p {} s {} rel {}", dev.is_autodiff(), sum(m), sum(sq), sum(p), sum(s), sum(r));
+            }
+        }
     }
 }

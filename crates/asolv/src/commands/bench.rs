@@ -108,7 +108,7 @@ fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64>
         }
         _ => {
             let grid = (c.height / backbone.patch_size, c.width / backbone.patch_size);
-            let slots = SlotConfig { grid, input_dim: backbone.embed_dim, ..SlotConfig::solv() };
+            let slots = SlotConfig::for_backbone(backbone.embed_dim, grid);
             let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig::default() }, 0, device)?;
             Box::new(move || {
                 enc.forward(images.clone())?.representation.into_data();

@@ -60,7 +60,7 @@ impl EncoderArgs {
                 let backbone = DinoV2Config::named(&self.backbone)
                     .with_context(|| format!("unknown backbone {:?} (vits14, vitb14 or demo)", self.backbone))?;
                 let grid = parse_size(&self.image_size, backbone.patch_size)?;
-                let slots = SlotConfig { input_dim: backbone.embed_dim, grid, ..SlotConfig::solv() };
+                let slots = SlotConfig::for_backbone(backbone.embed_dim, grid);
                 let encoder = AsolvEncoder::random(AsolvConfig { backbone, slots, head }, seed, device)?;
                 tracing::warn!("encoder weights are RANDOM (seed {seed}): its features carry no learned meaning");
                 Ok(encoder)

@@ -1,0 +1,474 @@
+//! SOLV training (DESIGN §3): per sample a 5-frame window, 50% of each frame's tokens dropped
+//! before the ViT blocks, the spatial binder on every frame, the temporal binder, the merger
+//! on the middle frame (skipped at random early in training), the decoder, and MSE against the
+//! middle frame's targets. Adam with linear warm-up and exponential decay, global-norm
+//! gradient clipping.
+//!
+//! Two targets: SOLV's frozen backbone features (pre-training on DINOv2, or fine-tuning from a
+//! SOLV checkpoint), and the middle frame's normalised pixel patches, which train a small
+//! backbone from scratch together with the slot model (asolv's embedded default: no DINOv2 can
+//! be downloaded here, and a pixel target cannot collapse).
+//!
+//! Training is deterministic for a seed: step `s` draws its windows, token subsets and merge
+//! skips from a generator seeded by (seed, s) alone, and seeds the backend's generator (SOLV's
+//! dropout 0.1 in the slot MLP and the temporal transformer) from them too, so a run resumed
+//! from its last checkpoint after a kill ends with exactly the weights of an uninterrupted one.
+//! (The backend's generator is global: nothing else in the process may draw from it meanwhile.) Checkpoints
+//! (`step_NNNNNNN.safetensors` + `.optim` + `progress.json`, the last written last) go to
+//! `DIR/checkpoint` every `checkpoint_every` steps, atomically; the trained model is written as
+//! `DIR/backbone.safetensors` (DINOv2 names) and `DIR/slots.safetensors` (SOLV names), which
+//! [`crate::AsolvEncoder::from_files`] loads.
+//!
+//! Not reproduced: PyTorch's dropout on the temporal transformer's attention weights.
+
+pub mod schedule;
+pub mod videos;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use asolv_formats::{StateDict, safetensors_io, write_atomic};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::EncoderError;
+use crate::dinov2::{DinoV2, DinoV2Config, patchify};
+use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, normalised};
+use crate::slots::SlotConfig;
+use crate::slots::solv::{MergeMode, Solv, reconstruction_loss};
+use crate::weights::{ParamLoader, ParamRecord, export_state_dict};
+use schedule::{clip_global_norm, learning_rate, merge_skip_probability};
+use videos::{VideoSource, Window, sample_windows};
+
+/// What the decoder reconstructs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Target {
+    /// The middle frame's backbone features (all tokens, pre-norm); the backbone is frozen.
+    BackboneFeatures,
+    /// The middle frame's normalised pixel patches (3 * p * p per token); the backbone trains.
+    PixelPatches,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub backbone: DinoV2Config,
+    pub slots: SlotConfig,
+    pub target: Target,
+    pub batch_size: usize,
+    pub epochs: usize,
+    /// Optimizer steps per epoch (the merge-skip schedule counts epochs).
+    pub steps_per_epoch: usize,
+    pub lr: f64,
+    /// Fraction of all steps spent warming up linearly (SOLV: 5%).
+    pub warmup_fraction: f64,
+    /// Global gradient-norm bound (SOLV: 1.0).
+    pub grad_clip: f32,
+    /// Fraction of each frame's tokens kept before the ViT blocks (SOLV: 0.5).
+    pub token_keep: f64,
+    /// The merger's cosine-distance cut (SOLV: 0.12).
+    pub merge_distance: f64,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+}
+
+impl TrainConfig {
+    /// SOLV's YouTube-VIS recipe on DINOv2 ViT-B/14 features at 336x504.
+    pub fn solv(steps_per_epoch: usize) -> Self {
+        TrainConfig {
+            backbone: DinoV2Config::vit_b14(),
+            slots: SlotConfig::solv(),
+            target: Target::BackboneFeatures,
+            batch_size: 48,
+            epochs: 180,
+            steps_per_epoch,
+            lr: 4e-4,
+            warmup_fraction: 0.05,
+            grad_clip: 1.0,
+            token_keep: 0.5,
+            merge_distance: 0.12,
+            seed: 0,
+            checkpoint_every: 500,
+        }
+    }
+
+    /// asolv's embedded default: a 3-block, 128-wide ViT/8 at 96x128 trained from scratch with
+    /// SOLV's slot model (8 slots of 128, so the head still gives 4 x (128 + 100) = 912) on
+    /// pixel patches of simulator videos; sized to train in about half an hour on 2 cores.
+    pub fn sim_default() -> Self {
+        let backbone = DinoV2Config { embed_dim: 128, depth: 3, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() };
+        let slots = SlotConfig {
+            num_slots: 8,
+            slot_dim: 128,
+            iters: 3,
+            grid: (12, 16),
+            input_dim: 128,
+            context_frames: 1,
+            decoder_hidden: 256,
+            target_dim: 3 * 8 * 8,
+        };
+        TrainConfig {
+            backbone,
+            slots,
+            target: Target::PixelPatches,
+            batch_size: 16,
+            epochs: 10,
+            steps_per_epoch: 100,
+            lr: 4e-4,
+            warmup_fraction: 0.05,
+            grad_clip: 1.0,
+            token_keep: 0.5,
+            merge_distance: 0.12,
+            seed: 0,
+            checkpoint_every: 100,
+        }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.epochs * self.steps_per_epoch
+    }
+
+    /// Input (H, W) in pixels.
+    pub fn input_size(&self) -> (usize, usize) {
+        let p = self.backbone.patch_size;
+        (self.slots.grid.0 * p, self.slots.grid.1 * p)
+    }
+
+    fn validate(&self) -> Result<(), EncoderError> {
+        let (b, s) = (&self.backbone, &self.slots);
+        let target_dim = match self.target {
+            Target::BackboneFeatures => b.embed_dim,
+            Target::PixelPatches => 3 * b.patch_size * b.patch_size,
+        };
+        let problem = if s.input_dim != b.embed_dim {
+            Some(format!("slot model expects {}-d features, backbone gives {}", s.input_dim, b.embed_dim))
+        } else if s.target_dim != target_dim {
+            Some(format!("decoder reconstructs {} values per token, the target has {target_dim}", s.target_dim))
+        } else if self.batch_size == 0 || self.steps() == 0 || self.checkpoint_every == 0 {
+            Some("batch size, epochs, steps per epoch and checkpoint interval must be positive".into())
+        } else if !(self.token_keep > 0.0 && self.token_keep <= 1.0) {
+            Some(format!("token keep fraction {} is not in (0, 1]", self.token_keep))
+        } else if s.slot_dim % 8 != 0 {
+            Some(format!("slot width {} is not divisible by the temporal binder's 8 heads", s.slot_dim))
+        } else {
+            None
+        };
+        problem.map_or(Ok(()), |p| Err(EncoderError::Config(p)))
+    }
+}
+
+/// Where a run starts from: random initialisation, or weight files (a DINOv2 backbone for
+/// SOLV pre-training; a SOLV checkpoint to fine-tune, model only, fresh optimizer).
+#[derive(Default)]
+pub struct ModelInit {
+    pub backbone: Option<StateDict>,
+    pub slots: Option<StateDict>,
+}
+
+/// The trained parts: backbone and SOLV's slot model.
+#[derive(Module, Debug)]
+pub struct SlotModel {
+    pub backbone: DinoV2,
+    pub solv: Solv,
+}
+
+/// A model plus how its parameters are named in the weight files.
+pub struct Built {
+    pub model: SlotModel,
+    device: Device,
+    backbone_records: Vec<ParamRecord>,
+    slot_records: Vec<ParamRecord>,
+}
+
+impl Built {
+    /// Builds the model from `init` (random with `config.seed` where a part has no file).
+    pub fn new(config: &TrainConfig, init: &ModelInit, device: &Device) -> Result<Self, EncoderError> {
+        config.validate()?;
+        let load_err = |part: &str, error| EncoderError::Load { path: PathBuf::from(part), error };
+        let mut l = match &init.backbone {
+            Some(d) => ParamLoader::from_dict(d, device),
+            None => ParamLoader::random(config.seed, device),
+        };
+        let backbone = DinoV2::load(&mut l, &config.backbone);
+        let backbone_records = l.records().to_vec();
+        l.finish().map_err(|e| load_err("backbone weights", e))?;
+        let slots = init.slots.as_ref().map(|d| d.clone().strip_prefix("module."));
+        let mut l = match &slots {
+            Some(d) => ParamLoader::from_dict(d, device),
+            None => ParamLoader::random(config.seed.wrapping_add(1), device),
+        };
+        let solv = Solv::load(&mut l, &config.slots);
+        let slot_records = l.records().to_vec();
+        // SOLV checkpoints hold nothing else under `module.`; anything more is reported.
+        l.finish().map_err(|e| load_err("slot weights", e))?;
+        let backbone = match config.target {
+            Target::BackboneFeatures => backbone.no_grad(),
+            Target::PixelPatches => backbone,
+        };
+        Ok(Built { model: SlotModel { backbone, solv }, device: device.clone(), backbone_records, slot_records })
+    }
+
+    /// The backbone under DINOv2's names and the slot model under SOLV's.
+    pub fn state_dicts(&self) -> (StateDict, StateDict) {
+        (export_state_dict(&self.model.backbone, &self.backbone_records), export_state_dict(&self.model.solv, &self.slot_records))
+    }
+
+    /// Every parameter with its file name and layout: the backbone's (DINOv2 names), then the
+    /// slot model's (SOLV names).
+    pub fn records(&self) -> (&[ParamRecord], &[ParamRecord]) {
+        (&self.backbone_records, &self.slot_records)
+    }
+
+    /// Both parts in one dict, `backbone.*` and `slots.*` (training checkpoints).
+    fn combined(&self) -> StateDict {
+        let (b, s) = self.state_dicts();
+        let mut all = StateDict::default();
+        for (prefix, d) in [("backbone.", b), ("slots.", s)] {
+            for (k, v) in d.tensors {
+                all.insert(format!("{prefix}{k}"), v);
+            }
+        }
+        all
+    }
+
+    /// The loss of one batch: (B*F) frames of B windows, the kept token indices (B*F, N'),
+    /// which frames are real (B, F), and which samples skip the merger.
+    pub fn loss(&self, config: &TrainConfig, batch: &Batch) -> Tensor<1> {
+        let device = &self.device;
+        let (b, f) = (batch.present.len() / batch.frames_per_window, batch.frames_per_window);
+        let (h, w) = config.input_size();
+        let images = Tensor::<4>::from_data(TensorData::new(batch.pixels.clone(), [b * f, 3, h, w]), device);
+        let n_keep = batch.keep.len() / (b * f);
+        let keep = Tensor::<2, Int>::from_data(TensorData::new(batch.keep.clone(), [b * f, n_keep]), device);
+        let present = Tensor::<2, Bool>::from_data(TensorData::new(batch.present.clone(), [b, f]), device);
+        let middle = images.clone().reshape([b, f, 3, h, w]).narrow(1, f / 2, 1).reshape([b, 3, h, w]);
+        let target = match config.target {
+            Target::BackboneFeatures => {
+                let t = self.model.backbone.tokens(middle, None);
+                let n = t.dims()[1];
+                t.narrow(1, 1, n - 1).detach()
+            }
+            Target::PixelPatches => patchify(middle, config.backbone.patch_size),
+        };
+        let tokens = self.model.backbone.tokens(images, Some(keep.clone()));
+        let features = tokens.clone().narrow(1, 1, n_keep);
+        let mode = MergeMode::Threshold { distance: config.merge_distance, skip: batch.skip.clone() };
+        let out = self.model.solv.forward(features, keep, present, &mode);
+        reconstruction_loss(out.reconstruction, target)
+    }
+}
+
+/// One training batch on the host.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub frames_per_window: usize,
+    /// (B*F, 3, H, W) normalised pixels, zeros for padding frames.
+    pub pixels: Vec<f32>,
+    /// (B*F, N') sorted kept token indices per frame.
+    pub keep: Vec<i64>,
+    /// (B, F)
+    pub present: Vec<bool>,
+    /// (B): samples whose middle-frame slots are not merged.
+    pub skip: Vec<bool>,
+}
+
+impl Batch {
+    /// Step `step`'s batch, drawn from (seed, step) alone.
+    pub fn draw(source: &dyn VideoSource, config: &TrainConfig, step: usize) -> Result<Self, EncoderError> {
+        let mut rng = step_rng(config.seed, step);
+        let windows = sample_windows(source, config.batch_size, config.slots.context_frames, &mut rng);
+        let skip_p = merge_skip_probability(step / config.steps_per_epoch, config.epochs);
+        let n = config.slots.tokens();
+        let n_keep = ((n as f64 * config.token_keep).floor() as usize).clamp(1, n);
+        let mut keep = Vec::with_capacity(windows.len() * windows[0].len() * n_keep);
+        for _ in 0..windows.len() * windows[0].len() {
+            let mut idx: Vec<i64> = sample(&mut rng, n, n_keep).into_iter().map(|i| i as i64).collect();
+            idx.sort_unstable();
+            keep.extend(idx);
+        }
+        let skip = (0..windows.len()).map(|_| rng.random::<f64>() < skip_p).collect();
+        Self::from_windows(source, config, &windows, keep, skip)
+    }
+
+    fn from_windows(source: &dyn VideoSource, config: &TrainConfig, windows: &[Window], keep: Vec<i64>, skip: Vec<bool>) -> Result<Self, EncoderError> {
+        let size = config.input_size();
+        let per_frame = 3 * size.0 * size.1;
+        let mut pixels = Vec::with_capacity(windows.len() * windows[0].len() * per_frame);
+        let mut present = Vec::new();
+        for w in windows {
+            for slot in w {
+                match slot {
+                    Some((v, t)) => pixels.extend(normalised(&source.frame(*v, *t)?, size, IMAGENET_MEAN, IMAGENET_STD)),
+                    None => pixels.extend(std::iter::repeat_n(0.0, per_frame)),
+                }
+                present.push(slot.is_some());
+            }
+        }
+        Ok(Batch { frames_per_window: windows[0].len(), pixels, keep, present, skip })
+    }
+}
+
+fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(step as u64 + 1);
+    rng
+}
+
+/// `DIR/checkpoint/progress.json`: where a run stands.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainProgress {
+    pub config: TrainConfig,
+    pub data: String,
+    pub steps_done: usize,
+    /// Loss of every finished step.
+    pub losses: Vec<f32>,
+    /// Gradient norm before clipping, every finished step.
+    pub grad_norms: Vec<f32>,
+    /// Training wall time so far (all sessions).
+    pub seconds: f64,
+}
+
+/// What training reports after each step.
+pub struct StepReport {
+    pub step: usize,
+    pub steps: usize,
+    pub loss: f32,
+    pub lr: f64,
+    pub frames_per_second: f64,
+}
+
+/// Trains a slot model on `source` into `dir` (see the module docs). With `resume`, a run
+/// already in `dir` with the same settings and data continues from its last checkpoint;
+/// without it, such a run is an error rather than overwritten.
+pub fn train_slots(
+    source: &dyn VideoSource,
+    config: &TrainConfig,
+    init: &ModelInit,
+    dir: &Path,
+    resume: bool,
+    device: &Device,
+    mut on_step: impl FnMut(&StepReport),
+) -> Result<TrainProgress, EncoderError> {
+    config.validate()?;
+    if source.total_frames() == 0 {
+        return Err(EncoderError::Config("no training frames".into()));
+    }
+    let ad = device.clone().autodiff();
+    let ckpt = dir.join("checkpoint");
+    std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
+    let mut progress = TrainProgress { config: config.clone(), data: source.fingerprint(), steps_done: 0, losses: vec![], grad_norms: vec![], seconds: 0.0 };
+    let mut built = Built::new(config, init, &ad)?;
+    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    if let Some(found) = read_progress(&ckpt)? {
+        if !resume {
+            return Err(checkpoint_err(&ckpt, format!("already holds a run ({} of {} steps); pass --resume to continue it, or use another folder", found.steps_done, found.config.steps())));
+        }
+        if found.config != *config || found.data != progress.data {
+            return Err(checkpoint_err(&ckpt, format!("holds a run with other settings or data ({}); use another folder", found.data)));
+        }
+        if found.steps_done > 0 {
+            let (weights, opt) = (step_file(&ckpt, found.steps_done, "safetensors"), step_file(&ckpt, found.steps_done, "optim"));
+            let all = StateDict::load(&weights)?;
+            let resumed = ModelInit { backbone: Some(all.sub("backbone.")), slots: Some(all.sub("slots.")) };
+            built = Built::new(config, &resumed, &ad)?;
+            optim = optim.load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
+        }
+        progress = found;
+    }
+
+    let total = config.steps();
+    let warmup = ((total as f64 * config.warmup_fraction).round() as usize).max(1);
+    let started = Instant::now();
+    let seconds_before = progress.seconds;
+    for step in progress.steps_done..total {
+        let t0 = Instant::now();
+        let batch = Batch::draw(source, config, step)?;
+        ad.seed(step_rng(config.seed, step).random());
+        let loss = built.loss(config, &batch);
+        let value: f32 = loss.clone().into_scalar();
+        if !value.is_finite() {
+            return Err(EncoderError::Diverged { step, loss: value });
+        }
+        let mut grads = GradientsParams::from_grads(loss.backward(), &built.model);
+        let norm = clip_global_norm(&built.model, &mut grads, config.grad_clip);
+        let lr = learning_rate(config.lr, step, total, warmup);
+        built.model = optim.step(lr, built.model, grads);
+        progress.steps_done = step + 1;
+        progress.losses.push(value);
+        progress.grad_norms.push(norm);
+        progress.seconds = seconds_before + started.elapsed().as_secs_f64();
+        if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == total {
+            save_checkpoint(&ckpt, &built, &optim, &progress)?;
+        }
+        let frames = (config.batch_size * config.slots.window()) as f64;
+        on_step(&StepReport { step: step + 1, steps: total, loss: value, lr, frames_per_second: frames / t0.elapsed().as_secs_f64() });
+    }
+    save_model(dir, &built, config)?;
+    Ok(progress)
+}
+
+/// Writes `backbone.safetensors` and `slots.safetensors` with their configurations.
+pub fn save_model(dir: &Path, built: &Built, config: &TrainConfig) -> Result<(), EncoderError> {
+    let (backbone, slots) = built.state_dicts();
+    let meta_b = HashMap::from([
+        ("format".to_string(), "\"asolv-dinov2\"".to_string()),
+        ("backbone_config".to_string(), json(&config.backbone)),
+    ]);
+    let meta_s = HashMap::from([
+        ("format".to_string(), "\"asolv-solv\"".to_string()),
+        ("slot_config".to_string(), json(&config.slots)),
+        ("grid".to_string(), json(&config.slots.grid)),
+        ("target".to_string(), json(&config.target)),
+    ]);
+    safetensors_io::write(&dir.join("backbone.safetensors"), &backbone, meta_b)?;
+    safetensors_io::write(&dir.join("slots.safetensors"), &slots, meta_s)?;
+    Ok(())
+}
+
+/// A configuration as the JSON string safetensors metadata holds.
+fn json<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).unwrap_or_default()
+}
+
+fn checkpoint_err(path: &Path, e: impl ToString) -> EncoderError {
+    EncoderError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() }
+}
+
+fn step_file(dir: &Path, step: usize, ext: &str) -> PathBuf {
+    dir.join(format!("step_{step:07}.{ext}"))
+}
+
+pub fn read_progress(ckpt: &Path) -> Result<Option<TrainProgress>, EncoderError> {
+    let path = ckpt.join("progress.json");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| checkpoint_err(&path, e))?;
+    serde_json::from_str(&text).map(Some).map_err(|e| checkpoint_err(&path, e))
+}
+
+fn save_checkpoint(ckpt: &Path, built: &Built, optim: &ModuleOptimizer, progress: &TrainProgress) -> Result<(), EncoderError> {
+    let step = progress.steps_done;
+    safetensors_io::write(&step_file(ckpt, step, "safetensors"), &built.combined(), HashMap::new())?;
+    let opt = step_file(ckpt, step, "optim");
+    let tmp = ckpt.join(".optim.tmp");
+    optim.save(&tmp).map_err(|e| checkpoint_err(&tmp, format!("{e:?}")))?;
+    std::fs::rename(&tmp, &opt).map_err(|e| checkpoint_err(&opt, e))?;
+    let text = serde_json::to_string(progress).map_err(|e| checkpoint_err(ckpt, e))?;
+    write_atomic(&ckpt.join("progress.json"), text.as_bytes())?;
+    // Older checkpoints are no longer needed once progress.json points past them.
+    for entry in std::fs::read_dir(ckpt).map_err(|e| checkpoint_err(ckpt, e))?.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let older = name.strip_prefix("step_").and_then(|r| r.split('.').next()).and_then(|n| n.parse::<usize>().ok()).is_some_and(|n| n < step);
+        if older {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,206 @@
+//! SOLV training on a tiny configuration: gradients against finite differences, the frozen
+//! backbone, loss decrease, and resume after a kill.
+
+use asolv_encoders::burn::module::Module;
+use asolv_encoders::burn::optim::GradientsParams;
+use asolv_encoders::burn::tensor::{Device, Tensor};
+use asolv_encoders::dinov2::DinoV2Config;
+use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::training::videos::InMemoryVideos;
+use asolv_encoders::training::{Batch, Built, ModelInit, Target, TrainConfig, train_slots};
+use asolv_encoders::weights::ParamRecord;
+use asolv_encoders::{AsolvEncoder, EncoderError};
+use asolv_formats::{HostData, StateDict};
+use image::{Rgb, RgbImage};
+
+/// Training seeds the backend's global generator (dropout): runs must not overlap.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn tiny(target: Target) -> TrainConfig {
+    let backbone = DinoV2Config { embed_dim: 16, depth: 1, num_heads: 2, mlp_ratio: 2, patch_size: 2, pos_grid: 4, ..DinoV2Config::vit_s14() };
+    let slots = SlotConfig {
+        num_slots: 3,
+        slot_dim: 8,
+        iters: 2,
+        grid: (4, 6),
+        input_dim: 16,
+        context_frames: 1,
+        decoder_hidden: 8,
+        target_dim: if target == Target::PixelPatches { 12 } else { 16 },
+    };
+    TrainConfig { backbone, slots, target, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
+}
+
+/// Squares of two colours moving across a grey 8x12 background.
+fn videos() -> InMemoryVideos {
+    let video = |colour: [u8; 3], speed: u32| {
+        (0..7)
+            .map(|t| {
+                let mut img = RgbImage::from_pixel(12, 8, Rgb([120, 120, 120]));
+                for y in 2..6 {
+                    for x in 0..4 {
+                        img.put_pixel((x + speed * t) % 12, y, Rgb(colour));
+                    }
+                }
+                img
+            })
+            .collect()
+    };
+    InMemoryVideos { videos: vec![video([220, 30, 30], 1), video([30, 30, 220], 2)], label: "squares".into() }
+}
+
+fn loss_of(config: &TrainConfig, backbone: &StateDict, slots: &StateDict, batch: &Batch) -> f64 {
+    let init = ModelInit { backbone: Some(backbone.clone()), slots: Some(slots.clone()) };
+    let built = Built::new(config, &init, &Device::flex()).unwrap();
+    built.loss(config, batch).into_scalar::<f32>() as f64
+}
+
+/// The gradient of one parameter, in the file's layout (transposed back for linear weights).
+fn grad_in_file_layout(grads: &GradientsParams, r: &ParamRecord) -> Option<Vec<f32>> {
+    fn get<const D: usize>(g: &GradientsParams, r: &ParamRecord) -> Option<Vec<f32>> {
+        g.get::<D>(r.id).map(|t: Tensor<D>| t.try_into_vec_as::<f32>().unwrap())
+    }
+    let module_rank = if r.transposed { 2 } else { r.shape.len() };
+    let g = match module_rank {
+        1 => get::<1>(grads, r),
+        2 => get::<2>(grads, r),
+        3 => get::<3>(grads, r),
+        4 => get::<4>(grads, r),
+        _ => None,
+    }?;
+    if !r.transposed {
+        return Some(g);
+    }
+    let d_out = r.shape[0];
+    let d_in = g.len() / d_out;
+    // Module (in, out) -> file (out, in).
+    Some((0..g.len()).map(|k| g[(k % d_in) * d_out + k / d_in]).collect())
+}
+
+/// `dict` with `delta * direction` added to tensor `name`.
+fn perturbed(dict: &StateDict, name: &str, direction: &[f32], delta: f32) -> StateDict {
+    let mut d = dict.clone();
+    let t = d.tensors.get_mut(name).unwrap();
+    if let HostData::F32(v) = &mut t.data {
+        for (x, u) in v.iter_mut().zip(direction) {
+            *x += delta * u;
+        }
+    }
+    d
+}
+
+#[test]
+fn every_trainable_gradient_matches_finite_differences() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = tiny(Target::PixelPatches);
+    let source = videos();
+    let mut batch = Batch::draw(&source, &config, 0).unwrap();
+    // The merger's cluster labels are piecewise constant; the gradient is checked without it.
+    batch.skip = vec![true; config.batch_size];
+    let ad = Device::flex().autodiff();
+    let mut built = Built::new(&config, &ModelInit::default(), &ad).unwrap();
+    // Dropout off (the finite differences run without it), every parameter tracked.
+    built.model = built.model.freeze().set_require_grad(true);
+    let grads = GradientsParams::from_grads(built.loss(&config, &batch).backward(), &built.model);
+    let (backbone, slots) = built.state_dicts();
+    let (b_records, s_records) = built.records();
+    let (mut checked, mut strong) = (0, 0);
+    for (r, dict, is_backbone) in b_records.iter().map(|r| (r, &backbone, true)).chain(s_records.iter().map(|r| (r, &slots, false))) {
+        let g = grad_in_file_layout(&grads, r);
+        // SOLV reads the last block's tokens before the final norm.
+        if is_backbone && matches!(r.name.as_str(), "norm.weight" | "norm.bias") {
+            assert!(g.is_none() || g.as_ref().unwrap().iter().all(|&x| x == 0.0), "{} should not affect the loss", r.name);
+            continue;
+        }
+        let g = g.unwrap_or_else(|| panic!("{} got no gradient", r.name));
+        // The loss is f32 (one ulp ~6e-8 at 0.5): steps scale with the tensor so that the
+        // difference is many ulps while curvature stays small (SOLV's S_s starts near 0.02).
+        let values = match &dict.get(&r.name).unwrap().data {
+            HostData::F32(v) => v.clone(),
+            HostData::I64(_) => unreachable!(),
+        };
+        let rms = (values.iter().map(|x| x * x).sum::<f32>() / values.len() as f32).sqrt();
+        let eps = 1e-2 * rms.clamp(0.1, 1.0);
+        let resolution = 1e-7 / eps as f64;
+        // Along the gradient itself (the slope there is |g|) and along the largest entry alone.
+        let norm = g.iter().map(|x| x * x).sum::<f32>().sqrt();
+        let largest = (0..g.len()).max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs())).unwrap();
+        let unit: Vec<f32> = g.iter().map(|x| x / norm.max(1e-12)).collect();
+        let one_hot: Vec<f32> = (0..g.len()).map(|k| f32::from(k == largest)).collect();
+        for (what, direction, slope) in [("gradient direction", unit, norm), ("largest entry", one_hot, g[largest])] {
+            let (plus, minus) = (perturbed(dict, &r.name, &direction, eps), perturbed(dict, &r.name, &direction, -eps));
+            let (lp, lm) = if is_backbone {
+                (loss_of(&config, &plus, &slots, &batch), loss_of(&config, &minus, &slots, &batch))
+            } else {
+                (loss_of(&config, &backbone, &plus, &batch), loss_of(&config, &backbone, &minus, &batch))
+            };
+            let fd = (lp - lm) / (2.0 * eps as f64);
+            let a = slope as f64;
+            assert!((fd - a).abs() <= 0.05 * a.abs().max(fd.abs()) + resolution, "{} along its {what}: autodiff {a:.6}, finite differences {fd:.6}", r.name);
+            checked += 1;
+            strong += usize::from(a.abs() > 20.0 * resolution);
+        }
+    }
+    assert!(checked > 150, "{checked} entries checked");
+    // Most slopes of a freshly initialised model are tiny; these are the decisive ones.
+    assert!(strong >= 30, "only {strong} of {checked} slopes large enough to compare");
+}
+
+#[test]
+fn the_frozen_backbone_gets_no_gradient() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = tiny(Target::BackboneFeatures);
+    let batch = Batch::draw(&videos(), &config, 0).unwrap();
+    let ad = Device::flex().autodiff();
+    let built = Built::new(&config, &ModelInit::default(), &ad).unwrap();
+    let grads = GradientsParams::from_grads(built.loss(&config, &batch).backward(), &built.model);
+    let (b_records, s_records) = built.records();
+    for r in b_records {
+        assert!(grad_in_file_layout(&grads, r).is_none(), "frozen backbone parameter {} has a gradient", r.name);
+    }
+    let untrained: Vec<&str> = s_records.iter().filter(|r| grad_in_file_layout(&grads, r).is_none()).map(|r| r.name.as_str()).collect();
+    assert_eq!(untrained, ["s_bind.abs_grid"], "every slot-model parameter but abs_grid (SOLV: requires_grad=False) trains");
+}
+
+#[test]
+fn loss_decreases_and_a_killed_run_resumes_to_the_same_weights() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = TrainConfig { epochs: 25, steps_per_epoch: 4, ..tiny(Target::PixelPatches) };
+    let source = videos();
+    let device = Device::flex();
+    let whole = tempfile::tempdir().unwrap();
+    let full = train_slots(&source, &config, &ModelInit::default(), whole.path(), false, &device, |_| {}).unwrap();
+    let first: f32 = full.losses[..5].iter().sum::<f32>() / 5.0;
+    let last: f32 = full.losses[95..].iter().sum::<f32>() / 5.0;
+    assert!(last < 0.8 * first, "loss {first} -> {last}");
+
+    let killed = tempfile::tempdir().unwrap();
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train_slots(&source, &config, &ModelInit::default(), killed.path(), false, &device, |s| {
+            assert!(s.step < 7, "killed at step 7");
+        })
+    }));
+    assert!(run.is_err(), "the run was interrupted");
+    let again = train_slots(&source, &config, &ModelInit::default(), killed.path(), false, &device, |_| {});
+    assert!(matches!(again, Err(EncoderError::Checkpoint { .. })), "an existing run is not overwritten without --resume");
+    let resumed = train_slots(&source, &config, &ModelInit::default(), killed.path(), true, &device, |_| {}).unwrap();
+    assert_eq!(resumed.losses, full.losses);
+    for file in ["backbone.safetensors", "slots.safetensors"] {
+        let (a, b) = (StateDict::load(&whole.path().join(file)).unwrap(), StateDict::load(&killed.path().join(file)).unwrap());
+        assert_eq!(a.tensors, b.tensors, "{file} differs after resuming");
+    }
+    let other = TrainConfig { lr: 1e-3, ..config.clone() };
+    let mismatch = train_slots(&source, &other, &ModelInit::default(), killed.path(), true, &device, |_| {});
+    assert!(matches!(mismatch, Err(EncoderError::Checkpoint { .. })));
+
+    // The trained files are an encoder.
+    let head = asolv_encoders::head::HeadConfig { k: 2, ..Default::default() };
+    let encoder = AsolvEncoder::from_files(&whole.path().join("backbone.safetensors"), &whole.path().join("slots.safetensors"), head, &device).unwrap();
+    assert_eq!(encoder.config().slots, config.slots);
+    assert_eq!(encoder.config().backbone, config.backbone);
+}
+
+
+
+
+
