@@ -183,6 +183,14 @@ impl DinoV2 {
         }
     }
 
+    /// The position embedding set to zero and frozen: tokens then carry their content only, and
+    /// positions reach the slot model through its own grid (asolv's from-scratch default).
+    pub fn without_position_embedding(mut self) -> Self {
+        let zeros = self.pos_embed.val().zeros_like();
+        self.pos_embed = Param::initialized(self.pos_embed.id, zeros).set_require_grad(false);
+        self
+    }
+
     pub fn patch_size(&self) -> usize {
         self.patch_size
     }

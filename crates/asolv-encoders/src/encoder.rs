@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use asolv_formats::{StateDict, sha256_file};
+use asolv_formats::{StateDict, sha256_bytes, sha256_file};
 use burn::tensor::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -49,6 +49,8 @@ pub enum WeightSource {
     Files(Vec<WeightsInfo>),
     /// Randomly initialised: for tests and demos only; its features mean nothing.
     RandomInit { seed: u64 },
+    /// asolv's default, trained on simulator videos and embedded in the binary.
+    EmbeddedDefault { backbone_sha256: String, slots_sha256: String },
 }
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
@@ -91,14 +93,34 @@ impl AsolvEncoder {
     /// or Hugging Face names) and a SOLV checkpoint (`torch.save` or safetensors). The backbone
     /// size is read from the weights; the slot model's from the checkpoint's `args` when present.
     pub fn from_files(backbone: &Path, slots: &Path, head: HeadConfig, device: &Device) -> Result<Self, EncoderError> {
-        let dino = from_hf_names(StateDict::load(backbone)?);
+        let weights = WeightSource::Files(vec![
+            WeightsInfo { role: "backbone".into(), path: backbone.to_path_buf(), sha256: sha256_file(backbone)? },
+            WeightsInfo { role: "slots".into(), path: slots.to_path_buf(), sha256: sha256_file(slots)? },
+        ]);
+        let files = (backbone.to_path_buf(), slots.to_path_buf());
+        Self::from_dicts(StateDict::load(backbone)?, StateDict::load(slots)?, head, weights, &files, device)
+    }
+
+    /// asolv's embedded default (see [`crate::default_encoder`]).
+    pub fn embedded_default(head: HeadConfig, device: &Device) -> Result<Self, EncoderError> {
+        use crate::default_encoder::{BACKBONE, SLOTS};
+        let dict = |bytes: &[u8], name: &str| asolv_formats::safetensors_io::read_bytes(bytes, name);
+        let files = (PathBuf::from("<embedded default backbone>"), PathBuf::from("<embedded default slots>"));
+        let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS) };
+        Self::from_dicts(dict(BACKBONE, "embedded backbone")?, dict(SLOTS, "embedded slots")?, head, weights, &files, device)
+    }
+
+    /// `files` name the two dicts in errors.
+    fn from_dicts(dino: StateDict, solv: StateDict, head: HeadConfig, weights: WeightSource, files: &(PathBuf, PathBuf), device: &Device) -> Result<Self, EncoderError> {
+        let (backbone, slots) = (&files.0, &files.1);
+        let dino = from_hf_names(dino);
         // asolv's own files carry their configuration; official ones are read off the tensors.
         let backbone_config = match dino.info.get("backbone_config") {
             Some(v) => serde_json::from_value(v.clone()).map_err(|e| e.to_string()),
             None => DinoV2Config::infer(&dino),
         }
         .map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
-        let solv = StateDict::load(slots)?.strip_prefix("module.");
+        let solv = solv.strip_prefix("module.");
         let slot_config = match solv.info.get("args") {
             Some(args) => SlotConfig::from_solv_args(args, backbone_config.embed_dim)
                 .map_err(|reason| EncoderError::Config(format!("{}: {reason}", slots.display())))?,
@@ -113,10 +135,6 @@ impl AsolvEncoder {
         // The whole SOLV model is validated against the file; inference keeps the spatial binder.
         let solv_model = Solv::from_state_dict(&solv, &config.slots, device)
             .map_err(|error| EncoderError::Load { path: slots.to_path_buf(), error })?;
-        let weights = WeightSource::Files(vec![
-            WeightsInfo { role: "backbone".into(), path: backbone.to_path_buf(), sha256: sha256_file(backbone)? },
-            WeightsInfo { role: "slots".into(), path: slots.to_path_buf(), sha256: sha256_file(slots)? },
-        ]);
         Ok(AsolvEncoder { backbone: backbone_model, binder: solv_model.s_bind, config, weights, device: device.clone() })
     }
 
@@ -185,6 +203,9 @@ impl Encoder for AsolvEncoder {
         let weights = match &self.weights {
             WeightSource::Files(files) => serde_json::json!(files.iter().map(|f| (f.role.clone(), f.sha256.clone())).collect::<std::collections::BTreeMap<_, _>>()),
             WeightSource::RandomInit { seed } => serde_json::json!({ "random_init": seed }),
+            WeightSource::EmbeddedDefault { backbone_sha256, slots_sha256 } => {
+                serde_json::json!({ "embedded_default": { "backbone": backbone_sha256, "slots": slots_sha256 } })
+            }
         };
         serde_json::json!({ "encoder": self.name(), "config": self.config, "weights": weights })
     }

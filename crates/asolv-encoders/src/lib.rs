@@ -2,6 +2,7 @@
 //! temporal binder, merger, decoder) and the paper's what/where head.
 
 mod attention;
+pub mod default_encoder;
 pub mod dinov2;
 pub mod encoder;
 pub mod head;

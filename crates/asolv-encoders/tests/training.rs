@@ -28,7 +28,7 @@ fn tiny(target: Target) -> TrainConfig {
         decoder_hidden: 8,
         target_dim: if target == Target::PixelPatches { 12 } else { 16 },
     };
-    TrainConfig { backbone, slots, target, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
+    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
 }
 
 /// Squares of two colours moving across a grey 8x12 background.

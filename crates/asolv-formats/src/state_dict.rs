@@ -91,6 +91,11 @@ impl StateDict {
     }
 }
 
+/// SHA-256 of bytes in memory (e.g. embedded weights), hex.
+pub fn sha256_bytes(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// SHA-256 of a file, hex: identifies weight files in sidecars and caches.
 pub fn sha256_file(path: &Path) -> Result<String, FormatError> {
     let mut f = std::fs::File::open(path).map_err(|e| FormatError::io(path, e))?;

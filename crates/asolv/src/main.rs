@@ -37,6 +37,8 @@ enum Command {
     BenchTable(commands::table::BenchTableArgs),
     /// Segmentation quality of the slot masks on held-out sim frames (FG-ARI, mIoU).
     EvalSeg(commands::seg::EvalSegArgs),
+    /// Train SOLV's slot model on videos (frame folders, a dataset, or expert rollouts).
+    TrainSlots(commands::train_slots::TrainSlotsArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
     Bench(commands::bench::BenchArgs),
     /// Benchmark the simulator (env steps/s, ms per frame), beside MuJoCo's Python bindings.
@@ -65,6 +67,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(args) => commands::policy::run_eval(&args).map(|_| ()),
         Command::BenchTable(args) => commands::table::run(&args),
         Command::EvalSeg(args) => commands::seg::run(&args),
+        Command::TrainSlots(args) => commands::train_slots::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };
     match result {

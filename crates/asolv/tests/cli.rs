@@ -53,13 +53,52 @@ fn encode_writes_representations_sidecar_and_masks_deterministically() {
 }
 
 #[test]
-fn encode_without_weights_explains_what_to_pass() {
+fn encode_without_weights_uses_the_embedded_default_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     frames(dir.path(), 1);
-    let o = asolv(&["encode", dir.path().to_str().unwrap(), "--out", "x.npy"]);
-    assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("--backbone-weights") && err.contains("--random-init"), "{err}");
+    let out = dir.path().join("x.npy");
+    let o = asolv(&["encode", dir.path().to_str().unwrap(), "--out", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("embedded default encoder"));
+    let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(sidecar["shape"], serde_json::json!([1, 912]));
+    assert!(sidecar["weights"]["embedded_default"]["slots_sha256"].is_string(), "{sidecar}");
+    let half = asolv(&["encode", dir.path().to_str().unwrap(), "--out", out.to_str().unwrap(), "--backbone-weights", "b.pth"]);
+    assert!(!half.status.success());
+    assert!(String::from_utf8_lossy(&half.stderr).contains("--slot-weights"));
+}
+
+#[test]
+fn train_slots_trains_on_frame_folders_resumes_and_gives_an_encoder() {
+    let dir = tempfile::tempdir().unwrap();
+    for v in 0..2 {
+        frames(&dir.path().join(format!("videos/video_{v}")), 4);
+    }
+    let (videos, out) = (dir.path().join("videos"), dir.path().join("trained"));
+    let train = |extra: &[&str]| {
+        let mut args = vec!["train-slots", "--videos", videos.to_str().unwrap(), "--epochs", "2", "--steps-per-epoch", "1", "--batch-size", "2", "--out", out.to_str().unwrap(), "--json"];
+        args.extend_from_slice(extra);
+        asolv(&args)
+    };
+    let o = train(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((report["steps"].as_u64(), report["videos"].as_u64(), report["frames"].as_u64()), (Some(2), Some(2), Some(8)));
+    for f in ["backbone.safetensors", "slots.safetensors", "loss.png", "train.json", "checkpoint/progress.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let again = train(&[]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    let resumed = train(&["--resume"]);
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+
+    let seg = dir.path().join("seg");
+    let o = asolv(&[
+        "eval-seg", "--backbone-weights", out.join("backbone.safetensors").to_str().unwrap(), "--slot-weights",
+        out.join("slots.safetensors").to_str().unwrap(), "--frames", "1", "--out", seg.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

@@ -62,6 +62,15 @@ impl Solv {
         }
     }
 
+    /// `pos_dec` set to zero and frozen: the decoder then places each slot's output only
+    /// relative to that slot's position and spread, so one slot cannot paint the whole (static)
+    /// scene from absolute positions (asolv's from-scratch default).
+    pub fn without_decoder_positions(mut self) -> Self {
+        let zeros = self.pos_dec.val().zeros_like();
+        self.pos_dec = Param::initialized(self.pos_dec.id, zeros).set_require_grad(false);
+        self
+    }
+
     /// From a SOLV checkpoint's state dict (`module.`-prefixed keys are accepted).
     pub fn from_state_dict(dict: &StateDict, c: &SlotConfig, device: &burn::tensor::Device) -> Result<Self, LoadError> {
         let dict = dict.clone().strip_prefix("module.");

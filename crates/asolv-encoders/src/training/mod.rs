@@ -61,6 +61,13 @@ pub struct TrainConfig {
     pub backbone: DinoV2Config,
     pub slots: SlotConfig,
     pub target: Target,
+    /// Whether backbone tokens get the ViT's learned position embedding (DINOv2: yes). Off, it
+    /// is zero and untrained: from scratch, position-laden tokens make slot attention cut the
+    /// frame into stripes instead of objects.
+    pub backbone_positions: bool,
+    /// Whether the decoder adds SOLV's learned per-position code `pos_dec` (SOLV: yes). Off, it
+    /// is zero and untrained (see [`Solv::without_decoder_positions`]).
+    pub decoder_positions: bool,
     pub batch_size: usize,
     pub epochs: usize,
     /// Optimizer steps per epoch (the merge-skip schedule counts epochs).
@@ -85,6 +92,8 @@ impl TrainConfig {
             backbone: DinoV2Config::vit_b14(),
             slots: SlotConfig::solv(),
             target: Target::BackboneFeatures,
+            backbone_positions: true,
+            decoder_positions: true,
             batch_size: 48,
             epochs: 180,
             steps_per_epoch,
@@ -98,35 +107,34 @@ impl TrainConfig {
         }
     }
 
-    /// asolv's embedded default: a 3-block, 128-wide ViT/8 at 96x128 trained from scratch with
+    /// asolv's embedded default: a 2-block, 128-wide ViT/8 at 96x128 trained from scratch with
     /// SOLV's slot model (8 slots of 128, so the head still gives 4 x (128 + 100) = 912) on
-    /// pixel patches of simulator videos; sized to train in about half an hour on 2 cores.
+    /// pixel patches of simulator videos, sized to train in under half an hour on 2 cores:
+    /// single-frame windows, a 128-wide decoder, and neither the backbone's nor the decoder's
+    /// absolute position codes (both zero and untrained), without which slots partition the
+    /// static scene by position rather than by content.
     pub fn sim_default() -> Self {
-        let backbone = DinoV2Config { embed_dim: 128, depth: 3, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() };
+        let backbone = DinoV2Config { embed_dim: 128, depth: 2, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() };
         let slots = SlotConfig {
             num_slots: 8,
             slot_dim: 128,
             iters: 3,
             grid: (12, 16),
             input_dim: 128,
-            context_frames: 1,
-            decoder_hidden: 256,
+            context_frames: 0,
+            decoder_hidden: 128,
             target_dim: 3 * 8 * 8,
         };
         TrainConfig {
             backbone,
             slots,
             target: Target::PixelPatches,
+            backbone_positions: false,
+            decoder_positions: false,
             batch_size: 16,
-            epochs: 10,
-            steps_per_epoch: 100,
-            lr: 4e-4,
-            warmup_fraction: 0.05,
-            grad_clip: 1.0,
-            token_keep: 0.5,
-            merge_distance: 0.12,
-            seed: 0,
+            epochs: 12,
             checkpoint_every: 100,
+            ..Self::solv(100)
         }
     }
 
@@ -204,9 +212,11 @@ impl Built {
             None => ParamLoader::random(config.seed.wrapping_add(1), device),
         };
         let solv = Solv::load(&mut l, &config.slots);
+        let solv = if config.decoder_positions { solv } else { solv.without_decoder_positions() };
         let slot_records = l.records().to_vec();
         // SOLV checkpoints hold nothing else under `module.`; anything more is reported.
         l.finish().map_err(|e| load_err("slot weights", e))?;
+        let backbone = if config.backbone_positions { backbone } else { backbone.without_position_embedding() };
         let backbone = match config.target {
             Target::BackboneFeatures => backbone.no_grad(),
             Target::PixelPatches => backbone,
@@ -405,11 +415,12 @@ pub fn train_slots(
         progress.seconds = seconds_before + started.elapsed().as_secs_f64();
         if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == total {
             save_checkpoint(&ckpt, &built, &optim, &progress)?;
+            // The model so far, loadable as an encoder while training goes on.
+            save_model(dir, &built, config)?;
         }
         let frames = (config.batch_size * config.slots.window()) as f64;
         on_step(&StepReport { step: step + 1, steps: total, loss: value, lr, frames_per_second: frames / t0.elapsed().as_secs_f64() });
     }
-    save_model(dir, &built, config)?;
     Ok(progress)
 }
 

@@ -3,9 +3,9 @@
 //! its frames, trains BC agents per representation, evaluates them in the simulator, and writes
 //! the report (table.md, report.json, table.csv, PNG plots, a rollout GIF with slot masks).
 //!
-//! Until asolv's self-trained default encoder exists, the A-SOLV row uses a randomly initialised
-//! encoder (a 4-block ViT/14 at 112x112), and the report says so. Joints-only and privileged
-//! (joints + the container's position, the expert's knowledge) rows frame it.
+//! The A-SOLV row uses asolv's embedded default encoder (trained by asolv on simulator videos;
+//! no DINOv2/SOLV weights can be downloaded here), and the report says so. Joints-only and
+//! privileged (joints + the container's position, the expert's knowledge) rows frame it.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -55,7 +55,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let encoder = EncoderArgs {
         backbone_weights: None,
         slot_weights: None,
-        random_init: Some(0),
+        random_init: None,
         backbone: "demo".into(),
         image_size: "112x112".into(),
         slots: 4,
@@ -83,7 +83,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     report.settings["demo"] = serde_json::json!({
         "successes": args.successes, "failures": args.failures,
         "note": "smaller than the paper's protocol (103 trajectories, 5 agents x 100 rollouts, 80 epochs, every step observed) to run on 2 CPU cores; \
-                 the A-SOLV row's encoder is RANDOMLY INITIALISED (seed 0, a 4-block ViT/14 at 112x112): no trained weights yet",
+                 the A-SOLV row's encoder is asolv's embedded default (a 2-block ViT/8 at 96x128 and SOLV's slot model, trained by \
+                 `asolv train-slots --preset sim-default` on simulator videos), not DINOv2 + SOLV",
     });
     table::write_reports(&args.out, &report)?;
     if args.json {
@@ -91,7 +92,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     } else {
         print!("{}", asolv_eval::table::markdown(&report.rows));
         println!(
-            "\nweights: A-SOLV row RANDOMLY INITIALISED (seed 0; 4-block ViT/14, 112x112): it shows the pipeline, not trained features.\n\
+            "\nweights: A-SOLV row = asolv's embedded default encoder (ViT/8 + SOLV slot model trained on simulator videos), not DINOv2 + SOLV.\n\
              counts: {} + {} demonstrations, {} agents x {} rollouts, {} epochs, observations every 10 steps (the paper: 82 + 21, 5 x 100, 80, every step).\n\
              report: {}/table.md, report.json, table.csv, success_rate.png, reward.png, rollout.gif, masks.png ({:.0} s)",
             args.successes,

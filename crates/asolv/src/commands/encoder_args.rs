@@ -22,7 +22,8 @@ pub struct EncoderArgs {
     /// SOLV checkpoint (`torch.save` with `module.`-prefixed keys, or safetensors).
     #[arg(long, requires = "backbone_weights")]
     pub slot_weights: Option<PathBuf>,
-    /// Use randomly initialised weights with this seed (tests and demos: the features mean nothing).
+    /// Use randomly initialised weights with this seed (tests and baselines: the features mean
+    /// nothing). With no weights and no seed, asolv's embedded default encoder is used.
     #[arg(long, conflicts_with_all = ["backbone_weights", "slot_weights"])]
     pub random_init: Option<u64>,
     /// Backbone size for --random-init: vits14, vitb14, or demo (4 blocks of 192, for 2 cores).
@@ -65,10 +66,15 @@ impl EncoderArgs {
                 tracing::warn!("encoder weights are RANDOM (seed {seed}): its features carry no learned meaning");
                 Ok(encoder)
             }
-            _ => bail!(
-                "no weights given: pass --backbone-weights DINOV2 --slot-weights SOLV_CHECKPOINT, \
-                 or --random-init SEED for a randomly initialised encoder"
-            ),
+            (None, None, None) => {
+                let encoder = AsolvEncoder::embedded_default(head, device)?;
+                tracing::info!(
+                    "no weights given: using asolv's embedded default encoder (a small ViT/8 + SOLV slot model trained on simulator videos; \
+                     pass --backbone-weights DINOV2 --slot-weights SOLV for the paper's)"
+                );
+                Ok(encoder)
+            }
+            _ => bail!("pass both --backbone-weights DINOV2 and --slot-weights SOLV_CHECKPOINT, or --random-init SEED, or neither (the embedded default)"),
         }
     }
 }

@@ -8,3 +8,4 @@ pub mod encoder_args;
 pub mod policy;
 pub mod table;
 pub mod seg;
+pub mod train_slots;

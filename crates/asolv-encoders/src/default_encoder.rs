@@ -1,0 +1,39 @@
+//! asolv's embedded default encoder. No DINOv2 or SOLV weights can be downloaded where asolv is
+//! built and tested, so asolv trains its own: SOLV's slot model, merger and the what/where head
+//! on a small ViT/8 trained from scratch on pixel patches of simulator videos
+//! ([`crate::training::TrainConfig::sim_default`]). Its weights are shipped in the repository
+//! (`crates/asolv-encoders/default/`) and compiled into the binary, so every command that needs
+//! an encoder has one on a fresh machine. They are reproduced from scratch by
+//!
+//! ```text
+//! asolv train-slots --preset sim-default --sim-episodes 40 --out crates/asolv-encoders/default
+//! ```
+//!
+//! (`default/train.json` records the run that made the shipped files.)
+
+/// DINOv2-format backbone (`backbone_config` metadata).
+pub const BACKBONE: &[u8] = include_bytes!("../default/backbone.safetensors");
+/// SOLV-format slot model (`slot_config` metadata).
+pub const SLOTS: &[u8] = include_bytes!("../default/slots.safetensors");
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::head::HeadConfig;
+    use crate::training::TrainConfig;
+    use crate::{AsolvEncoder, Encoder};
+    use burn::tensor::Device;
+
+    #[test]
+    fn the_shipped_weights_are_the_configuration_the_code_trains() {
+        let encoder = AsolvEncoder::embedded_default(HeadConfig::default(), &Device::flex()).unwrap();
+        let trained = TrainConfig::sim_default();
+        assert_eq!(encoder.config().backbone, trained.backbone);
+        assert_eq!(encoder.config().slots, trained.slots);
+        assert_eq!(encoder.dim(), 4 * (128 + 100), "the paper's 912-d representation");
+        assert!(BACKBONE.len() + SLOTS.len() <= 20 << 20, "shipped weights stay under 20 MB");
+        let frame = image::RgbImage::from_pixel(320, 240, image::Rgb([90, 120, 150]));
+        let out = encoder.encode(&[frame]).unwrap();
+        assert!(out.iter().all(|x| x.is_finite()));
+    }
+}

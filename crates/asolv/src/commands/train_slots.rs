@@ -1,0 +1,216 @@
+//! `asolv train-slots`: SOLV's training on videos (frame folders, an `asolv collect` dataset, or
+//! scripted-expert rollouts rendered on the fly), from scratch or from SOLV/DINOv2 weights.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use asolv_data::{DatasetIndex, Episode};
+use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::dinov2::from_hf_names;
+use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource};
+use asolv_encoders::training::{ModelInit, TrainConfig, train_slots};
+use asolv_eval::plot::line_plot;
+use asolv_formats::StateDict;
+use asolv_sim::expert::{Expert, ExpertConfig};
+use asolv_sim::{PourEnv, Renderer, Scene};
+use clap::Args;
+use image::RgbImage;
+use image::imageops::FilterType;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+
+#[derive(Args, Debug)]
+pub struct TrainSlotsArgs {
+    /// sim-default (asolv's embedded default: small ViT from scratch on pixel patches) or solv
+    /// (SOLV's recipe on frozen DINOv2 ViT-B/14 features; needs --backbone-weights).
+    #[arg(long, default_value = "sim-default")]
+    pub preset: String,
+    /// Frame folders: one sub-folder of JPEG/PNG frames per video (YouTube-VIS layout).
+    #[arg(long, conflicts_with_all = ["dataset", "sim_episodes"])]
+    pub videos: Option<PathBuf>,
+    /// An `asolv collect` dataset: its episodes re-rendered every --frame-step steps.
+    #[arg(long, conflicts_with = "sim_episodes")]
+    pub dataset: Option<PathBuf>,
+    /// Scripted-expert rollouts (noise drawn from [0, --max-noise]) rendered every --frame-step
+    /// steps, from seeds --first-seed.. (far from the collection's, evaluation's and eval-seg's).
+    #[arg(long)]
+    pub sim_episodes: Option<usize>,
+    #[arg(long, default_value_t = 2_000_000)]
+    pub first_seed: u64,
+    #[arg(long, default_value_t = 3.0)]
+    pub max_noise: f64,
+    /// Simulator steps (10 ms) between consecutive video frames.
+    #[arg(long, default_value_t = 10)]
+    pub frame_step: usize,
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+    /// DINOv2 weights for the backbone (official `.pth` or safetensors).
+    #[arg(long)]
+    pub backbone_weights: Option<PathBuf>,
+    /// Fine-tune from this SOLV checkpoint (model only; fresh optimizer), as the paper does.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Transformer blocks of the from-scratch backbone (sim-default: 2; 0 = patch embedding only).
+    #[arg(long)]
+    pub backbone_depth: Option<usize>,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
+    #[arg(long)]
+    pub steps_per_epoch: Option<usize>,
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub checkpoint_every: Option<usize>,
+    /// Continue the run already in --out from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value = "out/train-slots")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: &TrainSlotsArgs) -> Result<()> {
+    let started = Instant::now();
+    let mut config = match args.preset.as_str() {
+        "sim-default" => TrainConfig::sim_default(),
+        "solv" => TrainConfig::solv(1),
+        other => bail!("unknown preset {other:?}: sim-default or solv"),
+    };
+    let source = videos(args, config.input_size())?;
+    let frames = source.total_frames();
+    if args.preset == "solv" {
+        config.steps_per_epoch = (frames / config.batch_size).max(1);
+    }
+    config.seed = args.seed;
+    config.backbone.depth = args.backbone_depth.unwrap_or(config.backbone.depth);
+    config.epochs = args.epochs.unwrap_or(config.epochs);
+    config.steps_per_epoch = args.steps_per_epoch.unwrap_or(config.steps_per_epoch);
+    config.batch_size = args.batch_size.unwrap_or(config.batch_size);
+    config.lr = args.lr.unwrap_or(config.lr);
+    config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
+
+    let mut init = ModelInit::default();
+    if let Some(path) = &args.backbone_weights {
+        init.backbone = Some(from_hf_names(StateDict::load(path)?));
+    } else if args.preset == "solv" {
+        bail!("the solv preset trains on frozen DINOv2 features: pass --backbone-weights dinov2_vitb14_pretrain.pth");
+    }
+    if let Some(path) = &args.init {
+        init.slots = Some(StateDict::load(path)?);
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
+    let bar = ProgressBar::new(config.steps() as u64)
+        .with_style(ProgressStyle::with_template("train-slots [{bar:30}] {pos}/{len} steps, {msg}, {elapsed}, eta {eta}").expect("valid template"));
+    let progress = train_slots(source.as_ref(), &config, &init, &args.out, args.resume, &Device::flex(), |s| {
+        bar.set_position(s.step as u64);
+        bar.set_message(format!("loss {:.4}, lr {:.1e}, {:.1} frames/s", s.loss, s.lr, s.frames_per_second));
+    })?;
+    bar.finish_and_clear();
+
+    let curve: Vec<f64> = smoothed(&progress.losses, config.steps_per_epoch.clamp(1, 50));
+    line_plot("SLOT MODEL RECONSTRUCTION LOSS (MSE)", &curve, "STEPS").save(args.out.join("loss.png")).context("writing loss.png")?;
+    let report = serde_json::json!({
+        "out": args.out,
+        "backbone": args.out.join("backbone.safetensors"),
+        "slots": args.out.join("slots.safetensors"),
+        "steps": progress.steps_done,
+        "videos": source.videos(),
+        "frames": frames,
+        "data": progress.data,
+        "first_loss": progress.losses.first(),
+        "final_loss": progress.losses.last(),
+        "train_seconds": progress.seconds,
+        "wall_seconds": started.elapsed().as_secs_f64(),
+        "config": config,
+    });
+    asolv_formats::write_atomic(&args.out.join("train.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "trained {} steps on {frames} frames of {} videos in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
+            progress.steps_done,
+            source.videos(),
+            progress.seconds,
+            progress.losses.first().copied().unwrap_or(f32::NAN),
+            progress.losses.last().copied().unwrap_or(f32::NAN),
+            args.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Running mean over `window` steps (the per-step loss is noisy).
+fn smoothed(values: &[f32], window: usize) -> Vec<f64> {
+    values.chunks(window).map(|c| c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64).collect()
+}
+
+fn videos(args: &TrainSlotsArgs, size: (usize, usize)) -> Result<Box<dyn VideoSource>> {
+    if args.frame_step == 0 {
+        bail!("--frame-step must be at least 1");
+    }
+    match (&args.videos, &args.dataset, args.sim_episodes) {
+        (Some(dir), None, None) => Ok(Box::new(FrameFolders::open(dir)?)),
+        (None, Some(dir), None) => dataset_videos(dir, args.frame_step, size).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        (None, None, Some(n)) => expert_videos(args, n, size).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        _ => bail!("say what to train on: --videos DIR, --dataset DIR or --sim-episodes N"),
+    }
+}
+
+/// Frames resized once to the training size, so each step only normalises them.
+fn resized(frame: RgbImage, (h, w): (usize, usize)) -> RgbImage {
+    image::imageops::resize(&frame, w as u32, h as u32, FilterType::Triangle)
+}
+
+fn dataset_videos(dir: &Path, frame_step: usize, size: (usize, usize)) -> Result<InMemoryVideos> {
+    let index = DatasetIndex::load(dir)?;
+    let mut env = PourEnv::new(&Scene::parse(&index.config.scene)?)?;
+    let mut renderer = Renderer::task_camera(&env)?;
+    let bar = ProgressBar::new(index.episodes.len() as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} episodes, eta {eta}").expect("valid template"));
+    let mut videos = Vec::new();
+    for record in &index.episodes {
+        let episode = Episode::load(dir, record)?;
+        let images = episode.render(&mut env, &mut renderer, (0..=episode.len()).step_by(frame_step))?;
+        let frame = |t: usize| RgbImage::from_raw(images.width as u32, images.height as u32, images.frame(t).to_vec()).expect("a full frame");
+        videos.push((0..images.len()).map(|t| resized(frame(t), size)).collect());
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(InMemoryVideos { videos, label: format!("dataset {} every {frame_step} steps", dir.display()) })
+}
+
+fn expert_videos(args: &TrainSlotsArgs, n: usize, size: (usize, usize)) -> Result<InMemoryVideos> {
+    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+    let mut renderer = Renderer::task_camera(&env)?;
+    let bar = ProgressBar::new(n as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
+    let mut videos = Vec::with_capacity(n);
+    for i in 0..n as u64 {
+        let seed = args.first_seed + i;
+        let noise = args.max_noise * rand_chacha::ChaCha8Rng::seed_from_u64(seed).random::<f64>();
+        env.reset(seed)?;
+        // Noisy targets can be out of reach: such a rollout is skipped, as `collect` does.
+        let Ok(mut expert) = Expert::plan(&env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
+        // The plan's steps (after it the arm only holds still), or until the episode ends.
+        let mut frames = Vec::new();
+        for t in 0..expert.len() {
+            if t % args.frame_step == 0 {
+                frames.push(resized(asolv_eval::repr::render(&mut renderer, &mut env)?, size));
+            }
+            if env.step(&expert.act())?.done {
+                break;
+            }
+        }
+        videos.push(frames);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(InMemoryVideos { videos, label: format!("{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", n, args.scene, args.first_seed, args.max_noise, args.frame_step) })
+}
