@@ -224,8 +224,7 @@ impl<'a> ParamLoader<'a> {
     pub fn linear_stored(&mut self, weight: &str, stored: &[usize], bias: Option<&str>, d_in: usize, d_out: usize) -> Linear {
         let bound = 1.0 / (d_in as f32).sqrt();
         let w = self.values(weight, stored, Init::Uniform(bound));
-        let w_t: Vec<f32> = (0..d_in * d_out).map(|k| w[(k % d_out) * d_in + k / d_out]).collect();
-        let w_t = Tensor::<2>::from_data(TensorData::new(w_t, [d_in, d_out]), &self.device);
+        let w_t = Tensor::<2>::from_data(TensorData::new(transposed(&w, d_out, d_in), [d_in, d_out]), &self.device);
         let weight = self.register(weight, w_t, stored.to_vec(), true);
         let bias = bias.map(|b| self.param(b, [d_out], Init::Uniform(bound)));
         Linear { weight, bias }
@@ -264,6 +263,12 @@ impl<'a> ParamLoader<'a> {
     }
 }
 
+/// The transpose of a row-major (rows, cols) matrix, row-major (cols, rows): PyTorch's
+/// (out, in) linear weights to burn's (in, out) and back.
+pub fn transposed(values: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    (0..rows * cols).map(|k| values[(k % rows) * cols + k / rows]).collect()
+}
+
 /// A parameter id derived from its full name (FNV-1a), stable across runs and processes.
 pub fn name_id(name: &str) -> ParamId {
     let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3));
@@ -289,8 +294,7 @@ pub fn export_state_dict<M: Module>(module: &M, records: &[ParamRecord]) -> Stat
         let Some((shape, values)) = c.0.get(&r.id) else { continue };
         let values = if r.transposed {
             // The module holds (in, out); the file (out, in).
-            let (d_in, d_out) = (shape[0], shape[1]);
-            (0..d_in * d_out).map(|k| values[(k % d_in) * d_out + k / d_in]).collect()
+            transposed(values, shape[0], shape[1])
         } else {
             values.clone()
         };

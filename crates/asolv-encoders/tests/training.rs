@@ -8,7 +8,7 @@ use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::slots::SlotConfig;
 use asolv_encoders::training::videos::InMemoryVideos;
 use asolv_encoders::training::{Batch, Built, ModelInit, Target, TrainConfig, train_slots};
-use asolv_encoders::weights::ParamRecord;
+use asolv_encoders::weights::{ParamRecord, transposed};
 use asolv_encoders::{AsolvEncoder, EncoderError};
 use asolv_formats::{HostData, StateDict};
 use image::{Rgb, RgbImage};
@@ -72,9 +72,8 @@ fn grad_in_file_layout(grads: &GradientsParams, r: &ParamRecord) -> Option<Vec<f
         return Some(g);
     }
     let d_out = r.shape[0];
-    let d_in = g.len() / d_out;
     // Module (in, out) -> file (out, in).
-    Some((0..g.len()).map(|k| g[(k % d_in) * d_out + k / d_in]).collect())
+    Some(transposed(&g, g.len() / d_out, d_out))
 }
 
 /// `dict` with `delta * direction` added to tensor `name`.

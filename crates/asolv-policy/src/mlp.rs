@@ -4,7 +4,7 @@
 //! initialisation, no dropout). Parameters carry TOTO's names: `fc1.fc.weight`, `fc1.fc.bias`,
 //! `fc2.fc.weight`, `fc2.fc.bias`, `final.weight`, `final.bias` (PyTorch layout, (out, in)).
 
-use asolv_encoders::weights::{Init, ParamLoader};
+use asolv_encoders::weights::{Init, ParamLoader, transposed};
 use burn::module::{Module, Param, ParamId};
 use burn::nn::Linear;
 use burn::tensor::activation::relu;
@@ -49,8 +49,7 @@ impl Mlp {
             // host so that the tensor is contiguous, as it is after an optimizer step: a
             // reloaded policy then computes exactly what the trained one did.
             let stored = l.values(&format!("{name}.weight"), &[d_out, d_in], weight_init);
-            let w_t: Vec<f32> = (0..d_in * d_out).map(|k| stored[(k % d_out) * d_in + k / d_out]).collect();
-            let w = Tensor::<2>::from_data(TensorData::new(w_t, [d_in, d_out]), l.device());
+            let w = Tensor::<2>::from_data(TensorData::new(transposed(&stored, d_out, d_in), [d_in, d_out]), l.device());
             let b: Tensor<1> = l.tensor(&format!("{name}.bias"), [d_out], Init::Uniform(bound));
             id += 2;
             // Trainable on an autodiff device; plain tensors for inference.

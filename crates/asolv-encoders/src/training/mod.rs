@@ -267,7 +267,7 @@ impl Built {
             Target::PixelPatches => patchify(middle, config.backbone.patch_size),
         };
         let tokens = self.model.backbone.tokens(images, Some(keep.clone()));
-        let features = tokens.clone().narrow(1, 1, n_keep);
+        let features = tokens.narrow(1, 1, n_keep);
         let mode = MergeMode::Threshold { distance: config.merge_distance, skip: batch.skip.clone() };
         let out = self.model.solv.forward(features, keep, present, &mode);
         reconstruction_loss(out.reconstruction, target)
@@ -455,7 +455,7 @@ fn step_file(dir: &Path, step: usize, ext: &str) -> PathBuf {
     dir.join(format!("step_{step:07}.{ext}"))
 }
 
-pub fn read_progress(ckpt: &Path) -> Result<Option<TrainProgress>, EncoderError> {
+fn read_progress(ckpt: &Path) -> Result<Option<TrainProgress>, EncoderError> {
     let path = ckpt.join("progress.json");
     if !path.exists() {
         return Ok(None);

@@ -179,8 +179,11 @@ fn dataset_videos(dir: &Path, frame_step: usize, size: (usize, usize)) -> Result
     for record in &index.episodes {
         let episode = Episode::load(dir, record)?;
         let images = episode.render(&mut env, &mut renderer, (0..=episode.len()).step_by(frame_step))?;
-        let frame = |t: usize| RgbImage::from_raw(images.width as u32, images.height as u32, images.frame(t).to_vec()).expect("a full frame");
-        videos.push((0..images.len()).map(|t| resized(frame(t), size)).collect());
+        let frame = |t: usize| {
+            RgbImage::from_raw(images.width as u32, images.height as u32, images.frame(t).to_vec())
+                .with_context(|| format!("{}: frame {t} is not {}x{} RGB", record.dir, images.width, images.height))
+        };
+        videos.push((0..images.len()).map(|t| frame(t).map(|f| resized(f, size))).collect::<Result<_>>()?);
         bar.inc(1);
     }
     bar.finish_and_clear();
