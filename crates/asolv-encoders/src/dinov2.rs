@@ -82,6 +82,15 @@ impl DinoV2Config {
         })
     }
 
+    /// The configuration of a weight file: asolv's own files carry it as `backbone_config`
+    /// metadata; official ones are read off the tensors ([`Self::infer`]).
+    pub fn of(dict: &StateDict) -> Result<Self, String> {
+        match dict.info.get("backbone_config") {
+            Some(v) => serde_json::from_value(v.clone()).map_err(|e| format!("backbone_config metadata: {e}")),
+            None => Self::infer(dict),
+        }
+    }
+
     pub fn named(name: &str) -> Option<Self> {
         match name {
             "vits14" | "dinov2_vits14" => Some(Self::vit_s14()),

@@ -53,6 +53,20 @@ pub enum WeightSource {
     EmbeddedDefault { backbone_sha256: String, slots_sha256: String },
 }
 
+impl WeightSource {
+    /// What of the source determines an encoder's output (hashes, not locations), for
+    /// [`Encoder::identity`].
+    pub fn identity(&self) -> serde_json::Value {
+        match self {
+            WeightSource::Files(files) => serde_json::json!(files.iter().map(|f| (f.role.clone(), f.sha256.clone())).collect::<std::collections::BTreeMap<_, _>>()),
+            WeightSource::RandomInit { seed } => serde_json::json!({ "random_init": seed }),
+            WeightSource::EmbeddedDefault { backbone_sha256, slots_sha256 } => {
+                serde_json::json!({ "embedded_default": { "backbone": backbone_sha256, "slots": slots_sha256 } })
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
 pub struct AsolvConfig {
     pub backbone: DinoV2Config,
@@ -114,12 +128,7 @@ impl AsolvEncoder {
     fn from_dicts(dino: StateDict, solv: StateDict, head: HeadConfig, weights: WeightSource, files: &(PathBuf, PathBuf), device: &Device) -> Result<Self, EncoderError> {
         let (backbone, slots) = (&files.0, &files.1);
         let dino = from_hf_names(dino);
-        // asolv's own files carry their configuration; official ones are read off the tensors.
-        let backbone_config = match dino.info.get("backbone_config") {
-            Some(v) => serde_json::from_value(v.clone()).map_err(|e| e.to_string()),
-            None => DinoV2Config::infer(&dino),
-        }
-        .map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
+        let backbone_config = DinoV2Config::of(&dino).map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
         let solv = solv.strip_prefix("module.");
         let slot_config = match solv.info.get("args") {
             Some(args) => SlotConfig::from_solv_args(args, backbone_config.embed_dim)
@@ -200,14 +209,7 @@ impl Encoder for AsolvEncoder {
     }
 
     fn identity(&self) -> serde_json::Value {
-        let weights = match &self.weights {
-            WeightSource::Files(files) => serde_json::json!(files.iter().map(|f| (f.role.clone(), f.sha256.clone())).collect::<std::collections::BTreeMap<_, _>>()),
-            WeightSource::RandomInit { seed } => serde_json::json!({ "random_init": seed }),
-            WeightSource::EmbeddedDefault { backbone_sha256, slots_sha256 } => {
-                serde_json::json!({ "embedded_default": { "backbone": backbone_sha256, "slots": slots_sha256 } })
-            }
-        };
-        serde_json::json!({ "encoder": self.name(), "config": self.config, "weights": weights })
+        serde_json::json!({ "encoder": self.name(), "config": self.config, "weights": self.weights.identity() })
     }
 
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError> {
@@ -225,7 +227,7 @@ impl Encoder for AsolvEncoder {
     }
 }
 
-fn read_floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, EncoderError> {
+pub(crate) fn read_floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, EncoderError> {
     t.try_into_vec_as::<f32>().map_err(|e| EncoderError::Config(format!("reading encoder output: {e:?}")))
 }
 

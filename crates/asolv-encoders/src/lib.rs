@@ -2,6 +2,7 @@
 //! temporal binder, merger, decoder) and the paper's what/where head.
 
 mod attention;
+pub mod baselines;
 pub mod default_encoder;
 pub mod dinov2;
 pub mod encoder;
@@ -16,6 +17,7 @@ pub mod weights;
 use std::path::PathBuf;
 
 pub use burn;
+pub use baselines::{Baseline, BaselineEncoder};
 pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, WeightSource, WeightsInfo};
 
 /// Errors of building and running encoders, each saying what was expected and what was found.

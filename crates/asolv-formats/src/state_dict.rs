@@ -40,8 +40,13 @@ impl StateDict {
 
     fn from_torch(archive: &TorchArchive) -> Result<Self, FormatError> {
         let root = &archive.root;
+        if is_script_module(root) {
+            let mut tensors = BTreeMap::new();
+            flatten_script_module(archive, root, "", 0, &mut tensors)?;
+            return Ok(StateDict { tensors, info: Default::default() });
+        }
         let Value::Dict(entries) = root else {
-            return Err(FormatError::Torch("the archive's top-level object is not a dict".into()));
+            return Err(FormatError::Torch("the archive's top-level object is neither a dict nor a TorchScript module".into()));
         };
         let model = MODEL_KEYS.iter().find_map(|k| root.get(k).filter(|v| matches!(v, Value::Dict(_))));
         let Some(model) = model else {
@@ -89,6 +94,39 @@ impl StateDict {
     pub fn get(&self, name: &str) -> Option<&HostTensor> {
         self.tensors.get(name)
     }
+}
+
+/// A TorchScript archive (`torch.jit.save`, e.g. OpenAI's CLIP releases) pickles its module as
+/// an instance of a `__torch__.*` class whose state is the attribute dict.
+fn is_script_module(value: &Value) -> bool {
+    value.class().is_some_and(|(module, _)| module == "__torch__" || module.starts_with("__torch__."))
+}
+
+/// Deeper module nesting than any real network has: a hostile file cannot recurse without end.
+const MAX_MODULE_DEPTH: usize = 64;
+
+/// A scripted module's parameters and buffers under their dotted paths, as its `state_dict()`
+/// names them: tensor attributes are entries, submodule attributes are descended into, and
+/// everything else (flags such as `training`, hooks, ints) is left out.
+fn flatten_script_module(archive: &TorchArchive, module: &Value, prefix: &str, depth: usize, out: &mut BTreeMap<String, HostTensor>) -> Result<(), FormatError> {
+    if depth > MAX_MODULE_DEPTH {
+        return Err(FormatError::Torch(format!("TorchScript modules nested deeper than {MAX_MODULE_DEPTH} levels at {prefix}")));
+    }
+    let Value::Object(obj) = module else { return Ok(()) };
+    let Some(Value::Dict(attributes)) = obj.borrow().state.clone() else { return Ok(()) };
+    for (name, value) in attributes.borrow().iter() {
+        let Some(name) = name.as_str() else { continue };
+        let path = format!("{prefix}{name}");
+        if let Some(t) = archive.tensor(value).map_err(|e| match e {
+            FormatError::Torch(reason) => FormatError::Tensor { name: path.clone(), reason },
+            other => other,
+        })? {
+            out.insert(path, t);
+        } else if is_script_module(value) {
+            flatten_script_module(archive, value, &format!("{path}."), depth + 1, out)?;
+        }
+    }
+    Ok(())
 }
 
 /// SHA-256 of bytes in memory (e.g. embedded weights), hex.

@@ -170,3 +170,40 @@ fn damaged_archives_are_errors() {
     std::fs::write(&p, b"").unwrap();
     assert!(matches!(StateDict::load(&p), Err(FormatError::UnknownFormat { .. })));
 }
+
+/// `torch.jit.save` pickles the module itself: `__torch__.Outer()` whose BUILD state holds its
+/// attributes, tensors and submodules alike.
+#[test]
+fn torchscript_modules_flatten_to_state_dict_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let tensor = P::new().tensor("0", 6, 0, [2, 3], [3, 1]);
+    // Outer{training: False, visual: Inner{proj: t, training: False}, scale: t}
+    let pickle = P::new()
+        .global("__torch__", "Outer")
+        .op(b")\x81}(")
+        .s("training")
+        .op(b"\x89")
+        .s("visual")
+        .global("__torch__.model", "Inner")
+        .op(b")\x81}(")
+        .s("proj")
+        .op(&tensor.0[2..])
+        .s("training")
+        .op(b"\x89ub")
+        .s("scale")
+        .op(&tensor.0[2..])
+        .op(b"ub.")
+        .0;
+    let d = StateDict::load(&archive(dir.path(), &pickle, &storage())).unwrap();
+    assert_eq!(d.tensors.keys().collect::<Vec<_>>(), ["scale", "visual.proj"]);
+    assert_eq!(d.get("visual.proj").unwrap().shape, vec![2, 3]);
+}
+
+#[test]
+fn a_torchscript_module_containing_itself_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    // m = __torch__.M(); m.__dict__ = {'child': m}: memo lets a file build a cycle.
+    let pickle = P::new().global("__torch__", "M").op(b")\x81q\x00}(").s("child").op(b"h\x00ub.").0;
+    let e = StateDict::load(&archive(dir.path(), &pickle, &[])).unwrap_err();
+    assert!(matches!(e, FormatError::Torch(ref m) if m.contains("nested deeper")), "{e}");
+}
