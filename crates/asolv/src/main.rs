@@ -15,6 +15,8 @@ struct Cli {
 enum Command {
     /// Encode images (PNG/JPEG files or folders) into A-SOLV representations (.npy + JSON sidecar).
     Encode(commands::encode::EncodeArgs),
+    /// List the encoders (A-SOLV variants and the Table I baselines): dimension and weight file.
+    Encoders(commands::encoders::EncodersArgs),
     /// The main job: collect, encode, train BC agents, evaluate, and write the report (small counts).
     Demo(commands::demo::DemoArgs),
     /// Record scripted-expert demonstrations until N successes and M failures are kept.
@@ -55,6 +57,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Encode(args) => commands::encode::run(&args).map(|_| ()),
+        Command::Encoders(args) => commands::encoders::run(&args),
         Command::Demo(args) => commands::demo::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
         Command::BenchSim(args) => commands::bench_sim::run(&args),

@@ -233,3 +233,108 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
         assert_eq!((img.width(), img.height()), (320, 240));
     }
 }
+
+/// Narrow random-weight baseline files in the official formats (scripts/make_baseline_fixtures.py).
+fn baseline_fixture(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../asolv-encoders/tests/fixtures/baselines").join(name).to_string_lossy().into_owned()
+}
+
+#[test]
+fn encoders_lists_the_baselines_with_their_sizes_and_files() {
+    let o = asolv(&["encoders", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let list: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout).expect("--json prints a list");
+    for (name, dim, file) in [
+        ("resnet50", 2048, "resnet50-19c8e357.pth"),
+        ("moco", 2048, "moco_v2_800ep_pretrain.pth.tar"),
+        ("byol", 512, "BYOL_18_pour_100.pt"),
+        ("clip", 512, "ViT-B-32.pt"),
+        ("dinov2", 768, "dinov2_vitb14_pretrain.pth"),
+        ("asolv-k4", 912, "embedded default"),
+        ("asolv-k8-what", 1024, "embedded default"),
+    ] {
+        let e = list.iter().find(|e| e["name"] == name).unwrap_or_else(|| panic!("{name} not listed"));
+        assert_eq!(e["dim"], dim, "{name}");
+        assert!(e["weights"].as_str().unwrap().contains(file), "{name}: {}", e["weights"]);
+    }
+}
+
+#[test]
+fn encode_with_a_baseline_loads_its_file_or_says_it_is_random() {
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = dir.path().join("in");
+    frames(&inputs, 2);
+    let out = dir.path().join("x.npy");
+    let encode = |extra: &[&str]| {
+        let mut args = vec!["encode", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json"];
+        args.extend_from_slice(extra);
+        asolv(&args)
+    };
+    let byol = baseline_fixture("byol_basic.pt");
+    let o = encode(&["--baseline", "byol", "--baseline-weights", &format!("byol={byol}")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    // The fixture is a ResNet-18 of width 8: 64 features per frame.
+    assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some("byol"), &serde_json::json!([2, 64])));
+    assert_eq!(sidecar["weights"]["files"][0]["sha256"].as_str().unwrap().len(), 64);
+    assert_eq!(asolv_formats::npy::read_f32(&out).unwrap().shape, vec![2, 64]);
+
+    let o = encode(&["--baseline", "clip", "--baseline-seed", "5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("RANDOM"));
+    let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some("clip (random init)"), &serde_json::json!([2, 512])));
+
+    let o = encode(&["--baseline", "resnet"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("resnet50, moco, byol, clip or dinov2"), "{}", String::from_utf8_lossy(&o.stderr));
+    // A file of another baseline is refused with what is wrong with it.
+    let o = encode(&["--baseline", "resnet50", "--baseline-weights", &format!("resnet50={byol}")]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("holds BasicBlocks"), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// The shared tiny DINOv2 with its configuration as metadata (its 24-wide heads cannot be read
+/// off the tensors), in `dir`.
+fn tiny_dinov2(dir: &Path) -> String {
+    let shared = std::env::var_os("ASOLV_FIXTURES").map(std::path::PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
+    let weights = asolv_formats::StateDict::load(&shared.join("dinov2_tiny.pth")).unwrap();
+    let config = r#"{"embed_dim":96,"depth":2,"num_heads":4,"mlp_ratio":4,"patch_size":14,"pos_grid":37,"interpolate_offset":0.1,"layernorm_eps":1e-6}"#;
+    let path = dir.join("dinov2_tiny.safetensors");
+    asolv_formats::safetensors_io::write(&path, &weights, [("backbone_config".to_string(), config.to_string())].into()).unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+/// Every baseline as a table row: the narrow fixtures where the test has them (the full-size
+/// random networks cost minutes on 2 cores), BYOL randomly initialised and labelled so.
+#[test]
+fn bench_table_runs_every_baseline_and_labels_random_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, out) = (dir.path().join("data"), dir.path().join("table"));
+    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "1", "--failures", "1", "--max-noise", "8"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let weights = [
+        format!("resnet50={}", baseline_fixture("resnet_bottleneck.pth")),
+        format!("moco={}", baseline_fixture("moco_bottleneck.pth.tar")),
+        format!("clip={}", baseline_fixture("clip_visual_jit.pt")),
+        format!("dinov2={}", tiny_dinov2(dir.path())),
+    ];
+    let cache = dir.path().join("cache");
+    let mut args = vec![
+        "bench-table", "--dataset", data.to_str().unwrap(), "--rows", "joints,baselines",
+        "--stride", "100", "--epochs", "1", "--hidden", "32", "--agents", "1", "--rollouts", "1",
+        "--cache", cache.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json",
+    ];
+    for w in &weights {
+        args.extend(["--baseline-weights", w.as_str()]);
+    }
+    let o = asolv(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let rows: Vec<(String, u64)> =
+        report["rows"].as_array().unwrap().iter().map(|r| (r["encoder"].as_str().unwrap().to_string(), r["repr_dim"].as_u64().unwrap())).collect();
+    let expected = [("joints-only", 0), ("resnet50", 256), ("moco", 256), ("byol (random init)", 512), ("clip", 32), ("dinov2", 96)];
+    assert_eq!(rows, expected.map(|(n, d)| (n.to_string(), d)));
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(md.contains("| byol (random init) | 512 |"), "{md}");
+}

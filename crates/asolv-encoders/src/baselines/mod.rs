@@ -28,7 +28,7 @@ use crate::weights::ParamLoader;
 use crate::encoder::read_floats;
 use crate::{Encoder, EncoderError, WeightSource, WeightsInfo};
 use clip::{ClipVisual, ClipVisualConfig};
-use resnet::{ResNet, ResNetConfig};
+use resnet::{BlockKind, ResNet, ResNetConfig};
 
 /// OpenAI CLIP's normalisation statistics.
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
@@ -136,9 +136,18 @@ impl ModelConfig {
         }
     }
 
+    /// The architecture a weight file holds; depths and widths are read from the tensors, but a
+    /// ResNet-50 baseline must hold Bottleneck blocks (BYOL may be a ResNet-18 or a ResNet-50).
     fn infer(kind: Baseline, dict: &StateDict) -> Result<Self, String> {
         Ok(match kind {
-            Baseline::Resnet50 | Baseline::Moco | Baseline::Byol => ModelConfig::ResNet(ResNetConfig::infer(dict)?),
+            Baseline::Resnet50 | Baseline::Moco => {
+                let c = ResNetConfig::infer(dict)?;
+                if c.block != BlockKind::Bottleneck {
+                    return Err(format!("{} is a ResNet-50 but the file holds BasicBlocks (a ResNet-18/34: no layer1.0.conv3.weight)", kind.name()));
+                }
+                ModelConfig::ResNet(c)
+            }
+            Baseline::Byol => ModelConfig::ResNet(ResNetConfig::infer(dict)?),
             Baseline::Clip => ModelConfig::Clip(ClipVisualConfig::infer(dict)?),
             Baseline::Dinov2 => ModelConfig::Dinov2(DinoV2Config::of(dict)?),
         })
@@ -209,6 +218,10 @@ impl BaselineEncoder {
 
     pub fn config(&self) -> &ModelConfig {
         &self.config
+    }
+
+    pub fn weights(&self) -> &WeightSource {
+        &self.weights
     }
 
     /// Normalised images (B, 3, H, W) at [`ModelConfig::input_size`] -> embeddings (B, dim).

@@ -15,7 +15,7 @@ use asolv_data::{CollectConfig, collect};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::encoder_args::EncoderArgs;
+use super::encoder_args::{BaselineArgs, EncoderArgs};
 use super::policy::{BcArgs, ChunkArgs, IqlArgs, RolloutArgs};
 use super::table::{self, BenchTableArgs};
 
@@ -67,6 +67,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         dataset,
         rows: "joints,privileged,asolv-k4".into(),
         encoder,
+        baselines: BaselineArgs::default(),
         algo: "bc".into(),
         chunk: ChunkArgs { stride: 10, horizon: 10 },
         bc,

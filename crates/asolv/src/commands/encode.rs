@@ -1,15 +1,16 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::burn::tensor::{Device, Tensor};
 use asolv_encoders::masks::overlay;
 use asolv_encoders::preprocess::{collect_image_paths, load_image};
-use asolv_encoders::{AsolvConfig, Encoder, WeightSource};
+use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Encoder, WeightSource};
+use image::RgbImage;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use super::encoder_args::EncoderArgs;
+use super::encoder_args::{BaselineArgs, EncoderArgs, baseline_names};
 
 #[derive(Args, Debug, Clone)]
 pub struct EncodeArgs {
@@ -21,6 +22,12 @@ pub struct EncodeArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub encoder: EncoderArgs,
+    /// Encode with a baseline of the paper's Table I instead of A-SOLV: resnet50, moco, byol,
+    /// clip or dinov2 (weights from --baseline-weights NAME=FILE).
+    #[arg(long)]
+    pub baseline: Option<String>,
+    #[command(flatten)]
+    pub baselines: BaselineArgs,
     /// Frames per forward pass.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
@@ -38,7 +45,7 @@ pub struct Sidecar {
     pub encoder: String,
     pub shape: [usize; 2],
     pub layout: String,
-    pub config: AsolvConfig,
+    pub config: serde_json::Value,
     pub weights: WeightSource,
     pub inputs: Vec<PathBuf>,
     pub output: PathBuf,
@@ -58,10 +65,18 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     if paths.is_empty() {
         bail!("no PNG or JPEG images in {:?}", args.inputs);
     }
-    let encoder = args.encoder.build(&device)?;
-    let config = *encoder.config();
-    let dim = encoder.dim();
-    tracing::info!(frames = paths.len(), dim, encoder = %encoder.name(), "encoding");
+    let encoder = match &args.baseline {
+        None => Chosen::Asolv(args.encoder.build(&device)?),
+        Some(name) => {
+            let kind = Baseline::parse(name).with_context(|| format!("--baseline {name:?}: not {}", baseline_names()))?;
+            if args.save_masks.is_some() {
+                bail!("--save-masks needs slot masks: {name} gives one global embedding per frame");
+            }
+            Chosen::Baseline(args.baselines.spec(kind)?.build(&device)?)
+        }
+    };
+    let dim = encoder.get().dim();
+    tracing::info!(frames = paths.len(), dim, encoder = %encoder.get().name(), "encoding");
     if let Some(dir) = &args.save_masks {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -72,16 +87,14 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     let mut all = Vec::with_capacity(paths.len() * dim);
     for chunk in paths.chunks(args.batch) {
         let frames = chunk.iter().map(|p| load_image(p)).collect::<Result<Vec<_>, _>>()?;
-        let out = encoder.encode_images(&frames)?;
-        all.extend(out.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
-        if let Some(dir) = &args.save_masks {
-            let masks: Vec<f32> = out.masks.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            let per = config.head.k * config.slots.tokens();
-            for (i, (frame, path)) in frames.iter().zip(chunk).enumerate() {
-                let img = overlay(frame, &masks[i * per..(i + 1) * per], config.head.k, config.slots.grid);
-                let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-                let target = dir.join(format!("{name}_masks.png"));
-                img.save(&target).with_context(|| format!("writing {}", target.display()))?;
+        match &encoder {
+            Chosen::Baseline(e) => all.extend(e.encode(&frames)?),
+            Chosen::Asolv(e) => {
+                let out = e.encode_images(&frames)?;
+                all.extend(out.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
+                if let Some(dir) = &args.save_masks {
+                    save_masks(e.config(), out.masks, &frames, chunk, dir)?;
+                }
             }
         }
         bar.inc(chunk.len() as u64);
@@ -91,19 +104,17 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
     asolv_formats::npy::write(&args.out, &[paths.len(), dim], &all)?;
-    let layout = if config.head.what_only {
-        format!("{} slots x what({})", config.head.k, config.slots.slot_dim)
-    } else {
-        let g = config.head.where_grid;
-        format!("{} slots x [what({}), where({}x{})]", config.head.k, config.slots.slot_dim, g, g)
+    let (layout, config, weights) = match &encoder {
+        Chosen::Asolv(e) => (asolv_layout(e.config()), serde_json::to_value(e.config())?, e.weights().clone()),
+        Chosen::Baseline(e) => (format!("global embedding ({dim})"), serde_json::to_value(e.config())?, e.weights().clone()),
     };
     let sidecar = Sidecar {
         asolv_version: env!("CARGO_PKG_VERSION"),
-        encoder: encoder.name(),
+        encoder: encoder.get().name(),
         shape: [paths.len(), dim],
         layout,
         config,
-        weights: encoder.weights().clone(),
+        weights,
         inputs: paths,
         output: args.out.clone(),
         masks_dir: args.save_masks.clone(),
@@ -116,4 +127,41 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         println!("wrote {} ({} frames x {dim}) and {}", args.out.display(), sidecar.shape[0], sidecar_path(&args.out).display());
     }
     Ok(sidecar)
+}
+
+/// The encoder `encode` runs: A-SOLV (with slot masks) or a global-embedding baseline.
+enum Chosen {
+    Asolv(AsolvEncoder),
+    Baseline(BaselineEncoder),
+}
+
+impl Chosen {
+    fn get(&self) -> &dyn Encoder {
+        match self {
+            Chosen::Asolv(e) => e,
+            Chosen::Baseline(e) => e,
+        }
+    }
+}
+
+fn asolv_layout(config: &AsolvConfig) -> String {
+    if config.head.what_only {
+        format!("{} slots x what({})", config.head.k, config.slots.slot_dim)
+    } else {
+        let g = config.head.where_grid;
+        format!("{} slots x [what({}), where({}x{})]", config.head.k, config.slots.slot_dim, g, g)
+    }
+}
+
+/// One PNG per frame with its merged slot masks overlaid.
+fn save_masks(config: &AsolvConfig, masks: Tensor<3>, frames: &[RgbImage], paths: &[PathBuf], dir: &Path) -> Result<()> {
+    let masks: Vec<f32> = masks.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let per = config.head.k * config.slots.tokens();
+    for (i, (frame, path)) in frames.iter().zip(paths).enumerate() {
+        let img = overlay(frame, &masks[i * per..(i + 1) * per], config.head.k, config.slots.grid);
+        let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let target = dir.join(format!("{name}_masks.png"));
+        img.save(&target).with_context(|| format!("writing {}", target.display()))?;
+    }
+    Ok(())
 }

@@ -8,7 +8,7 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::head::HeadConfig;
 use asolv_encoders::slots::SlotConfig;
-use asolv_encoders::{AsolvConfig, AsolvEncoder, Encoder};
+use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Encoder};
 use asolv_eval::Representation;
 use clap::Args;
 use serde::{Deserialize, Serialize};
@@ -79,44 +79,109 @@ impl EncoderArgs {
     }
 }
 
+/// The baseline encoders' weight files (Table I: resnet50, moco, byol, clip, dinov2).
+#[derive(Args, Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BaselineArgs {
+    /// A baseline's weight file, NAME=FILE (repeatable; `asolv encoders` lists each expected
+    /// file). A baseline given none is randomly initialised and labelled "(random init)".
+    #[arg(long = "baseline-weights", value_name = "NAME=FILE")]
+    pub weights: Vec<String>,
+    /// Seed of randomly initialised baselines.
+    #[arg(long, default_value_t = 0)]
+    pub baseline_seed: u64,
+}
+
+impl BaselineArgs {
+    /// The weights of one baseline as a policy records them.
+    pub fn spec(&self, kind: Baseline) -> Result<BaselineSpec> {
+        let mut file = None;
+        for entry in &self.weights {
+            let (name, path) = entry.split_once('=').with_context(|| format!("--baseline-weights {entry:?} is not NAME=FILE"))?;
+            let named = Baseline::parse(name.trim()).with_context(|| format!("--baseline-weights {entry:?}: unknown encoder {name:?} (see `asolv encoders`)"))?;
+            if named == kind {
+                file = Some(PathBuf::from(path));
+            }
+        }
+        Ok(BaselineSpec { kind, weights: file, seed: self.baseline_seed })
+    }
+}
+
+/// One baseline encoder and its weights (none: random init with `seed`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BaselineSpec {
+    pub kind: Baseline,
+    pub weights: Option<PathBuf>,
+    pub seed: u64,
+}
+
+impl BaselineSpec {
+    pub fn build(&self, device: &Device) -> Result<BaselineEncoder> {
+        match &self.weights {
+            Some(path) => Ok(BaselineEncoder::from_file(self.kind, path, device)?),
+            None => {
+                tracing::warn!(
+                    "{}: no --baseline-weights {}=FILE given, so its weights are RANDOM (seed {}): its features carry no learned meaning",
+                    self.kind.name(),
+                    self.kind.name(),
+                    self.seed
+                );
+                Ok(BaselineEncoder::random(self.kind, self.seed, device))
+            }
+        }
+    }
+}
+
 /// What a policy observes, as given on the command line and recorded in its checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ReprSpec {
-    /// joints, privileged or asolv.
+    /// joints, privileged, asolv, or a baseline's name.
     pub kind: String,
     pub encoder: Option<EncoderArgs>,
+    #[serde(default)]
+    pub baseline: Option<BaselineSpec>,
 }
 
 /// A built representation (owning its encoder).
 pub struct Built {
     kind: String,
-    encoder: Option<AsolvEncoder>,
+    encoder: Option<Box<dyn Encoder>>,
 }
 
 impl Built {
     pub fn representation(&self) -> Representation<'_> {
         match (self.kind.as_str(), &self.encoder) {
             ("privileged", _) => Representation::Privileged,
-            (_, Some(e)) => Representation::Encoded(e as &dyn Encoder),
+            (_, Some(e)) => Representation::Encoded(e.as_ref()),
             _ => Representation::JointsOnly,
         }
     }
 }
 
 impl ReprSpec {
-    pub fn new(kind: &str, encoder: &EncoderArgs) -> Result<Self> {
+    pub fn new(kind: &str, encoder: &EncoderArgs, baselines: &BaselineArgs) -> Result<Self> {
+        let spec = |encoder, baseline| ReprSpec { kind: kind.into(), encoder, baseline };
         match kind {
-            "joints" | "privileged" => Ok(ReprSpec { kind: kind.into(), encoder: None }),
-            "asolv" => Ok(ReprSpec { kind: kind.into(), encoder: Some(encoder.clone()) }),
-            other => bail!("unknown representation {other:?}: joints, privileged or asolv"),
+            "joints" | "privileged" => Ok(spec(None, None)),
+            "asolv" => Ok(spec(Some(encoder.clone()), None)),
+            other => match Baseline::parse(other) {
+                Some(b) => Ok(spec(None, Some(baselines.spec(b)?))),
+                None => bail!("unknown representation {other:?}: joints, privileged, asolv, {}", baseline_names()),
+            },
         }
     }
 
     pub fn build(&self, device: &Device) -> Result<Built> {
-        let encoder = match &self.encoder {
-            Some(e) => Some(e.build(device)?),
-            None => None,
+        let encoder: Option<Box<dyn Encoder>> = match (&self.encoder, &self.baseline) {
+            (Some(e), _) => Some(Box::new(e.build(device)?)),
+            (None, Some(b)) => Some(Box::new(b.build(device)?)),
+            (None, None) => None,
         };
         Ok(Built { kind: self.kind.clone(), encoder })
     }
+}
+
+/// "resnet50, moco, byol, clip or dinov2"
+pub fn baseline_names() -> String {
+    let names: Vec<&str> = Baseline::ALL.iter().map(|b| b.name()).collect();
+    format!("{} or {}", names[..names.len() - 1].join(", "), names[names.len() - 1])
 }

@@ -3,6 +3,7 @@ pub mod bench_sim;
 pub mod collect;
 pub mod demo;
 pub mod encode;
+pub mod encoders;
 pub mod render;
 pub mod encoder_args;
 pub mod policy;

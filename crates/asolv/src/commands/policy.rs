@@ -15,7 +15,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
-use super::encoder_args::{Built, EncoderArgs, ReprSpec};
+use super::encoder_args::{BaselineArgs, Built, EncoderArgs, ReprSpec};
 
 /// What `train-bc` and `train-iql` share: the data, the representation, the chunks.
 #[derive(Args, Debug, Clone)]
@@ -24,11 +24,14 @@ pub struct TrainCommon {
     #[arg(long, default_value = "out/dataset")]
     pub dataset: PathBuf,
     /// What the policy sees beside the joints: joints (nothing), privileged (the container
-    /// position) or asolv (the encoder's representation of the camera frame).
+    /// position), asolv (the A-SOLV representation of the camera frame), or a baseline
+    /// encoder's embedding of it (resnet50, moco, byol, clip, dinov2).
     #[arg(long, default_value = "asolv")]
     pub repr: String,
     #[command(flatten)]
     pub encoder: EncoderArgs,
+    #[command(flatten)]
+    pub baselines: BaselineArgs,
     #[command(flatten)]
     pub chunk: ChunkArgs,
     /// Seed of the initialisation, shuffling and dropout (one agent per seed).
@@ -270,7 +273,7 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
 }
 
 fn train(common: &TrainCommon, algo: &Algo) -> Result<TrainReport> {
-    let spec = ReprSpec::new(&common.repr, &common.encoder)?;
+    let spec = ReprSpec::new(&common.repr, &common.encoder, &common.baselines)?;
     let built = spec.build(&Device::flex())?;
     let report = train_policy(&common.dataset, &spec, &built, common.chunk.stride, algo, &common.out, &common.cache)?;
     if common.json {

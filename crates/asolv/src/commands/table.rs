@@ -16,7 +16,8 @@ use asolv_eval::table::{AgentResult, Row, csv, markdown};
 use clap::Args;
 use serde::Serialize;
 
-use super::encoder_args::{EncoderArgs, ReprSpec};
+use super::encoder_args::{BaselineArgs, EncoderArgs, ReprSpec, baseline_names};
+use asolv_encoders::Baseline;
 use super::policy::{Algo, BcArgs, ChunkArgs, IqlArgs, RolloutArgs, evaluate_policy, train_policy, write_gif};
 
 #[derive(Args, Debug, Clone)]
@@ -24,12 +25,16 @@ pub struct BenchTableArgs {
     /// Dataset folder (made by `asolv collect`).
     #[arg(long, default_value = "out/dataset")]
     pub dataset: PathBuf,
-    /// Comma-separated rows: joints, privileged, asolv-kK (K = 4/6/8) and asolv-kK-what
-    /// (what vectors only); the asolv rows share the encoder options below.
+    /// Comma-separated rows: joints, privileged, asolv-kK (K = 4/6/8), asolv-kK-what (what
+    /// vectors only), and the baselines resnet50, moco, byol, clip, dinov2 (or "baselines" for
+    /// all five); the asolv rows share the encoder options below, the baselines
+    /// --baseline-weights.
     #[arg(long, default_value = "joints,asolv-k4")]
     pub rows: String,
     #[command(flatten)]
     pub encoder: EncoderArgs,
+    #[command(flatten)]
+    pub baselines: BaselineArgs,
     /// Policy learning: bc (TOTO's behaviour cloning) or iql (implicit Q-learning).
     #[arg(long, default_value = "bc")]
     pub algo: String,
@@ -57,19 +62,24 @@ pub struct BenchTableArgs {
 }
 
 /// A row as asked for: its label and representation.
-fn parse_rows(rows: &str, encoder: &EncoderArgs) -> Result<Vec<(String, ReprSpec)>> {
+fn parse_rows(rows: &str, encoder: &EncoderArgs, baselines: &BaselineArgs) -> Result<Vec<(String, ReprSpec)>> {
     let mut out = Vec::new();
+    let all_baselines = Baseline::ALL.map(Baseline::name).join(",");
+    let rows = rows.replace("baselines", &all_baselines);
     for name in rows.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let spec = match name {
-            "joints" | "privileged" => ReprSpec::new(name, encoder)?,
+            "joints" | "privileged" => ReprSpec::new(name, encoder, baselines)?,
+            _ if Baseline::parse(name).is_some() => ReprSpec::new(name, encoder, baselines)?,
             _ => {
-                let rest = name.strip_prefix("asolv-k").with_context(|| format!("unknown row {name:?}: joints, privileged, asolv-kK or asolv-kK-what"))?;
+                let rest = name.strip_prefix("asolv-k").with_context(|| {
+                    format!("unknown row {name:?}: joints, privileged, asolv-kK, asolv-kK-what, baselines, {}", baseline_names())
+                })?;
                 let (k, what_only) = match rest.strip_suffix("-what") {
                     Some(k) => (k, true),
                     None => (rest, false),
                 };
                 let k: usize = k.parse().with_context(|| format!("row {name:?}: K is not a number"))?;
-                ReprSpec::new("asolv", &EncoderArgs { slots: k, what_only, ..encoder.clone() })?
+                ReprSpec::new("asolv", &EncoderArgs { slots: k, what_only, ..encoder.clone() }, baselines)?
             }
         };
         out.push((name.to_string(), spec));
@@ -108,7 +118,7 @@ pub fn run(args: &BenchTableArgs) -> Result<()> {
 pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
     let started = Instant::now();
     let device = Device::flex();
-    let rows = parse_rows(&args.rows, &args.encoder)?;
+    let rows = parse_rows(&args.rows, &args.encoder, &args.baselines)?;
     if args.agents == 0 {
         bail!("--agents must be at least 1");
     }
