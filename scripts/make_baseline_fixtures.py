@@ -11,6 +11,8 @@ structure, parameter names and file formats are the official ones:
 - clip_visual.pt            open_clip-style state_dict, image tower under visual.*
 - clip_visual_jit.pt        TorchScript archive (OpenAI's released ViT-B-32.pt is one), fp16
                             weights as OpenAI ships them
+- preprocess.safetensors    a rendered-size 240x320 frame (input.frame, 0..255) and TOTO's transform
+                            of it (ToTensor, Resize((224, 224)), Normalize(ImageNet)): output.imagenet
 - *.safetensors             input.image (normalised, B x 3 x H x W) and output.features (B x dim)
                             with metadata {component: "baseline", encoder, weights_file, ...}
 
@@ -137,10 +139,23 @@ def clip():
               meta(component="baseline", encoder="clip", weights_file="clip_visual_jit.pt"))
 
 
+def preprocess():
+    from torchvision import transforms as T
+    # A smooth frame with edges, as a render has.
+    y, x = torch.meshgrid(torch.arange(240.0), torch.arange(320.0), indexing="ij")
+    frame = torch.stack([(x * 0.8) % 256, (y * 1.07) % 256, ((x // 40 + y // 30) % 2) * 200 + 20], dim=-1).round().to(torch.uint8)
+    transform = T.Compose([T.ToTensor(), T.Resize((224, 224)),
+                           T.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
+    out = transform(frame.numpy())
+    save_file({"input.frame": frame.float(), "output.imagenet": out.contiguous()}, OUT / "preprocess.safetensors",
+              meta(component="preprocess", transform="TOTO: ToTensor, Resize((224,224)), Normalize(ImageNet)"))
+
+
 if __name__ == "__main__":
     torch.manual_seed(0)
     OUT.mkdir(parents=True, exist_ok=True)
     resnets()
     clip()
+    preprocess()
     for p in sorted(OUT.iterdir()):
         print(f"{p.stat().st_size:>9}  {p.relative_to(OUT.parent.parent.parent.parent.parent)}")

@@ -4,7 +4,6 @@ use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
-use image::imageops::FilterType;
 
 use crate::EncoderError;
 
@@ -35,23 +34,48 @@ pub fn to_tensor(images: &[RgbImage], size: (usize, usize), mean: [f32; 3], std:
 }
 
 /// One image resized to `size` (H, W) and normalised: 3 * H * W floats, channel-major.
+///
+/// The resize is torchvision's `Resize` on a float tensor with antialiasing (PIL's triangle
+/// filter, its support widened by the shrink factor), computed in f32 from the 8-bit pixels
+/// without rounding in between, as TOTO's `ToTensor()` then `Resize((224, 224))` does.
 pub fn normalised(img: &RgbImage, size: (usize, usize), mean: [f32; 3], std: [f32; 3]) -> Vec<f32> {
     let (h, w) = size;
+    let (in_w, in_h) = (img.width() as usize, img.height() as usize);
+    let columns = triangle_weights(in_w, w);
+    let rows = triangle_weights(in_h, h);
     let mut data = vec![0.0f32; 3 * h * w];
-    let resized;
-    let img = if img.dimensions() == (w as u32, h as u32) {
-        img
-    } else {
-        resized = image::imageops::resize(img, w as u32, h as u32, FilterType::Triangle);
-        &resized
-    };
-    for (x, y, px) in img.enumerate_pixels() {
-        for c in 0..3 {
-            let v = px.0[c] as f32 / 255.0;
-            data[(c * h + y as usize) * w + x as usize] = (v - mean[c]) / std[c];
+    let mut wide = vec![0.0f32; in_h * w]; // one channel, resized along x only
+    for c in 0..3 {
+        for y in 0..in_h {
+            for (x, (first, weights)) in columns.iter().enumerate() {
+                wide[y * w + x] = weights.iter().enumerate().map(|(k, wt)| wt * img.get_pixel((first + k) as u32, y as u32).0[c] as f32).sum::<f32>() / 255.0;
+            }
+        }
+        for (y, (first, weights)) in rows.iter().enumerate() {
+            for x in 0..w {
+                let v: f32 = weights.iter().enumerate().map(|(k, wt)| wt * wide[(first + k) * w + x]).sum();
+                data[(c * h + y) * w + x] = (v - mean[c]) / std[c];
+            }
         }
     }
     data
+}
+
+/// For each of `n_out` output samples, the first input index and the normalised weights of
+/// the inputs it averages (PIL's `precompute_coeffs` for the bilinear filter).
+fn triangle_weights(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f32>)> {
+    let scale = n_in as f64 / n_out as f64;
+    let stretch = scale.max(1.0);
+    (0..n_out)
+        .map(|i| {
+            let center = (i as f64 + 0.5) * scale;
+            let first = ((center - stretch + 0.5).floor().max(0.0)) as usize;
+            let last = ((center + stretch + 0.5).floor() as usize).min(n_in);
+            let weights: Vec<f64> = (first..last).map(|j| (1.0 - ((j as f64 + 0.5 - center) / stretch).abs()).max(0.0)).collect();
+            let total: f64 = weights.iter().sum();
+            (first, weights.iter().map(|wt| (wt / total) as f32).collect())
+        })
+        .collect()
 }
 
 /// Image files under `inputs`: files as given, folders' PNG/JPEG files in name order.

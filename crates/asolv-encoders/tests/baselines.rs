@@ -39,6 +39,9 @@ fn baselines_match_the_original_libraries() {
     let mut checked = Vec::new();
     for f in &files {
         let fixture = StateDict::load(f).unwrap();
+        if fixture.info.get("component").and_then(|v| v.as_str()) != Some("baseline") {
+            continue;
+        }
         let meta = |k: &str| fixture.info.get(k).and_then(|v| v.as_str()).unwrap_or_else(|| panic!("{}: no {k}", f.display())).to_string();
         let kind = Baseline::parse(&meta("encoder")).unwrap();
         let encoder = BaselineEncoder::from_file(kind, &dir().join(meta("weights_file")), &device).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
@@ -123,4 +126,21 @@ fn wrong_files_and_inputs_are_clear_errors() {
     let clip = BaselineEncoder::from_file(Baseline::Clip, &dir().join("clip_visual.pt"), &device).unwrap();
     let e = clip.forward(Tensor::zeros([1, 3, 32, 32], &device)).unwrap_err();
     assert!(matches!(e, EncoderError::InputShape { expected: [3, 64, 64], .. }), "{e}");
+}
+
+/// The frame transform against TOTO's (torchvision ToTensor, Resize((224, 224)) with
+/// antialiasing, Normalize) on a render-sized frame.
+#[test]
+fn preprocessing_matches_totos_transform() {
+    let fixture = StateDict::load(&dir().join("preprocess.safetensors")).unwrap();
+    let frame = fixture.get("input.frame").unwrap();
+    let [h, w, 3] = frame.shape[..] else { panic!("frame shape {:?}", frame.shape) };
+    let pixels: Vec<u8> = frame.to_f32_vec().iter().map(|&v| v as u8).collect();
+    let img = image::RgbImage::from_raw(w as u32, h as u32, pixels).unwrap();
+    let ours = asolv_encoders::preprocess::normalised(&img, (224, 224), asolv_encoders::preprocess::IMAGENET_MEAN, asolv_encoders::preprocess::IMAGENET_STD);
+    let reference = fixture.get("output.imagenet").unwrap().to_f32_vec();
+    let err = rel_error(&ours, &reference);
+    let max = ours.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    eprintln!("preprocessing: relative error {err:.2e}, largest difference {max:.2e}");
+    assert!(err <= TOLERANCE_REL, "relative error {err:e}, largest difference {max:e}");
 }
