@@ -33,12 +33,23 @@ pub struct CacheUse {
     pub frames_encoded: usize,
 }
 
+/// Which of a dataset's episodes a learner uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Episodes {
+    /// Every episode (IQL learns from failures too).
+    All,
+    /// Successful episodes only (TOTO's BC): failures, which run to the step limit and are the
+    /// longer ones, are neither rendered nor encoded.
+    Successes,
+}
+
 /// The dataset's trajectories with observations `[joints, representation]` at every
 /// `stride`-th step. `progress(done, total)` after each episode.
 pub fn dataset_trajectories(
     dataset: &Path,
     repr: &Representation,
     stride: usize,
+    episodes: Episodes,
     cache_root: &Path,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<Trajectory>, CacheUse), EvalError> {
@@ -56,8 +67,9 @@ pub fn dataset_trajectories(
         asolv_formats::write_atomic(&dir.join("key.json"), key.as_bytes())?;
         used.dir = Some(dir);
     }
-    let mut out = Vec::with_capacity(index.episodes.len());
-    for (i, record) in index.episodes.iter().enumerate() {
+    let records: Vec<_> = index.episodes.iter().filter(|r| episodes == Episodes::All || r.success).collect();
+    let mut out = Vec::with_capacity(records.len());
+    for (i, record) in records.iter().enumerate() {
         let episode = Episode::load(dataset, record)?;
         let steps: Vec<usize> = (0..episode.len()).step_by(stride).collect();
         let extra: Vec<Vec<f32>> = match repr {
@@ -103,7 +115,7 @@ pub fn dataset_trajectories(
             rewards: episode.rewards.iter().map(|&r| r as f32).collect(),
             success: record.success,
         });
-        progress(i + 1, index.episodes.len());
+        progress(i + 1, records.len());
     }
     Ok((out, used))
 }

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use asolv_data::{CollectConfig, DatasetIndex, Episode, collect};
 use asolv_encoders::{Encoder, EncoderError};
-use asolv_eval::cache::dataset_trajectories;
+use asolv_eval::cache::{Episodes, dataset_trajectories};
 use asolv_eval::rollout::{EvalConfig, Start, evaluate};
 use asolv_eval::Representation;
 use asolv_policy::{BcConfig, bc_samples, train_bc};
@@ -62,10 +62,17 @@ fn the_cache_is_computed_once_reused_and_invalidated_by_any_key_change() {
     let stride = 500;
     let frames: usize = index.episodes.iter().map(|e| e.length.div_ceil(stride)).sum();
 
+    // BC's view first: successes only, the failure neither rendered nor encoded.
     let enc = encoder(1.0);
-    let (trajs, used) = dataset_trajectories(&data, &Representation::Encoded(&enc), stride, &cache, |_, _| {}).unwrap();
-    assert_eq!((used.episodes_computed, used.episodes_read, used.frames_encoded), (3, 0, frames));
+    let (succ, used) = dataset_trajectories(&data, &Representation::Encoded(&enc), stride, Episodes::Successes, &cache, |_, _| {}).unwrap();
+    let success_frames: usize = index.episodes.iter().filter(|e| e.success).map(|e| e.length.div_ceil(stride)).sum();
+    assert_eq!((succ.len(), used.episodes_computed, used.frames_encoded), (2, 2, success_frames));
+    assert!(succ.iter().all(|t| t.success));
+    // Then every episode: the successes are read back, only the failure is computed.
+    let (trajs, used) = dataset_trajectories(&data, &Representation::Encoded(&enc), stride, Episodes::All, &cache, |_, _| {}).unwrap();
+    assert_eq!((used.episodes_computed, used.episodes_read, used.frames_encoded), (1, 2, frames - success_frames));
     assert_eq!(enc.frames.get(), frames);
+    assert_eq!(trajs.iter().filter(|t| t.success).cloned().collect::<Vec<_>>(), succ);
     assert!(used.dir.as_ref().unwrap().join("key.json").is_file());
 
     // The cached rows are the encoder's output on the re-rendered frame, after the joints.
@@ -82,21 +89,21 @@ fn the_cache_is_computed_once_reused_and_invalidated_by_any_key_change() {
 
     // Reused: nothing encoded, identical trajectories.
     let again = encoder(1.0);
-    let (trajs2, used2) = dataset_trajectories(&data, &Representation::Encoded(&again), stride, &cache, |_, _| {}).unwrap();
+    let (trajs2, used2) = dataset_trajectories(&data, &Representation::Encoded(&again), stride, Episodes::All, &cache, |_, _| {}).unwrap();
     assert_eq!((used2.episodes_read, used2.episodes_computed, again.calls.get()), (3, 0, 0));
     assert_eq!(trajs2, trajs);
 
     // Each part of the key invalidates: the encoder's identity, the stride, the dataset.
     let other = encoder(2.0);
-    let (_, u) = dataset_trajectories(&data, &Representation::Encoded(&other), stride, &cache, |_, _| {}).unwrap();
+    let (_, u) = dataset_trajectories(&data, &Representation::Encoded(&other), stride, Episodes::All, &cache, |_, _| {}).unwrap();
     assert_eq!(u.episodes_computed, 3);
     assert_ne!(u.dir, used.dir);
-    let (_, u) = dataset_trajectories(&data, &Representation::Encoded(&again), 700, &cache, |_, _| {}).unwrap();
+    let (_, u) = dataset_trajectories(&data, &Representation::Encoded(&again), 700, Episodes::All, &cache, |_, _| {}).unwrap();
     assert_eq!(u.episodes_computed, 3);
     let mut index2 = DatasetIndex::load(&data).unwrap();
     index2.episodes.pop();
     std::fs::write(data.join("dataset.json"), serde_json::to_string(&index2).unwrap()).unwrap();
-    let (t, u) = dataset_trajectories(&data, &Representation::Encoded(&again), stride, &cache, |_, _| {}).unwrap();
+    let (t, u) = dataset_trajectories(&data, &Representation::Encoded(&again), stride, Episodes::All, &cache, |_, _| {}).unwrap();
     assert_eq!((t.len(), u.episodes_computed), (2, 2));
     assert_ne!(u.dir, used.dir);
 }
@@ -107,7 +114,7 @@ fn rollouts_are_deterministic_record_frames_and_check_the_policy_input() {
     let data = tmp.path().join("data");
     small_dataset(&data);
     let repr = Representation::Privileged;
-    let (trajs, used) = dataset_trajectories(&data, &repr, 10, &tmp.path().join("cache"), |_, _| {}).unwrap();
+    let (trajs, used) = dataset_trajectories(&data, &repr, 10, Episodes::All, &tmp.path().join("cache"), |_, _| {}).unwrap();
     assert_eq!(used.dir, None, "no frames, no cache");
     assert_eq!(trajs[0].obs_dim, 10);
     let cfg = BcConfig { hidden: 64, epochs: 2, batch_size: 64, ..Default::default() };

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
-use asolv_eval::cache::dataset_trajectories;
+use asolv_eval::cache::{Episodes, dataset_trajectories};
 use asolv_eval::plot::line_plot;
 use asolv_eval::rollout::{EvalConfig, Evaluation, RolloutResult, Start, evaluate};
 use asolv_policy::{BcConfig, IqlConfig, Policy, bc_samples, iql_transitions, train_bc, train_iql};
@@ -217,7 +217,11 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
     let device = Device::flex();
     let repr = built.representation();
     let progress = bar(0, "representations");
-    let (trajectories, used) = dataset_trajectories(dataset, &repr, stride, cache, |done, total| {
+    let episodes = match algo {
+        Algo::Bc(_) => Episodes::Successes,
+        Algo::Iql(_) => Episodes::All,
+    };
+    let (trajectories, used) = dataset_trajectories(dataset, &repr, stride, episodes, cache, |done, total| {
         progress.set_length(total as u64);
         progress.set_position(done as u64);
     })?;
