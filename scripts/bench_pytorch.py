@@ -3,7 +3,8 @@
 random weights, f32 on CPU, timed the same way (warm-up, median of runs).
 
 Called by `asolv bench` with `--configs JSON`; prints a JSON list of median seconds, one per
-configuration. Never needed by tests or CI.
+configuration (null where a model's library, e.g. torchvision, is not installed). Never needed
+by tests or CI.
 """
 import argparse
 import json
@@ -149,7 +150,54 @@ def what_where(slots, attn, grid, k=4):
     return torch.stack(out)
 
 
+class ClipTower(nn.Module):
+    """OpenAI CLIP's ViT-B/32 image tower: patch conv, class token, pre-LN, QuickGELU blocks,
+    ln_post on the class token, projection."""
+
+    def __init__(self, width=768, layers=12, heads=12, patch=32, grid=7, out=512):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, width, patch, patch, bias=False)
+        self.class_embedding = nn.Parameter(torch.randn(width) * width ** -0.5)
+        self.positional_embedding = nn.Parameter(torch.randn(grid * grid + 1, width) * width ** -0.5)
+        self.ln_pre, self.ln_post = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.attn = nn.ModuleList(nn.MultiheadAttention(width, heads, batch_first=True) for _ in range(layers))
+        self.ln_1 = nn.ModuleList(nn.LayerNorm(width) for _ in range(layers))
+        self.ln_2 = nn.ModuleList(nn.LayerNorm(width) for _ in range(layers))
+        self.c_fc = nn.ModuleList(nn.Linear(width, 4 * width) for _ in range(layers))
+        self.c_proj = nn.ModuleList(nn.Linear(4 * width, width) for _ in range(layers))
+        self.proj = nn.Parameter(torch.randn(width, out) * width ** -0.5)
+
+    def forward(self, images):
+        x = self.conv1(images).flatten(2).transpose(1, 2)
+        x = torch.cat([self.class_embedding.expand(x.shape[0], 1, -1), x], 1) + self.positional_embedding
+        x = self.ln_pre(x)
+        for attn, ln_1, ln_2, c_fc, c_proj in zip(self.attn, self.ln_1, self.ln_2, self.c_fc, self.c_proj):
+            h = ln_1(x)
+            x = x + attn(h, h, h, need_weights=False)[0]
+            h = c_fc(ln_2(x))
+            x = x + c_proj(h * torch.sigmoid(1.702 * h))
+        return self.ln_post(x[:, 0]) @ self.proj
+
+
+def baseline_for(name):
+    """The Table I baselines; None where the library that defines one is not installed."""
+    if name in ("resnet50", "byol"):
+        try:
+            import torchvision
+        except ImportError:
+            return None
+        net = (torchvision.models.resnet50 if name == "resnet50" else torchvision.models.resnet18)()
+        net.fc = nn.Identity()
+        return net.eval()
+    if name == "clip":
+        return ClipTower().eval()
+    vit = ViT("vitb14").eval()
+    return lambda x: vit.norm(vit(x))[:, 0]
+
+
 def model_for(c):
+    if c["model"] == "baseline":
+        return baseline_for(c["backbone"])
     vit = ViT(c["backbone"]).eval()
     if c["model"] == "backbone":
         return lambda x: vit.norm(vit(x))
@@ -173,6 +221,9 @@ def main():
     results = []
     for c in json.loads(args.configs):
         f = model_for(c)
+        if f is None:
+            results.append(None)
+            continue
         x = torch.randn(c["batch"], 3, c["height"], c["width"])
         with torch.inference_mode():
             for _ in range(args.warmup):

@@ -18,6 +18,7 @@
 
 pub mod collect;
 pub mod episode;
+pub mod replay_input;
 pub mod toto;
 
 pub use collect::{CollectConfig, Collected, DatasetIndex, EpisodeRecord, collect};

@@ -9,7 +9,9 @@ use serde::{Deserialize, Serialize};
 use crate::scene::Scene;
 use crate::SimError;
 
-/// `ctrl = MID + action * RANGE` (the actuators' ctrlrange centres and half-widths).
+/// `ctrl = MID + action * RANGE` (the actuators' ctrlrange centres and half-widths; the
+/// environment computes them from its model's `actuator_ctrlrange` as TOTO does, these are the
+/// values for the expert's planning).
 pub const ACTION_MID: [f64; 7] = [0.0, 0.25, 0.0, -1.555, 0.0, 0.295, -0.785];
 pub const ACTION_RANGE: [f64; 7] = [1.0, 0.75, 2.88, 1.505, 2.88, 1.875, 2.875];
 /// Reset distribution of the arm joints, U(low, high) per joint (TOTO's; j6's bounds are given
@@ -78,6 +80,7 @@ pub struct SimState {
     pub steps: usize,
 }
 
+#[derive(Clone, Copy)]
 struct Sphere {
     body: usize,
     qpos: usize,
@@ -111,6 +114,9 @@ pub struct PourEnv {
     tank_body: usize,
     mug_body: usize,
     spheres: Vec<Sphere>,
+    /// TOTO's `act_mid` and `act_rng`, from the model's `actuator_ctrlrange`.
+    ctrl_mid: [f64; 7],
+    ctrl_range: [f64; 7],
     steps: usize,
 }
 
@@ -148,7 +154,13 @@ impl PourEnv {
         if model.nu() != 7 {
             return Err(SimError::Invalid(format!("the scene has {} actuators, expected 7 arm servos", model.nu())));
         }
+        // numpy's `mean(ctrlrange, axis=1)` and `0.5 * (high - low)`, operation for operation.
+        let range = |i: usize| model.actuator_ctrlrange()[i];
+        let ctrl_mid = std::array::from_fn(|i| (range(i)[0] + range(i)[1]) / 2.0);
+        let ctrl_range = std::array::from_fn(|i| 0.5 * (range(i)[1] - range(i)[0]));
         let env = PourEnv {
+            ctrl_mid,
+            ctrl_range,
             arm_joint0: arm[0],
             arm_qpos: std::array::from_fn(|i| qposadr(arm[i])),
             arm_dof: std::array::from_fn(|i| dofadr(arm[i])),
@@ -170,15 +182,27 @@ impl PourEnv {
         &self.data
     }
 
-    /// For the renderer and ray casting, which update MuJoCo's scratch buffers.
-    pub(crate) fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
-        &mut self.data
+    /// A copy of the model and data with every pose recomputed from the state (`mj_forward`),
+    /// for drawing and ray casting: after `mj_step` MuJoCo's poses are those of the last
+    /// substep's start. The copy leaves the simulation alone: `mj_forward` on the running data
+    /// between steps changes its course (measured on TOTO's scene: spheres 4 mm apart after 40
+    /// steps, with the integration state restored), so an episode would depend on whether it was
+    /// filmed.
+    pub(crate) fn posed_copy(&self) -> MjData<Box<MjModel>> {
+        let mut copy = self.data.clone();
+        copy.forward();
+        copy
     }
 
-    /// Recomputes positions, contacts and forces from the state (`mj_forward`). The next step
-    /// recomputes them anyway, so this never changes a trajectory.
-    pub(crate) fn sync_derived(&mut self) {
-        self.data.forward();
+    /// [`Self::posed_copy`] into an earlier copy, which saves copying the model (27 ms a frame
+    /// on TOTO's scene): the body offsets an episode changes (container, TOTO-placed spheres)
+    /// and the data are copied over.
+    pub(crate) fn pose_into(&self, copy: &mut MjData<Box<MjModel>>) -> Result<(), SimError> {
+        // SAFETY: only body offsets change; the copy's layout and sizes stay the same.
+        unsafe { copy.model_mut() }.body_pos_mut().copy_from_slice(self.model().body_pos());
+        self.data.copy_to(copy).map_err(|e| SimError::Render(format!("copying the state to draw it: {e}")))?;
+        copy.forward();
+        Ok(())
     }
 
     /// Resets to the initial state drawn for `seed`; returns the joint angles.
@@ -190,6 +214,41 @@ impl PourEnv {
     /// fingers, move the container, forward; then put all 12 spheres at the mug's origin
     /// (they burst apart; some may spill, as in TOTO), forward.
     pub fn reset_to(&mut self, s: &InitialState) -> Result<[f64; 7], SimError> {
+        let mug = self.reset_arm_and_tank(s)?;
+        for i in 0..self.spheres.len() {
+            // Undo a TOTO-style reset's moved bodies.
+            let sp = self.spheres[i];
+            self.set_body_pos(sp.body, sp.origin);
+            for k in 0..3 {
+                self.data.qpos_mut()[sp.qpos + k] = mug[k] - sp.origin[k];
+                self.data.qvel_mut()[sp.dof + k] = 0.0;
+            }
+        }
+        self.data.forward();
+        self.clear_warnings();
+        self.steps = 0;
+        Ok(self.joints())
+    }
+
+    /// `_reset_with_states` to the letter, for replaying TOTO's recordings step for step: the
+    /// spheres are moved by setting their *bodies'* positions to the mug's (their joints stay
+    /// at 0), which changes the model. [`Self::reset_to`] puts them at the same place through
+    /// their joints instead, so that an episode's stored states alone re-create it; after this
+    /// reset, [`Self::state`] does not describe the episode (the sphere bodies have moved).
+    pub fn reset_like_toto(&mut self, s: &InitialState) -> Result<[f64; 7], SimError> {
+        let mug = self.reset_arm_and_tank(s)?;
+        for i in 0..self.spheres.len() {
+            self.set_body_pos(self.spheres[i].body, mug);
+        }
+        self.data.forward();
+        self.clear_warnings();
+        self.steps = 0;
+        Ok(self.joints())
+    }
+
+    /// The first half of TOTO's reset: reset the data, set the arm's joints and velocities,
+    /// open the fingers, move the container, forward. Returns the mug's position.
+    fn reset_arm_and_tank(&mut self, s: &InitialState) -> Result<[f64; 3], SimError> {
         if s.joints.iter().chain(&s.joint_vel).chain(&s.tank_pos).any(|x| !x.is_finite()) {
             return Err(SimError::Invalid(format!("non-finite initial state {s:?}")));
         }
@@ -203,22 +262,21 @@ impl PourEnv {
         }
         self.set_tank_pos(s.tank_pos);
         self.data.forward();
-        let mug = self.data.xpos()[self.mug_body];
-        for sp in &self.spheres {
-            for k in 0..3 {
-                self.data.qpos_mut()[sp.qpos + k] = mug[k] - sp.origin[k];
-                self.data.qvel_mut()[sp.dof + k] = 0.0;
-            }
-        }
-        self.data.forward();
-        self.clear_warnings();
-        self.steps = 0;
-        Ok(self.joints())
+        Ok(self.data.xpos()[self.mug_body])
+    }
+
+    fn set_body_pos(&mut self, body: usize, pos: [f64; 3]) {
+        // SAFETY: only a body offset changes; the model's layout and sizes stay the same.
+        unsafe { self.data.model_mut() }.body_pos_mut()[body] = pos;
     }
 
     fn set_tank_pos(&mut self, pos: [f64; 3]) {
-        // SAFETY: only a body offset changes; the model's layout and sizes stay the same.
-        unsafe { self.data.model_mut() }.body_pos_mut()[self.tank_body] = pos;
+        self.set_body_pos(self.tank_body, pos);
+    }
+
+    /// TOTO's `act_mid` and `act_rng`: `ctrl = mid + clip(action, -1, 1) * rng`.
+    pub fn control_map(&self) -> ([f64; 7], [f64; 7]) {
+        (self.ctrl_mid, self.ctrl_range)
     }
 
     pub fn tank_pos(&self) -> [f64; 3] {
@@ -238,7 +296,7 @@ impl PourEnv {
             return Err(SimError::Invalid(format!("non-finite action {action:?}")));
         }
         for i in 0..7 {
-            self.data.ctrl_mut()[i] = ACTION_MID[i] + action[i].clamp(-1.0, 1.0) * ACTION_RANGE[i];
+            self.data.ctrl_mut()[i] = self.ctrl_mid[i] + action[i].clamp(-1.0, 1.0) * self.ctrl_range[i];
         }
         for _ in 0..FRAME_SKIP {
             self.data.step();
@@ -271,12 +329,14 @@ impl PourEnv {
         self.spheres.iter().map(|s| self.data.xpos()[s.body]).collect()
     }
 
-    /// Spheres strictly inside the container's box.
+    /// Spheres strictly inside the container's box, compared as TOTO does (`p < h + t` and
+    /// `p > -h + t`), so that a sphere on the boundary counts the same.
     pub fn spheres_in_tank(&self) -> usize {
         let t = self.tank_pos();
+        let h = TANK_HALF_EXTENT;
         self.sphere_positions()
             .iter()
-            .filter(|p| (0..3).all(|k| (p[k] - t[k]).abs() < TANK_HALF_EXTENT[k]))
+            .filter(|p| (0..3).all(|k| p[k] < h[k] + t[k] && p[k] > -h[k] + t[k]))
             .count()
     }
 

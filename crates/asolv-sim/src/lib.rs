@@ -7,6 +7,7 @@ pub mod env;
 pub mod expert;
 mod mjcf;
 pub mod render;
+pub mod replay;
 pub mod scene;
 
 pub use env::{InitialState, PourEnv, SceneObject, SimState, Step};

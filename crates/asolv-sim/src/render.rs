@@ -22,6 +22,8 @@ pub struct Frame {
 /// One renderer for one camera; creating it costs 0.25-0.7 s, so keep it.
 pub struct Renderer {
     inner: MjRenderer,
+    /// The environment's model and data, posed for drawing (see [`PourEnv::pose_into`]).
+    posed: MjData<Box<MjModel>>,
     camera: usize,
     width: usize,
     height: usize,
@@ -41,7 +43,7 @@ impl Renderer {
             .camera(MjvCamera::new_fixed(camera_id))
             .build(model)
             .map_err(|e| SimError::Render(format!("cannot create a renderer (EGL): {e}")))?;
-        Ok(Renderer { inner, camera: camera_id, width, height })
+        Ok(Renderer { inner, posed: env.posed_copy(), camera: camera_id, width, height })
     }
 
     /// TOTO's camera at 320x240.
@@ -49,12 +51,12 @@ impl Renderer {
         Self::new(env, CAMERA, WIDTH, HEIGHT)
     }
 
-    /// The current state as seen by the camera. The positions drawn are recomputed from the
-    /// state first: after `mj_step` MuJoCo's body poses are those of the last substep's start,
-    /// and a frame must be the same whether rendered live or re-rendered from a stored state.
-    pub fn render(&mut self, env: &mut PourEnv) -> Result<Frame, SimError> {
-        env.sync_derived();
-        self.inner.sync_data(env.data_mut()).map_err(|e| SimError::Render(e.to_string()))?;
+    /// The current state as seen by the camera, drawn from the poses recomputed from the state
+    /// ([`PourEnv::posed_copy`]): a frame is the same whether rendered live or re-rendered from
+    /// a stored state, and rendering does not change the simulation.
+    pub fn render(&mut self, env: &PourEnv) -> Result<Frame, SimError> {
+        env.pose_into(&mut self.posed)?;
+        self.inner.sync_data(&mut self.posed).map_err(|e| SimError::Render(e.to_string()))?;
         self.inner.render().map_err(|e| SimError::Render(e.to_string()))?;
         let rgb = self.inner.rgb_flat().ok_or_else(|| SimError::Render("no RGB buffer".into()))?.to_vec();
         Ok(Frame { width: self.width, height: self.height, rgb })
@@ -62,18 +64,17 @@ impl Renderer {
 
     /// The body seen at each pixel (row-major, top row first), or None for the sky; see
     /// [`object_ids`].
-    pub fn object_ids(&self, env: &mut PourEnv) -> Vec<Option<usize>> {
+    pub fn object_ids(&self, env: &PourEnv) -> Vec<Option<usize>> {
         object_ids(env, self.camera, self.width, self.height)
     }
 }
 
 /// Ground-truth segmentation without GL: one ray per pixel centre from the camera through the
 /// visible geom groups (0-2), giving the body hit at each pixel.
-pub fn object_ids(env: &mut PourEnv, camera: usize, width: usize, height: usize) -> Vec<Option<usize>> {
-    env.sync_derived();
+pub fn object_ids(env: &PourEnv, camera: usize, width: usize, height: usize) -> Vec<Option<usize>> {
+    let mut data = env.posed_copy();
     let model = env.model();
     let fovy = model.cam_fovy()[camera].to_radians();
-    let data = env.data();
     let pos = data.cam_xpos()[camera];
     let r = data.cam_xmat()[camera]; // columns: camera x (right), y (up), z (backwards)
     let t = (fovy / 2.0).tan();
@@ -90,6 +91,6 @@ pub fn object_ids(env: &mut PourEnv, camera: usize, width: usize, height: usize)
     }
     let groups = [1, 1, 1, 0, 0, 0];
     let geom_body: Vec<usize> = env.model().geom_bodyid().iter().map(|&b| b as usize).collect();
-    let (geoms, _) = env.data_mut().multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
+    let (geoms, _) = data.multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
     geoms.into_iter().map(|g| g.map(|g| geom_body[g])).collect()
 }

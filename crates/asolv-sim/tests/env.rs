@@ -176,3 +176,16 @@ fn bodies_map_to_the_objects_of_the_scene() {
         }
     }
 }
+
+#[test]
+fn control_mapping_is_the_models_ctrlrange_and_the_experts_constants() {
+    use asolv_sim::env::{ACTION_MID, ACTION_RANGE};
+    for (name, env) in scenes() {
+        let (mid, range) = env.control_map();
+        for i in 0..7 {
+            let [lo, hi] = env.model().actuator_ctrlrange()[i];
+            assert_eq!((mid[i], range[i]), ((lo + hi) / 2.0, 0.5 * (hi - lo)), "{name} actuator {i}");
+            assert!((mid[i] - ACTION_MID[i]).abs() < 1e-12 && (range[i] - ACTION_RANGE[i]).abs() < 1e-12, "{name} actuator {i}: {mid:?} {range:?}");
+        }
+    }
+}

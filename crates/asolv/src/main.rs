@@ -27,6 +27,8 @@ enum Command {
     Expert(commands::collect::ExpertArgs),
     /// Check a scene against the figures measured on TOTO's original.
     SimCheck(commands::render::SimCheckArgs),
+    /// Replay recorded action sequences with TOTO's reset and step semantics (joints, rewards, frames).
+    Replay(commands::replay::ReplayArgs),
     /// Render the pouring task's camera for a seed (PNG), optionally with object ids.
     Render(commands::render::RenderArgs),
     /// Train TOTO's behaviour cloning on [joints, representation] from a dataset folder.
@@ -61,6 +63,7 @@ fn main() -> std::process::ExitCode {
         Command::Demo(args) => commands::demo::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
         Command::BenchSim(args) => commands::bench_sim::run(&args),
+        Command::Replay(args) => commands::replay::run(&args),
         Command::Render(args) => commands::render::run(&args),
         Command::SimCheck(args) => commands::render::run_sim_check(&args),
         Command::Collect(args) => commands::collect::run(&args),

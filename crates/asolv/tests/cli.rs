@@ -338,3 +338,39 @@ fn bench_table_runs_every_baseline_and_labels_random_ones() {
     let md = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(md.contains("| byol (random init) | 512 |"), "{md}");
 }
+
+#[test]
+fn replay_prints_totos_steps_and_writes_frames_without_changing_them() {
+    let toto = std::env::var("ASOLV_TOTO_SIM").unwrap_or_else(|_| format!("{}/../../../shared/toto-sim", env!("CARGO_MANIFEST_DIR")));
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../asolv-sim/tests/fixtures/replay");
+    // The first episode of the committed input, cut to 40 steps.
+    let input: serde_json::Value = serde_json::from_slice(&std::fs::read(fixtures.join("input.json")).unwrap()).unwrap();
+    let mut first = input["episodes"][0].clone();
+    first["actions"] = serde_json::json!(first["actions"].as_array().unwrap()[..40]);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("in.json");
+    std::fs::write(&path, serde_json::to_vec(&serde_json::json!({ "episodes": [first] })).unwrap()).unwrap();
+    let scene = format!("toto:{toto}");
+    let frames = dir.path().join("frames");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["replay", "--scene", &scene, "--input", path.to_str().unwrap(), "--json"];
+        args.extend_from_slice(extra);
+        let o = asolv(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("--json prints JSON")
+    };
+    let plain = run(&[]);
+    let reference: serde_json::Value = serde_json::from_slice(&std::fs::read(fixtures.join("reference.json")).unwrap()).unwrap();
+    assert_eq!(plain["mujoco"], reference["mujoco"]);
+    let e = &plain["episodes"][0];
+    assert_eq!(e["joints"].as_array().unwrap()[..], reference["episodes"][0]["joints"].as_array().unwrap()[..40]);
+    assert_eq!(e["rewards"].as_array().unwrap()[..], reference["episodes"][0]["rewards"].as_array().unwrap()[..40]);
+    assert_eq!(e["final_particles"].as_array().unwrap().len(), 12);
+    // Rendering each step leaves the simulation as it was.
+    let with_frames = run(&["--frames", frames.to_str().unwrap()]);
+    assert_eq!(with_frames, plain);
+    let pngs = std::fs::read_dir(frames.join("episode_000")).unwrap().count();
+    assert_eq!(pngs, 40);
+    let img = image::open(frames.join("episode_000/step_00039.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (320, 240));
+}

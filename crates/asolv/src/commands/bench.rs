@@ -12,7 +12,7 @@ use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
 use asolv_encoders::head::HeadConfig;
 use asolv_encoders::slots::SlotConfig;
 use asolv_encoders::weights::ParamLoader;
-use asolv_encoders::{AsolvConfig, AsolvEncoder};
+use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder};
 use clap::Args;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -46,7 +46,8 @@ pub struct BenchArgs {
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {
     pub name: String,
-    /// "backbone" (DINOv2 forward) or "encoder" (DINOv2 -> slots -> merge -> what/where).
+    /// "backbone" (DINOv2 forward), "encoder" (DINOv2 -> slots -> merge -> what/where) or
+    /// "baseline" (a Table I encoder, named by `backbone`).
     pub model: &'static str,
     pub backbone: &'static str,
     pub height: usize,
@@ -79,6 +80,11 @@ fn configs() -> Vec<BenchConfig> {
         c("encoder", "vits14", 224, 224, 8),
         c("encoder", "vitb14", 336, 504, 1),
         c("encoder", "vitb14", 336, 504, 8),
+        c("baseline", "resnet50", 224, 224, 8),
+        c("baseline", "byol", 224, 224, 8),
+        c("baseline", "clip", 224, 224, 8),
+        c("baseline", "dinov2", 224, 224, 8),
+        c("baseline", "resnet50", 224, 224, 1),
     ]
 }
 
@@ -95,9 +101,16 @@ fn random_images(c: &BenchConfig, device: &Device) -> Tensor<4> {
 }
 
 fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64> {
-    let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
     let images = random_images(c, device);
-    let mut run: Box<dyn FnMut() -> Result<()>> = match c.model {
+    if c.model == "baseline" {
+        let encoder = BaselineEncoder::random(Baseline::parse(c.backbone).context("unknown baseline")?, 0, device);
+        return time_runs(args, || {
+            encoder.forward(images.clone())?.into_data();
+            Ok(())
+        });
+    }
+    let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
+    let run: Box<dyn FnMut() -> Result<()>> = match c.model {
         "backbone" => {
             let model = DinoV2::load(&mut ParamLoader::random(0, device), &backbone);
             Box::new(move || {
@@ -116,6 +129,11 @@ fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64>
             })
         }
     };
+    time_runs(args, run)
+}
+
+/// Median seconds of `args.runs` calls after `args.warmup` untimed ones.
+fn time_runs(args: &BenchArgs, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
     for _ in 0..args.warmup {
         run()?;
     }
@@ -129,7 +147,7 @@ fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64>
 }
 
 /// Runs the PyTorch script on the same configurations; None when PyTorch is not importable.
-fn time_pytorch(configs: &[BenchConfig], args: &BenchArgs) -> Result<Option<Vec<f64>>> {
+fn time_pytorch(configs: &[BenchConfig], args: &BenchArgs) -> Result<Option<Vec<Option<f64>>>> {
     let has_torch = Command::new(&args.python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
     if !has_torch {
         tracing::warn!("PyTorch is not importable by {}: no ratios", args.python);
@@ -149,7 +167,7 @@ fn time_pytorch(configs: &[BenchConfig], args: &BenchArgs) -> Result<Option<Vec<
     if !out.status.success() {
         bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
     }
-    let times: Vec<f64> = serde_json::from_slice(&out.stdout).context("reading the PyTorch script's JSON")?;
+    let times: Vec<Option<f64>> = serde_json::from_slice(&out.stdout).context("reading the PyTorch script's JSON")?;
     if times.len() != configs.len() {
         bail!("the PyTorch script timed {} configurations, expected {}", times.len(), configs.len());
     }
@@ -175,7 +193,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let pt = torch.as_ref().map(|t| t[i]);
+            let pt = torch.as_ref().and_then(|t| t[i]);
             BenchRow {
                 name: c.name.clone(),
                 asolv_seconds: asolv[i],

@@ -5,6 +5,7 @@ pub mod demo;
 pub mod encode;
 pub mod encoders;
 pub mod render;
+pub mod replay;
 pub mod encoder_args;
 pub mod policy;
 pub mod table;
