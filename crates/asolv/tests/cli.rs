@@ -337,6 +337,12 @@ fn bench_table_runs_every_baseline_and_labels_random_ones() {
     assert_eq!(rows, expected.map(|(n, d)| (n.to_string(), d)));
     let md = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(md.contains("| byol (random init) | 512 |"), "{md}");
+    // A stored agent records its baseline and weights: `eval` rebuilds both and reproduces it.
+    let o = asolv(&["eval", "--policy", out.join("agents/clip/seed_0").to_str().unwrap(), "--rollouts", "1", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let clip = &report["rows"][4]["per_agent"][0];
+    assert_eq!((&e["success_rate"], &e["mean_reward"]), (&clip["success_rate"], &clip["mean_reward"]));
 }
 
 #[test]

@@ -165,10 +165,6 @@ impl SpatialBinder {
         self.abs_grid.val()
     }
 
-    fn f(&self, x: Tensor<4>) -> Tensor<4> {
-        self.f2.forward(relu(self.f0.forward(x)))
-    }
-
     /// inputs: (B, N', D_in) backbone tokens; token_indices: (B, N') their grid positions
     /// (None = all N tokens in order). Returns slots (B, S, D_slot) and attention (B, S, N').
     pub fn forward(&self, inputs: Tensor<3>, token_indices: Option<Tensor<2, Int>>) -> SpatialOutput {
@@ -177,9 +173,24 @@ impl SpatialBinder {
         let s = self.slots.dims()[1];
         let x = self.init_fc1.forward(self.init_ln0.forward(inputs));
         let x = self.init_ln4.forward(self.init_fc3.forward(relu(x))).unsqueeze_dim::<4>(1); // (B, 1, N', D)
-        // K and V are linear, so they are applied once and the per-slot position term added.
-        let kx = self.k.forward(x.clone());
-        let vx = self.v.forward(x);
+        // SOLV computes keys f(K x + g(rel)) and values f(V x + g(rel)) for every slot and
+        // token, f = f2 . relu . f0. Everything but the relu is affine, which gives the same
+        // result in far fewer operations:
+        // - f0(K x + g(rel)) = f0(K x) + rel (W_g W_0) + b_g W_0: f0 runs once per token, not
+        //   once per slot, token and iteration;
+        // - a key only enters through k . q = relu(..) (W_2 q) + b_2 . q, so f2 is applied to
+        //   the query, not to every key;
+        // - the attention over tokens sums to 1, so sum_n a_n f2(h_n) = f2(sum_n a_n h_n): f2
+        //   runs on the update, not on every value.
+        let k0 = self.f0.forward(self.k.forward(x.clone())); // (B, 1, N', D)
+        let v0 = self.f0.forward(self.v.forward(x));
+        let w0 = self.f0.weight.val(); // (D, D), burn's (in, out)
+        let rel_weight = self.g.weight.val().matmul(w0.clone()); // (2, D): rows for x and y
+        let rel_x = rel_weight.clone().narrow(0, 0, 1).reshape([1, 1, 1, d]);
+        let rel_y = rel_weight.narrow(0, 1, 1).reshape([1, 1, 1, d]);
+        let rel_bias = self.g.bias.as_ref().expect("g has a bias").val().unsqueeze_dim::<2>(0).matmul(w0).reshape([1, 1, 1, d]);
+        let w2_t = self.f2.weight.val().transpose(); // (out, in)
+        let b2 = self.f2.bias.as_ref().expect("f.2 has a bias").val();
         let grid = self.token_grid(b, token_indices); // (B, 1, N', 2)
 
         let mut slots = self.slots.val().expand([b, s, d]);
@@ -189,15 +200,18 @@ impl SpatialBinder {
         for t in 0..=self.iters {
             let prev = slots.clone();
             slots = self.norm.forward(slots);
-            let rel = self.g.forward(relative(grid.clone(), s_p.clone(), s_s.clone())); // (B, S, N', D)
-            let k = self.f(kx.clone() + rel.clone());
-            let v = self.f(vx.clone() + rel);
-            let q = self.q.forward(slots.clone()).unsqueeze_dim::<4>(3); // (B, S, D, 1)
-            let dots = k.matmul(q).reshape([b, s, n]) * (d as f32).powf(-0.5);
+            let rel = relative(grid.clone(), s_p.clone(), s_s.clone()); // (B, S, N', 2)
+            let rel = rel.clone().narrow(3, 0, 1) * rel_x.clone() + rel.narrow(3, 1, 1) * rel_y.clone() + rel_bias.clone(); // (B, S, N', D)
+            let hk = relu(k0.clone() + rel.clone());
+            let hv = relu(v0.clone() + rel);
+            let q = self.q.forward(slots.clone()); // (B, S, D)
+            let q_in = q.clone().reshape([b * s, d]).matmul(w2_t.clone()).reshape([b, s, d]); // W_2 q
+            let q_b = (q * b2.clone().unsqueeze::<3>()).sum_dim(2); // b_2 . q, (B, S, 1)
+            let dots = (hk.matmul(q_in.unsqueeze_dim::<4>(3)).reshape([b, s, n]) + q_b) * (d as f32).powf(-0.5);
             let a = softmax(dots, 1) + EPSILON;
             let a = a.clone() / a.sum_dim(2); // (B, S, N')
             let a4 = a.clone().unsqueeze_dim::<4>(2); // (B, S, 1, N')
-            let updates = a4.clone().matmul(v).reshape([b, s, d]);
+            let updates = self.f2.forward(a4.clone().matmul(hv).reshape([b, s, d]));
             (s_p, s_s) = position_and_spread(a4, grid.clone().expand([b, s, n, 2]));
             if t != self.iters {
                 slots = self.gru.forward(updates, prev);
@@ -206,31 +220,5 @@ impl SpatialBinder {
             attn = Some(a);
         }
         SpatialOutput { slots: self.final_layer.forward(slots), attn: attn.expect("at least one pass") }
-    }
-}
-
-#[cfg(test)]
-mod debug_tests {
-    use super::*;
-    use burn::tensor::{Device, Distribution};
-
-    fn sum<const D: usize>(t: Tensor<D>) -> f64 {
-        t.try_into_vec_as::<f32>().unwrap().iter().map(|&x| x as f64).sum()
-    }
-
-    #[test]
-    fn debug_ops() {
-        for dev in [Device::flex(), Device::flex().autodiff()] {
-            let a = Tensor::<4>::from_data(Tensor::<4>::random([2, 3, 1, 12], Distribution::Default, &Device::flex()).into_data(), &dev);
-            let g = Tensor::<4>::from_data(Tensor::<4>::random([1, 1, 12, 2], Distribution::Default, &Device::flex()).into_data(), &dev);
-            for _ in 0..3 {
-                let ge = g.clone().expand([2, 3, 12, 2]);
-                let (p, s) = position_and_spread(a.clone(), ge.clone());
-                let m = a.clone().matmul(ge.clone());
-                let sq = (ge.clone() - p.clone()).powi_scalar(2);
-                let r = relative(g.clone(), p.clone(), s.clone());
-                eprintln!("{} matmul {} sq {} p {} s {} rel {}", dev.is_autodiff(), sum(m), sum(sq), sum(p), sum(s), sum(r));
-            }
-        }
     }
 }
