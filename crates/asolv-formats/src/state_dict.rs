@@ -117,10 +117,7 @@ fn flatten_script_module(archive: &TorchArchive, module: &Value, prefix: &str, d
     for (name, value) in attributes.borrow().iter() {
         let Some(name) = name.as_str() else { continue };
         let path = format!("{prefix}{name}");
-        if let Some(t) = archive.tensor(value).map_err(|e| match e {
-            FormatError::Torch(reason) => FormatError::Tensor { name: path.clone(), reason },
-            other => other,
-        })? {
+        if let Some(t) = archive.named_tensor(&path, value)? {
             out.insert(path, t);
         } else if is_script_module(value) {
             flatten_script_module(archive, value, &format!("{path}."), depth + 1, out)?;

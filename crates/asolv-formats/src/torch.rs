@@ -57,15 +57,20 @@ impl TorchArchive {
                     Value::Int(i) => i.to_string(),
                     _ => continue,
                 };
-                if let Some(t) = self.tensor(v).map_err(|e| match e {
-                    FormatError::Torch(msg) => FormatError::Tensor { name: key.clone(), reason: msg },
-                    other => other,
-                })? {
+                if let Some(t) = self.named_tensor(&key, v)? {
                     out.insert(key, t);
                 }
             }
         }
         Ok(out)
+    }
+
+    /// [`Self::tensor`], with a malformed tensor record reported under `name`.
+    pub fn named_tensor(&self, name: &str, value: &Value) -> Result<Option<HostTensor>, FormatError> {
+        self.tensor(value).map_err(|e| match e {
+            FormatError::Torch(reason) => FormatError::Tensor { name: name.to_string(), reason },
+            other => other,
+        })
     }
 
     /// The tensor a value describes, or `None` if it is not a tensor.

@@ -62,35 +62,31 @@ impl Renderer {
         Ok(Frame { width: self.width, height: self.height, rgb })
     }
 
-    /// The body seen at each pixel (row-major, top row first), or None for the sky; see
-    /// [`object_ids`].
-    pub fn object_ids(&self, env: &PourEnv) -> Vec<Option<usize>> {
-        object_ids(env, self.camera, self.width, self.height)
-    }
-}
-
-/// Ground-truth segmentation without GL: one ray per pixel centre from the camera through the
-/// visible geom groups (0-2), giving the body hit at each pixel.
-pub fn object_ids(env: &PourEnv, camera: usize, width: usize, height: usize) -> Vec<Option<usize>> {
-    let mut data = env.posed_copy();
-    let model = env.model();
-    let fovy = model.cam_fovy()[camera].to_radians();
-    let pos = data.cam_xpos()[camera];
-    let r = data.cam_xmat()[camera]; // columns: camera x (right), y (up), z (backwards)
-    let t = (fovy / 2.0).tan();
-    let aspect = width as f64 / height as f64;
-    let mut rays = Vec::with_capacity(width * height);
-    for v in 0..height {
-        for u in 0..width {
-            let x = (2.0 * (u as f64 + 0.5) / width as f64 - 1.0) * t * aspect;
-            let y = (1.0 - 2.0 * (v as f64 + 0.5) / height as f64) * t;
-            let d = [r[0] * x + r[1] * y - r[2], r[3] * x + r[4] * y - r[5], r[6] * x + r[7] * y - r[8]];
-            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            rays.push(d.map(|c| c / n));
+    /// Ground-truth segmentation without GL: one ray per pixel centre from the camera through
+    /// the visible geom groups (0-2), giving the body hit at each pixel (row-major, top row
+    /// first), or None for the sky. Cast in the posed copy, like [`Self::render`].
+    pub fn object_ids(&mut self, env: &PourEnv) -> Result<Vec<Option<usize>>, SimError> {
+        env.pose_into(&mut self.posed)?;
+        let (camera, width, height) = (self.camera, self.width, self.height);
+        let model = env.model();
+        let fovy = model.cam_fovy()[camera].to_radians();
+        let pos = self.posed.cam_xpos()[camera];
+        let r = self.posed.cam_xmat()[camera]; // columns: camera x (right), y (up), z (backwards)
+        let t = (fovy / 2.0).tan();
+        let aspect = width as f64 / height as f64;
+        let mut rays = Vec::with_capacity(width * height);
+        for v in 0..height {
+            for u in 0..width {
+                let x = (2.0 * (u as f64 + 0.5) / width as f64 - 1.0) * t * aspect;
+                let y = (1.0 - 2.0 * (v as f64 + 0.5) / height as f64) * t;
+                let d = [r[0] * x + r[1] * y - r[2], r[3] * x + r[4] * y - r[5], r[6] * x + r[7] * y - r[8]];
+                let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                rays.push(d.map(|c| c / n));
+            }
         }
+        let groups = [1, 1, 1, 0, 0, 0];
+        let geom_body: Vec<usize> = model.geom_bodyid().iter().map(|&b| b as usize).collect();
+        let (geoms, _) = self.posed.multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
+        Ok(geoms.into_iter().map(|g| g.map(|g| geom_body[g])).collect())
     }
-    let groups = [1, 1, 1, 0, 0, 0];
-    let geom_body: Vec<usize> = env.model().geom_bodyid().iter().map(|&b| b as usize).collect();
-    let (geoms, _) = data.multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
-    geoms.into_iter().map(|g| g.map(|g| geom_body[g])).collect()
 }

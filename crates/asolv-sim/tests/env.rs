@@ -129,7 +129,7 @@ fn rendered_frames_agree_with_ray_cast_object_ids() {
         let mut r = asolv_sim::Renderer::task_camera(&env).unwrap_or_else(|e| panic!("{name}: {e}"));
         let frame = r.render(&mut env).unwrap();
         assert_eq!((frame.width, frame.height, frame.rgb.len()), (320, 240, 320 * 240 * 3));
-        let ids = r.object_ids(&mut env);
+        let ids = r.object_ids(&env).unwrap();
         let body = |n: &str| env.model().body(n).unwrap().id;
         let (tank, table) = (body("water_tank"), body("table"));
         let mean = |want: usize| {
@@ -169,8 +169,8 @@ fn bodies_map_to_the_objects_of_the_scene() {
         for _ in 0..700 {
             env.step(&expert.act()).unwrap();
         }
-        let r = asolv_sim::Renderer::task_camera(&env).unwrap();
-        let seen: std::collections::HashSet<SceneObject> = r.object_ids(&mut env).into_iter().flatten().map(|b| env.object_of_body(b)).collect();
+        let mut r = asolv_sim::Renderer::task_camera(&env).unwrap();
+        let seen: std::collections::HashSet<SceneObject> = r.object_ids(&env).unwrap().into_iter().flatten().map(|b| env.object_of_body(b)).collect();
         for o in [SceneObject::Background, SceneObject::Robot, SceneObject::Cup, SceneObject::Container] {
             assert!(seen.contains(&o), "{name}: {o:?} not seen");
         }

@@ -66,12 +66,7 @@ impl Baseline {
 
     /// Floats per frame with the official weights.
     pub fn dim(self) -> usize {
-        match self {
-            Baseline::Resnet50 | Baseline::Moco => ResNetConfig::resnet50().dim(),
-            Baseline::Byol => ResNetConfig::resnet18().dim(),
-            Baseline::Clip => ClipVisualConfig::vit_b32().output_dim,
-            Baseline::Dinov2 => DinoV2Config::vit_b14().embed_dim,
-        }
+        ModelConfig::official(self).dim()
     }
 
     /// The weight file it expects and where users get it.
@@ -195,9 +190,6 @@ impl BaselineEncoder {
         let dict = kind.encoder_part(StateDict::load(path)?);
         let config = ModelConfig::infer(kind, &dict).map_err(|reason| EncoderError::Config(format!("{}: {reason}", path.display())))?;
         let mut l = ParamLoader::from_dict(&dict, device);
-        if kind == Baseline::Dinov2 {
-            l.ignore("mask_token");
-        }
         let model = config.build(&mut l);
         l.finish().map_err(|error| EncoderError::Load { path: path.to_path_buf(), error })?;
         let weights = WeightSource::Files(vec![WeightsInfo { role: kind.name().into(), path: path.to_path_buf(), sha256: sha256_file(path)? }]);

@@ -65,7 +65,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         .save(&args.out)
         .with_context(|| format!("writing {}", args.out.display()))?;
     if let Some(path) = &args.ids {
-        let ids = renderer.object_ids(&mut env);
+        let ids = renderer.object_ids(&env)?;
         let img = image::RgbImage::from_fn(w, h, |x, y| match ids[(y * w + x) as usize] {
             None => image::Rgb([0, 0, 0]),
             Some(b) => image::Rgb(PALETTE[b % PALETTE.len()]),

@@ -79,7 +79,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         }
         let frame = render(&mut renderer, &mut env)?;
         let truth: Vec<u32> = renderer
-            .object_ids(&mut env)
+            .object_ids(&env)?
             .into_iter()
             .map(|b| b.map_or(0, |b| SceneObject::ALL.iter().position(|&o| o == env.object_of_body(b)).unwrap_or(0) as u32))
             .collect();
