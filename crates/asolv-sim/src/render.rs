@@ -62,10 +62,28 @@ impl Renderer {
         Ok(Frame { width: self.width, height: self.height, rgb })
     }
 
+    /// The current state as seen by the camera, with each pixel's depth: the distance in metres
+    /// from the camera plane along its viewing axis (row-major, top row first), from the same
+    /// draw as the colours. The depth buffer is allocated on first use.
+    pub fn render_with_depth(&mut self, env: &PourEnv) -> Result<(Frame, Vec<f32>), SimError> {
+        if !self.inner.depth_enabled() {
+            self.inner.set_depth_rendering(true);
+        }
+        let frame = self.render(env)?;
+        let depth = self.inner.depth_flat().ok_or_else(|| SimError::Render("no depth buffer".into()))?.to_vec();
+        Ok((frame, depth))
+    }
+
     /// Ground-truth segmentation without GL: one ray per pixel centre from the camera through
     /// the visible geom groups (0-2), giving the body hit at each pixel (row-major, top row
     /// first), or None for the sky. Cast in the posed copy, like [`Self::render`].
     pub fn object_ids(&mut self, env: &PourEnv) -> Result<Vec<Option<usize>>, SimError> {
+        Ok(self.cast_rays(env)?.into_iter().map(|hit| hit.map(|(body, _)| body)).collect())
+    }
+
+    /// Per pixel centre, the body its ray hits first and that hit's depth along the camera's
+    /// viewing axis (what [`Self::render_with_depth`] reports), or None for the sky.
+    pub fn cast_rays(&mut self, env: &PourEnv) -> Result<Vec<Option<(usize, f64)>>, SimError> {
         env.pose_into(&mut self.posed)?;
         let (camera, width, height) = (self.camera, self.width, self.height);
         let model = env.model();
@@ -75,6 +93,8 @@ impl Renderer {
         let t = (fovy / 2.0).tan();
         let aspect = width as f64 / height as f64;
         let mut rays = Vec::with_capacity(width * height);
+        // A unit ray's depth is the cosine between it and the viewing axis (-z).
+        let mut cosines = Vec::with_capacity(width * height);
         for v in 0..height {
             for u in 0..width {
                 let x = (2.0 * (u as f64 + 0.5) / width as f64 - 1.0) * t * aspect;
@@ -82,11 +102,12 @@ impl Renderer {
                 let d = [r[0] * x + r[1] * y - r[2], r[3] * x + r[4] * y - r[5], r[6] * x + r[7] * y - r[8]];
                 let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
                 rays.push(d.map(|c| c / n));
+                cosines.push(1.0 / n);
             }
         }
         let groups = [1, 1, 1, 0, 0, 0];
         let geom_body: Vec<usize> = model.geom_bodyid().iter().map(|&b| b as usize).collect();
-        let (geoms, _) = self.posed.multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
-        Ok(geoms.into_iter().map(|g| g.map(|g| geom_body[g])).collect())
+        let (geoms, distances) = self.posed.multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
+        Ok(geoms.into_iter().zip(distances).zip(cosines).map(|((g, dist), cos)| g.map(|g| (geom_body[g], dist * cos))).collect())
     }
 }

@@ -151,6 +151,30 @@ fn rendered_frames_agree_with_ray_cast_object_ids() {
 }
 
 #[test]
+fn the_depth_buffer_matches_ray_cast_depth() {
+    let mut env = PourEnv::new(&Scene::Asolv).unwrap();
+    env.reset(4).unwrap();
+    let mut r = asolv_sim::Renderer::task_camera(&env).unwrap();
+    let plain = r.render(&mut env).unwrap();
+    let (frame, depth) = r.render_with_depth(&env).unwrap();
+    assert_eq!(frame, plain, "the depth pass does not change the colours");
+    let rays = r.cast_rays(&env).unwrap();
+    assert_eq!(depth.len(), rays.len());
+    // Away from silhouettes (where a pixel centre's ray and the rasteriser may disagree on the
+    // surface), the two agree to a millimetre.
+    let hits: Vec<(f64, f64)> = rays.iter().zip(&depth).filter_map(|(hit, &d)| hit.map(|(_, z)| (z, d as f64))).collect();
+    let close = hits.iter().filter(|(z, d)| (z - d).abs() < 1e-3).count();
+    eprintln!("{close} of {} pixels within 1 mm", hits.len());
+    assert!(hits.len() > 60_000 && close as f64 > 0.97 * hits.len() as f64, "{close} of {} pixels within 1 mm", hits.len());
+    // The table top recedes from the camera over tens of centimetres, at metre-scale distances.
+    let table = env.model().body("table").unwrap().id;
+    let table_depth: Vec<f64> = rays.iter().flatten().filter(|(b, _)| *b == table).map(|(_, z)| *z).collect();
+    let (near, far) = table_depth.iter().fold((f64::MAX, 0.0f64), |(a, b), &z| (a.min(z), b.max(z)));
+    eprintln!("table from {near:.3} to {far:.3} m");
+    assert!(near > 0.3 && far < 5.0 && far - near > 0.2, "table from {near:.2} to {far:.2} m");
+}
+
+#[test]
 fn bodies_map_to_the_objects_of_the_scene() {
     use asolv_sim::SceneObject;
     for (name, mut env) in scenes() {
