@@ -14,7 +14,6 @@ use crate::head::{HeadConfig, what_where};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, to_tensor};
 use crate::slots::SlotConfig;
 use crate::slots::solv::Solv;
-use crate::slots::spatial::SpatialBinder;
 use crate::weights::ParamLoader;
 
 /// What a frame encoder offers; every encoder (A-SOLV, baselines) implements it.
@@ -88,7 +87,9 @@ impl AsolvConfig {
 
 pub struct AsolvEncoder {
     backbone: DinoV2,
-    binder: SpatialBinder,
+    /// SOLV's slot model: the spatial binder makes the representation; the temporal binder and
+    /// decoder only the segmentation ([`Self::segment`]).
+    solv: Solv,
     config: AsolvConfig,
     weights: WeightSource,
     device: Device,
@@ -141,10 +142,9 @@ impl AsolvEncoder {
         let mut l = ParamLoader::from_dict(&dino, device);
         let backbone_model = DinoV2::load(&mut l, &config.backbone);
         l.finish().map_err(|error| EncoderError::Load { path: backbone.to_path_buf(), error })?;
-        // The whole SOLV model is validated against the file; inference keeps the spatial binder.
         let solv_model = Solv::from_state_dict(&solv, &config.slots, device)
             .map_err(|error| EncoderError::Load { path: slots.to_path_buf(), error })?;
-        Ok(AsolvEncoder { backbone: backbone_model, binder: solv_model.s_bind, config, weights, device: device.clone() })
+        Ok(AsolvEncoder { backbone: backbone_model, solv: solv_model, config, weights, device: device.clone() })
     }
 
     /// A randomly initialised encoder (deterministic for a seed).
@@ -152,8 +152,8 @@ impl AsolvEncoder {
         config.validate()?;
         let mut l = ParamLoader::random(seed, device);
         let backbone = DinoV2::load(&mut l, &config.backbone);
-        let binder = l.scope("s_bind", |l| SpatialBinder::load(l, &config.slots));
-        Ok(AsolvEncoder { backbone, binder, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
+        let solv = Solv::load(&mut l, &config.slots);
+        Ok(AsolvEncoder { backbone, solv, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
     }
 
     pub fn config(&self) -> &AsolvConfig {
@@ -170,6 +170,19 @@ impl AsolvEncoder {
 
     /// Normalised frames (B, 3, H, W) at the encoder's input size -> representation and masks.
     pub fn forward(&self, images: Tensor<4>) -> Result<AsolvOutput, EncoderError> {
+        self.run(images, false).map(|(out, _)| out)
+    }
+
+    /// [`Self::forward`] plus the segmentation into the K merged slots: SOLV's decoder masks
+    /// ([`Solv::segment_frames`]), (B, K, N), per token weights over the K slots summing to 1.
+    /// SOLV evaluates segmentation so (argmax over slots); the spatial attention of the masks
+    /// is normalised over tokens, which favours small slots.
+    pub fn segment(&self, frames: &[RgbImage]) -> Result<(AsolvOutput, Tensor<3>), EncoderError> {
+        let (out, segments) = self.run(self.preprocess(frames)?, true)?;
+        Ok((out, segments.expect("segments were asked for")))
+    }
+
+    fn run(&self, images: Tensor<4>, segment: bool) -> Result<(AsolvOutput, Option<Tensor<3>>), EncoderError> {
         let [_, c, h, w] = images.dims();
         let expected = self.config.input_size();
         if c != 3 || (h, w) != expected {
@@ -181,20 +194,25 @@ impl AsolvEncoder {
         let tokens = self.backbone.tokens(images, None);
         let t = tokens.dims()[1];
         let features = tokens.narrow(1, 1, t - 1); // CLS dropped, pre-norm: SOLV's features
-        let s = self.binder.forward(features, None);
-        let out = what_where(s.slots, s.attn, self.config.slots.grid, &self.config.head, &self.device);
+        let s = self.solv.s_bind.forward(features, None);
+        let out = what_where(s.slots.clone(), s.attn.clone(), self.config.slots.grid, &self.config.head, &self.device);
         if !out.representation.clone().is_finite().all().into_scalar::<bool>() {
             return Err(EncoderError::NonFinite("the representation".into()));
         }
-        Ok(AsolvOutput { representation: out.representation, masks: out.masks })
+        let segments = segment.then(|| self.solv.segment_frames(s.slots, s.attn, &out.labels, out.masks.dims()[1]));
+        Ok((AsolvOutput { representation: out.representation, masks: out.masks }, segments))
     }
 
     /// Resizes and normalises RGB frames (DESIGN §2.1), then [`Self::forward`].
     pub fn encode_images(&self, frames: &[RgbImage]) -> Result<AsolvOutput, EncoderError> {
+        self.forward(self.preprocess(frames)?)
+    }
+
+    fn preprocess(&self, frames: &[RgbImage]) -> Result<Tensor<4>, EncoderError> {
         if frames.is_empty() {
             return Err(EncoderError::Config("no frames to encode".into()));
         }
-        self.forward(to_tensor(frames, self.config.input_size(), IMAGENET_MEAN, IMAGENET_STD, &self.device))
+        Ok(to_tensor(frames, self.config.input_size(), IMAGENET_MEAN, IMAGENET_STD, &self.device))
     }
 }
 
@@ -218,8 +236,8 @@ impl Encoder for AsolvEncoder {
     }
 
     fn encode_with_overlays(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<Vec<RgbImage>>), EncoderError> {
-        let out = self.encode_images(frames)?;
-        let masks = read_floats(out.masks)?;
+        let (out, segments) = self.segment(frames)?;
+        let masks = read_floats(segments)?;
         let per = masks.len() / frames.len();
         let (k, grid) = (self.config.head.k, self.config.slots.grid);
         let overlays = frames.iter().enumerate().map(|(i, f)| crate::masks::overlay(f, &masks[i * per..(i + 1) * per], k, grid)).collect();

@@ -119,11 +119,39 @@ impl Solv {
 
         // SOLV's get_rel_grid takes token_indices[i] for i < B (the first B frames, not each
         // window's middle frame); kept as is so trained weights see what they were trained on.
-        let first_rows = token_indices.narrow(0, 0, b);
-        let rel = self.relative_grid(attn, first_rows); // (B, S, N, D_slot)
+        let (reconstruction, masks) = self.decode(slots.clone(), attn, Some(token_indices.narrow(0, 0, b)), &slot_nums);
+        SolvOutput { spatial_slots: spatial.slots, spatial_attn_mid, temporal_slot_mid: temporal, merged_slots: slots, slot_nums, reconstruction, masks }
+    }
+
+    /// SOLV's segmentation of single frames into given clusters of their slots, as SOLV
+    /// evaluates it: the temporal binder (on a window whose neighbours are missing, as at a
+    /// video's ends), the clusters merged, the decoder. spatial_slots (B, S, D_slot) and
+    /// spatial_attn (B, S, N) from the spatial binder over all N tokens; labels: each slot's
+    /// cluster (< k). Returns the decoder's alpha masks (B, k, N): per token, weights over the
+    /// clusters summing to 1.
+    pub fn segment_frames(&self, spatial_slots: Tensor<3>, spatial_attn: Tensor<3>, labels: &[Vec<usize>], k: usize) -> Tensor<3> {
+        let device = spatial_slots.device();
+        let [b, s, d] = spatial_slots.dims();
+        let c = self.context;
+        let missing = Tensor::<4>::zeros([b, c, s, d], &device);
+        let window = Tensor::cat(vec![missing.clone(), spatial_slots.unsqueeze_dim::<4>(1), missing], 1).reshape([b * (2 * c + 1), s, d]);
+        let present: Vec<bool> = (0..b).flat_map(|_| (0..=2 * c).map(move |i| i == c)).collect();
+        let present = Tensor::<2, Bool>::from_data(TensorData::new(present, [b, 2 * c + 1]), &device);
+        let temporal = self.t_bind.forward(window, present);
+        let m = merge(temporal, spatial_attn, labels, k, &device);
+        self.decode(m.slots, m.attn, None, &m.counts).1
+    }
+
+    /// The decoder on (B, S, D_slot) slots placed by their attention (B, S, N') over the kept
+    /// tokens (`token_indices`, None = all N): the reconstruction (B, N, D_target) and the alpha
+    /// masks (B, S, N), normalised over each sample's first `slot_nums[i]` slots (zero past them).
+    fn decode(&self, slots: Tensor<3>, attn: Tensor<3>, token_indices: Option<Tensor<2, Int>>, slot_nums: &[usize]) -> (Tensor<3>, Tensor<3>) {
+        let device = slots.device();
+        let [b, s, _] = slots.dims();
+        let rel = self.relative_grid(attn, token_indices); // (B, S, N, D_slot)
         let n = rel.dims()[2];
         let d = rel.dims()[3];
-        let slot_maps = slots.clone().unsqueeze_dim::<4>(2) + self.pos_dec.val().unsqueeze::<4>() + rel;
+        let slot_maps = slots.unsqueeze_dim::<4>(2) + self.pos_dec.val().unsqueeze::<4>() + rel;
         let out = self.dec.forward(slot_maps.reshape([b * s, n, d]));
         let d_in = out.dims()[2] - 1;
         let out = out.reshape([b, s, n, d_in + 1]);
@@ -140,22 +168,14 @@ impl Solv {
         let unused = Tensor::<4, Bool>::from_data(TensorData::new(unused, [b, s, 1, 1]), &device).expand([b, s, n, 1]);
         let alpha = softmax(logits.mask_fill(unused, f32::NEG_INFINITY), 1);
         let reconstruction = (channels * alpha.clone()).sum_dim(1).reshape([b, n, d_in]);
-        SolvOutput {
-            spatial_slots: spatial.slots,
-            spatial_attn_mid,
-            temporal_slot_mid: temporal,
-            merged_slots: slots,
-            slot_nums,
-            reconstruction,
-            masks: alpha.reshape([b, s, n]),
-        }
+        (reconstruction, alpha.reshape([b, s, n]))
     }
 
     /// SOLV's `get_rel_grid`: each slot's attention-weighted position and spread over the kept
     /// tokens, then every grid position relative to them, through `s_bind.h`: (B, S, N, D_slot).
-    fn relative_grid(&self, attn: Tensor<3>, token_indices: Tensor<2, Int>) -> Tensor<4> {
+    fn relative_grid(&self, attn: Tensor<3>, token_indices: Option<Tensor<2, Int>>) -> Tensor<4> {
         let [b, s, n_kept] = attn.dims();
-        let grid = self.s_bind.token_grid(b, Some(token_indices)).expand([b, s, n_kept, 2]);
+        let grid = self.s_bind.token_grid(b, token_indices).expand([b, s, n_kept, 2]);
         let a = attn.unsqueeze_dim::<4>(2); // (B, S, 1, N')
         let (s_p, s_s) = position_and_spread(a, grid);
         let rel = relative(self.s_bind.full_grid(), s_p, s_s); // (B, S, N, 2)
@@ -166,4 +186,39 @@ impl Solv {
 /// SOLV's loss: mean squared error between reconstruction and the middle frame's features.
 pub fn reconstruction_loss(reconstruction: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
     (reconstruction - target).powi_scalar(2).mean()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn single_frame_segmentation_is_solvs_forward_on_a_window_without_neighbours() {
+        let device = burn::tensor::Device::flex();
+        let c = SlotConfig { num_slots: 4, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 1, decoder_hidden: 16, target_dim: 8 };
+        let model = Solv::load(&mut ParamLoader::random(3, &device), &c);
+        let (b, n, f) = (2, c.tokens(), c.window());
+        // Windows of 3 frames whose outer frames are missing (zero features, masked).
+        let frames = Tensor::<3>::random([b, n, c.input_dim], Distribution::Normal(0.0, 1.0), &device);
+        let zeros = Tensor::<3>::zeros([b, n, c.input_dim], &device);
+        let windows = Tensor::stack::<4>(vec![zeros.clone(), frames.clone(), zeros], 1).reshape([b * f, n, c.input_dim]);
+        let all: Vec<i64> = (0..b * f).flat_map(|_| 0..n as i64).collect();
+        let indices = Tensor::<2, Int>::from_data(TensorData::new(all, [b * f, n]), &device);
+        let present = Tensor::<2, Bool>::from_data(TensorData::new(vec![false, true, false, false, true, false], [b, f]), &device);
+        let full = model.forward(windows, indices, present, &MergeMode::Off);
+
+        let spatial = model.s_bind.forward(frames, None);
+        let identity: Vec<Vec<usize>> = vec![(0..c.num_slots).collect(); b];
+        let masks = model.segment_frames(spatial.slots.clone(), spatial.attn.clone(), &identity, c.num_slots);
+        let diff = (masks - full.masks.clone()).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "unmerged: {diff}");
+
+        // Merged into 2 clusters: per token, the masks still sum to 1 over the clusters.
+        let pairs = vec![vec![0, 1, 0, 1], vec![1, 1, 0, 0]];
+        let merged = model.segment_frames(spatial.slots, spatial.attn, &pairs, 2);
+        assert_eq!(merged.dims(), [b, 2, n]);
+        let off = (merged.sum_dim(1) - 1.0).abs().max().into_scalar::<f32>();
+        assert!(off < 1e-5, "{off}");
+    }
 }

@@ -90,11 +90,15 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         match &encoder {
             Chosen::Baseline(e) => all.extend(e.encode(&frames)?),
             Chosen::Asolv(e) => {
-                let out = e.encode_images(&frames)?;
-                all.extend(out.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
-                if let Some(dir) = &args.save_masks {
-                    save_masks(e.config(), out.masks, &frames, chunk, dir)?;
-                }
+                let representation = match &args.save_masks {
+                    Some(dir) => {
+                        let (out, segments) = e.segment(&frames)?;
+                        save_masks(e.config(), segments, &frames, chunk, dir)?;
+                        out.representation
+                    }
+                    None => e.encode_images(&frames)?.representation,
+                };
+                all.extend(representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
             }
         }
         bar.inc(chunk.len() as u64);
@@ -153,9 +157,9 @@ fn asolv_layout(config: &AsolvConfig) -> String {
     }
 }
 
-/// One PNG per frame with its merged slot masks overlaid.
-fn save_masks(config: &AsolvConfig, masks: Tensor<3>, frames: &[RgbImage], paths: &[PathBuf], dir: &Path) -> Result<()> {
-    let masks: Vec<f32> = masks.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+/// One PNG per frame with its merged slots' segments overlaid.
+fn save_masks(config: &AsolvConfig, segments: Tensor<3>, frames: &[RgbImage], paths: &[PathBuf], dir: &Path) -> Result<()> {
+    let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let per = config.head.k * config.slots.tokens();
     for (i, (frame, path)) in frames.iter().zip(paths).enumerate() {
         let img = overlay(frame, &masks[i * per..(i + 1) * per], config.head.k, config.slots.grid);

@@ -83,8 +83,8 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             .into_iter()
             .map(|b| b.map_or(0, |b| SceneObject::ALL.iter().position(|&o| o == env.object_of_body(b)).unwrap_or(0) as u32))
             .collect();
-        let out = encoder.encode_images(std::slice::from_ref(&frame))?;
-        let masks: Vec<f32> = out.masks.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
+        let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let pred: Vec<u32> = assign_pixels(&masks, config.head.k, config.slots.grid, frame.width(), frame.height()).into_iter().map(u32::from).collect();
         overlay(&frame, &masks, config.head.k, config.slots.grid).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou: matched_miou(&truth, &pred, background) });
