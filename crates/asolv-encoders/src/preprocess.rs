@@ -39,26 +39,34 @@ pub fn to_tensor(images: &[RgbImage], size: (usize, usize), mean: [f32; 3], std:
 /// filter, its support widened by the shrink factor), computed in f32 from the 8-bit pixels
 /// without rounding in between, as TOTO's `ToTensor()` then `Resize((224, 224))` does.
 pub fn normalised(img: &RgbImage, size: (usize, usize), mean: [f32; 3], std: [f32; 3]) -> Vec<f32> {
-    let (h, w) = size;
     let (in_w, in_h) = (img.width() as usize, img.height() as usize);
-    let columns = triangle_weights(in_w, w);
-    let rows = triangle_weights(in_h, h);
-    let mut data = vec![0.0f32; 3 * h * w];
-    let mut wide = vec![0.0f32; in_h * w]; // one channel, resized along x only
+    let mut data = Vec::with_capacity(3 * size.0 * size.1);
     for c in 0..3 {
-        for y in 0..in_h {
-            for (x, (first, weights)) in columns.iter().enumerate() {
-                wide[y * w + x] = weights.iter().enumerate().map(|(k, wt)| wt * img.get_pixel((first + k) as u32, y as u32).0[c] as f32).sum::<f32>() / 255.0;
-            }
-        }
-        for (y, (first, weights)) in rows.iter().enumerate() {
-            for x in 0..w {
-                let v: f32 = weights.iter().enumerate().map(|(k, wt)| wt * wide[(first + k) * w + x]).sum();
-                data[(c * h + y) * w + x] = (v - mean[c]) / std[c];
-            }
-        }
+        let plane: Vec<f32> = img.pixels().map(|p| p.0[c] as f32 / 255.0).collect();
+        data.extend(resize_plane(&plane, (in_h, in_w), size).into_iter().map(|v| (v - mean[c]) / std[c]));
     }
     data
+}
+
+/// One channel (row-major, `in_size` = (H, W)) resized to `size` with [`normalised`]'s
+/// antialiased triangle filter: for maps that are not colours, such as depth.
+pub fn resize_plane(plane: &[f32], in_size: (usize, usize), size: (usize, usize)) -> Vec<f32> {
+    let ((in_h, in_w), (h, w)) = (in_size, size);
+    let columns = triangle_weights(in_w, w);
+    let rows = triangle_weights(in_h, h);
+    let mut wide = vec![0.0f32; in_h * w]; // resized along x only
+    for y in 0..in_h {
+        for (x, (first, weights)) in columns.iter().enumerate() {
+            wide[y * w + x] = weights.iter().enumerate().map(|(k, wt)| wt * plane[y * in_w + first + k]).sum();
+        }
+    }
+    let mut out = vec![0.0f32; h * w];
+    for (y, (first, weights)) in rows.iter().enumerate() {
+        for x in 0..w {
+            out[y * w + x] = weights.iter().enumerate().map(|(k, wt)| wt * wide[(first + k) * w + x]).sum();
+        }
+    }
+    out
 }
 
 /// For each of `n_out` output samples, the first input index and the normalised weights of

@@ -26,27 +26,34 @@ fn tiny(target: Target) -> TrainConfig {
         input_dim: 16,
         context_frames: 1,
         decoder_hidden: 8,
-        target_dim: if target == Target::PixelPatches { 12 } else { 16 },
+        target_dim: target.dim(2, 16),
     };
     TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
 }
 
-/// Squares of two colours moving across a grey 8x12 background.
+/// Squares of two colours moving across a grey 8x12 background, 1 m from the camera where the
+/// background is 2 m.
 fn videos() -> InMemoryVideos {
+    let square = |t: u32, speed: u32| (2..6).flat_map(move |y| (0..4).map(move |x| ((x + speed * t) % 12, y)));
     let video = |colour: [u8; 3], speed: u32| {
         (0..7)
             .map(|t| {
                 let mut img = RgbImage::from_pixel(12, 8, Rgb([120, 120, 120]));
-                for y in 2..6 {
-                    for x in 0..4 {
-                        img.put_pixel((x + speed * t) % 12, y, Rgb(colour));
-                    }
-                }
+                square(t, speed).for_each(|(x, y)| img.put_pixel(x, y, Rgb(colour)));
                 img
             })
             .collect()
     };
-    InMemoryVideos { videos: vec![video([220, 30, 30], 1), video([30, 30, 220], 2)], label: "squares".into() }
+    let depths = |speed: u32| {
+        (0..7)
+            .map(|t| {
+                let mut d = vec![2.0f32; 8 * 12];
+                square(t, speed).for_each(|(x, y)| d[(y * 12 + x) as usize] = 1.0);
+                d
+            })
+            .collect()
+    };
+    InMemoryVideos { videos: vec![video([220, 30, 30], 1), video([30, 30, 220], 2)], depths: vec![depths(1), depths(2)], background: Some(RgbImage::from_pixel(12, 8, Rgb([120, 120, 120]))), label: "squares".into() }
 }
 
 fn loss_of(config: &TrainConfig, backbone: &StateDict, slots: &StateDict, batch: &Batch) -> f64 {
@@ -199,7 +206,46 @@ fn loss_decreases_and_a_killed_run_resumes_to_the_same_weights() {
     assert_eq!(encoder.config().backbone, config.backbone);
 }
 
+#[test]
+fn a_depth_target_reads_each_middle_frames_depth_standardised() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = tiny(Target::PixelPatchesAndDepth);
+    let batch = Batch::draw(&videos(), &config, 0).unwrap();
+    assert_eq!(batch.depth.len(), config.batch_size * 8 * 12);
+    for map in batch.depth.chunks(8 * 12) {
+        let mean = map.iter().sum::<f32>() / map.len() as f32;
+        let var = map.iter().map(|d| (d - mean).powi(2)).sum::<f32>() / map.len() as f32;
+        assert!(mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-4, "mean {mean}, variance {var}");
+        // The 16 pixels of the (nearer) square, and only they, lie below the mean.
+        assert_eq!(map.iter().filter(|&&d| d < 0.0).count(), 16);
+    }
+    let built = Built::new(&config, &ModelInit::default(), &Device::flex()).unwrap();
+    assert!(built.loss(&config, &batch).into_scalar::<f32>().is_finite());
 
+    // Recorded videos have no depth: a clear error, not a panic.
+    let no_depth = InMemoryVideos { depths: vec![], ..videos() };
+    let err = Batch::draw(&no_depth, &config, 0).unwrap_err().to_string();
+    assert!(err.contains("needs depth maps"), "{err}");
+}
 
+#[test]
+fn the_foreground_target_is_the_frame_minus_its_background() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = tiny(Target::ForegroundPatches);
+    let source = videos();
+    let batch = Batch::draw(&source, &config, 0).unwrap();
+    let built = Built::new(&config, &ModelInit::default(), &Device::flex()).unwrap();
+    let loss = built.loss(&config, &batch).into_scalar::<f32>();
+    // The target is zero but where the square is: its 16 pixels in each middle frame.
+    let per_frame = 3 * 8 * 12;
+    let middle = |i: usize| &batch.pixels[(i * batch.frames_per_window + batch.frames_per_window / 2) * per_frame..][..per_frame];
+    for i in 0..config.batch_size {
+        let moved = middle(i).iter().zip(&batch.background).filter(|(p, b)| (*p - *b).abs() > 1e-6).count();
+        assert_eq!(moved, 3 * 16, "sample {i}: only the square differs from the background");
+    }
+    assert!(loss.is_finite());
 
-
+    let no_background = InMemoryVideos { background: None, ..videos() };
+    let err = Batch::draw(&no_background, &config, 0).unwrap_err().to_string();
+    assert!(err.contains("background"), "{err}");
+}

@@ -102,6 +102,33 @@ fn train_slots_trains_on_frame_folders_resumes_and_gives_an_encoder() {
 }
 
 #[test]
+fn train_slots_renders_depth_and_the_background_for_the_targets_that_need_them() {
+    let dir = tempfile::tempdir().unwrap();
+    for target in ["pixel_patches_and_depth", "foreground_patches"] {
+        let out = dir.path().join(target);
+        let o = asolv(&[
+            "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--target", target, "--epochs", "1", "--steps-per-epoch", "2",
+            "--batch-size", "2", "--out", out.to_str().unwrap(), "--json",
+        ]);
+        assert!(o.status.success(), "{target}: {}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(report["config"]["target"], target);
+        assert_eq!(report["steps"], 2);
+        assert!(report["final_loss"].as_f64().unwrap().is_finite());
+    }
+    // Recorded videos have neither depth nor, in general, a fixed camera.
+    frames(&dir.path().join("videos/video_0"), 3);
+    for target in ["pixel_patches_and_depth", "foreground_patches"] {
+        let o = asolv(&["train-slots", "--videos", dir.path().join("videos").to_str().unwrap(), "--target", target, "--out", dir.path().join("v").to_str().unwrap()]);
+        assert!(!o.status.success());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("depth maps") || err.contains("background"), "{target}: {err}");
+    }
+    let o = asolv(&["train-slots", "--sim-episodes", "1", "--target", "edges", "--out", dir.path().join("e").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown target"));
+}
+
+#[test]
 fn encode_reports_undecodable_images_by_name() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("bad.jpg"), b"not a jpeg").unwrap();

@@ -26,7 +26,8 @@ pub struct SlotConfig {
     /// Width of the decoder MLP's hidden layers (SOLV: 1024).
     pub decoder_hidden: usize,
     /// Features per token the decoder reconstructs: the backbone's width for SOLV (frozen
-    /// DINOv2 features), 3 * patch^2 when trained from scratch on pixel patches.
+    /// DINOv2 features), 3 * patch^2 when trained from scratch on pixel patches (see
+    /// [`crate::training::Target::dim`]).
     pub target_dim: usize,
 }
 

@@ -54,6 +54,32 @@ pub enum Target {
     BackboneFeatures,
     /// The middle frame's normalised pixel patches (3 * p * p per token); the backbone trains.
     PixelPatches,
+    /// The pixel patches and the same patches of the middle frame's depth map, standardised
+    /// per frame (4 * p * p per token); the backbone trains on colour input alone. Depth, as
+    /// SAVi++ found, tells the slots where one surface ends and another begins, which colour
+    /// cannot on a pale robot before a pale table; only training needs it (the simulator's
+    /// depth camera), encoding does not.
+    PixelPatchesAndDepth,
+    /// The pixel patches minus those of the videos' background, the per-pixel median of their
+    /// frames (3 * p * p per token). Under a fixed camera the static scene then reconstructs to
+    /// zero from any slot, and the loss is all in what moves or differs between episodes (the
+    /// robot, cup, spheres, container), so slots cannot pay off by tiling the static table.
+    ForegroundPatches,
+}
+
+impl Target {
+    /// Values per token for patches of `p` pixels and a backbone `features` wide.
+    pub fn dim(self, p: usize, features: usize) -> usize {
+        match self {
+            Target::BackboneFeatures => features,
+            Target::PixelPatches | Target::ForegroundPatches => 3 * p * p,
+            Target::PixelPatchesAndDepth => 4 * p * p,
+        }
+    }
+
+    pub fn needs_depth(self) -> bool {
+        self == Target::PixelPatchesAndDepth
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -150,10 +176,7 @@ impl TrainConfig {
 
     fn validate(&self) -> Result<(), EncoderError> {
         let (b, s) = (&self.backbone, &self.slots);
-        let target_dim = match self.target {
-            Target::BackboneFeatures => b.embed_dim,
-            Target::PixelPatches => 3 * b.patch_size * b.patch_size,
-        };
+        let target_dim = self.target.dim(b.patch_size, b.embed_dim);
         let problem = if s.input_dim != b.embed_dim {
             Some(format!("slot model expects {}-d features, backbone gives {}", s.input_dim, b.embed_dim))
         } else if s.target_dim != target_dim {
@@ -219,7 +242,7 @@ impl Built {
         let backbone = if config.backbone_positions { backbone } else { backbone.without_position_embedding() };
         let backbone = match config.target {
             Target::BackboneFeatures => backbone.no_grad(),
-            Target::PixelPatches => backbone,
+            Target::PixelPatches | Target::PixelPatchesAndDepth | Target::ForegroundPatches => backbone,
         };
         Ok(Built { model: SlotModel { backbone, solv }, device: device.clone(), backbone_records, slot_records })
     }
@@ -265,6 +288,15 @@ impl Built {
                 t.narrow(1, 1, n - 1).detach()
             }
             Target::PixelPatches => patchify(middle, config.backbone.patch_size),
+            Target::PixelPatchesAndDepth => {
+                let depth = Tensor::<4>::from_data(TensorData::new(batch.depth.clone(), [b, 1, h, w]), device);
+                let p = config.backbone.patch_size;
+                Tensor::cat(vec![patchify(middle, p), patchify(depth, p)], 2)
+            }
+            Target::ForegroundPatches => {
+                let background = Tensor::<4>::from_data(TensorData::new(batch.background.clone(), [1, 3, h, w]), device);
+                patchify(middle - background, config.backbone.patch_size)
+            }
         };
         let tokens = self.model.backbone.tokens(images, Some(keep.clone()));
         let features = tokens.narrow(1, 1, n_keep);
@@ -286,6 +318,11 @@ pub struct Batch {
     pub present: Vec<bool>,
     /// (B): samples whose middle-frame slots are not merged.
     pub skip: Vec<bool>,
+    /// (B, H, W) the middle frames' depth maps, each standardised, for a depth target; else
+    /// empty.
+    pub depth: Vec<f32>,
+    /// (3, H, W) the videos' normalised background, for the foreground target; else empty.
+    pub background: Vec<f32>,
 }
 
 impl Batch {
@@ -320,8 +357,36 @@ impl Batch {
                 present.push(slot.is_some());
             }
         }
-        Ok(Batch { frames_per_window: windows[0].len(), pixels, keep, present, skip })
+        let mut depth = Vec::new();
+        if config.target.needs_depth() {
+            let context = config.slots.context_frames;
+            for (v, t) in windows.iter().filter_map(|w| w[context]) {
+                let map = source.depth(v, t).ok_or_else(|| EncoderError::Config(format!("the {:?} target needs depth maps; video {v} frame {t} has none (simulator videos have them, recorded ones do not)", config.target)))?;
+                if map.len() != size.0 * size.1 {
+                    return Err(EncoderError::Config(format!("video {v} frame {t}: depth map of {} values, expected {}x{}", map.len(), size.0, size.1)));
+                }
+                depth.extend(standardised(map));
+            }
+        }
+        let background = match (config.target, source.background()) {
+            (Target::ForegroundPatches, Some(image)) => normalised(image, size, IMAGENET_MEAN, IMAGENET_STD),
+            (Target::ForegroundPatches, None) => {
+                return Err(EncoderError::Config("the foreground target needs the videos' background (a fixed camera's median frame; simulator videos have one)".into()));
+            }
+            _ => Vec::new(),
+        };
+        Ok(Batch { frames_per_window: windows[0].len(), pixels, keep, present, skip, depth, background })
     }
+}
+
+/// Zero mean and unit variance over the map (a constant map becomes zeros): the target then
+/// carries the scene's shape, not its distance from the camera.
+fn standardised(map: &[f32]) -> impl Iterator<Item = f32> + '_ {
+    let n = map.len() as f64;
+    let mean = map.iter().map(|&d| d as f64).sum::<f64>() / n;
+    let var = map.iter().map(|&d| (d as f64 - mean).powi(2)).sum::<f64>() / n;
+    let scale = if var > 1e-12 { 1.0 / var.sqrt() } else { 0.0 };
+    map.iter().map(move |&d| ((d as f64 - mean) * scale) as f32)
 }
 
 fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {

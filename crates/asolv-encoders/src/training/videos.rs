@@ -14,6 +14,11 @@ pub trait VideoSource: Sync {
     fn videos(&self) -> usize;
     fn frames(&self, video: usize) -> usize;
     fn frame(&self, video: usize, t: usize) -> Result<RgbImage, EncoderError>;
+    /// The frame's depth map at the training size (row-major metres), where the source has
+    /// one (simulator videos; recorded videos have none).
+    fn depth(&self, video: usize, t: usize) -> Option<&[f32]>;
+    /// The static scene behind the videos, where their camera is fixed (see [`median_frame`]).
+    fn background(&self) -> Option<&RgbImage>;
     /// Identifies the data for checkpoints: a run resumes only on the data it started with.
     fn fingerprint(&self) -> String;
 
@@ -66,6 +71,14 @@ impl VideoSource for FrameFolders {
         load_image(&self.videos[video][t])
     }
 
+    fn depth(&self, _video: usize, _t: usize) -> Option<&[f32]> {
+        None
+    }
+
+    fn background(&self) -> Option<&RgbImage> {
+        None
+    }
+
     fn fingerprint(&self) -> String {
         let counts: Vec<usize> = self.videos.iter().map(Vec::len).collect();
         format!("frames:{}:{counts:?}", self.root.display())
@@ -75,6 +88,10 @@ impl VideoSource for FrameFolders {
 /// Videos held in memory (e.g. rendered by the simulator).
 pub struct InMemoryVideos {
     pub videos: Vec<Vec<RgbImage>>,
+    /// Per video and frame, its depth map at the frames' size; empty when there is none.
+    pub depths: Vec<Vec<Vec<f32>>>,
+    /// The fixed camera's view without what moves (e.g. [`median_frame`] of the videos).
+    pub background: Option<RgbImage>,
     /// What the frames are, for the fingerprint (e.g. "sim:seeds 2000000..2000024, every 10").
     pub label: String,
 }
@@ -92,10 +109,39 @@ impl VideoSource for InMemoryVideos {
         Ok(self.videos[video][t].clone())
     }
 
+    fn depth(&self, video: usize, t: usize) -> Option<&[f32]> {
+        self.depths.get(video).and_then(|v| v.get(t)).map(Vec::as_slice)
+    }
+
+    fn background(&self) -> Option<&RgbImage> {
+        self.background.as_ref()
+    }
+
     fn fingerprint(&self) -> String {
         let counts: Vec<usize> = self.videos.iter().map(Vec::len).collect();
         format!("memory:{}:{counts:?}", self.label)
     }
+}
+
+/// The per-pixel, per-channel median of up to `max_frames` frames spread evenly over all videos
+/// (all the same size, at least one): under a fixed camera, the scene without what moves in it
+/// or changes between videos, as long as each pixel shows the static scene in most frames.
+pub fn median_frame(videos: &[Vec<RgbImage>], max_frames: usize) -> Option<RgbImage> {
+    let all: Vec<&RgbImage> = videos.iter().flatten().collect();
+    let first = all.first()?;
+    let stride = all.len().div_ceil(max_frames.max(1));
+    let sample: Vec<&RgbImage> = all.iter().step_by(stride).copied().collect();
+    let mut out = RgbImage::new(first.width(), first.height());
+    let mut values = Vec::with_capacity(sample.len());
+    for (x, y, px) in out.enumerate_pixels_mut() {
+        for c in 0..3 {
+            values.clear();
+            values.extend(sample.iter().map(|f| f.get_pixel(x, y).0[c]));
+            let mid = values.len() / 2;
+            px.0[c] = *values.select_nth_unstable(mid).1;
+        }
+    }
+    Some(out)
 }
 
 /// A training window: for each of its 2N+1 slots, the (video, frame) shown, or None (padding).
@@ -140,11 +186,26 @@ mod tests {
 
     #[test]
     fn sampling_covers_every_video_in_proportion_to_its_length() {
-        let videos = InMemoryVideos { videos: vec![vec![RgbImage::new(1, 1); 30], vec![RgbImage::new(1, 1); 10]], label: "t".into() };
+        let videos = InMemoryVideos { videos: vec![vec![RgbImage::new(1, 1); 30], vec![RgbImage::new(1, 1); 10]], depths: vec![], background: None, label: "t".into() };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let w = sample_windows(&videos, 4000, 2, &mut rng);
         let first = w.iter().filter(|w| w[2].unwrap().0 == 0).count();
         assert!((2800..3200).contains(&first), "{first} of 4000 windows from the 30-frame video");
         assert!(w.iter().all(|w| w[2].is_some()), "the middle frame is always present");
+    }
+
+    #[test]
+    fn the_median_frame_drops_what_moves() {
+        // A bright square visits each position in at most 2 of 5 frames of a grey scene.
+        let frame = |t: u32| {
+            let mut img = RgbImage::from_pixel(6, 2, image::Rgb([100, 110, 120]));
+            img.put_pixel(t, 0, image::Rgb([250, 0, 0]));
+            img.put_pixel((t + 1) % 6, 0, image::Rgb([250, 0, 0]));
+            img
+        };
+        let videos = vec![(0..3).map(frame).collect(), (3..5).map(frame).collect()];
+        let median = median_frame(&videos, 100).unwrap();
+        assert!(median.pixels().all(|p| p.0 == [100, 110, 120]), "{median:?}");
+        assert!(median_frame(&[], 10).is_none());
     }
 }

@@ -8,8 +8,9 @@ use anyhow::{Context, Result, bail};
 use asolv_data::{DatasetIndex, Episode};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::from_hf_names;
-use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource};
-use asolv_encoders::training::{ModelInit, TrainConfig, train_slots};
+use asolv_encoders::preprocess::resize_plane;
+use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
+use asolv_encoders::training::{ModelInit, Target, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
 use asolv_formats::StateDict;
 use asolv_sim::expert::{Expert, ExpertConfig};
@@ -54,6 +55,11 @@ pub struct TrainSlotsArgs {
     /// Transformer blocks of the from-scratch backbone (sim-default: 2; 0 = patch embedding only).
     #[arg(long)]
     pub backbone_depth: Option<usize>,
+    /// What the decoder reconstructs (default: the preset's): pixel_patches,
+    /// pixel_patches_and_depth or foreground_patches (simulator videos only), or
+    /// backbone_features.
+    #[arg(long)]
+    pub target: Option<String>,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
@@ -83,7 +89,11 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         "solv" => TrainConfig::solv(1),
         other => bail!("unknown preset {other:?}: sim-default or solv"),
     };
-    let source = videos(args, config.input_size())?;
+    if let Some(target) = &args.target {
+        config.target = serde_json::from_value(serde_json::json!(target)).map_err(|_| anyhow::anyhow!("unknown target {target:?}: pixel_patches, pixel_patches_and_depth, foreground_patches or backbone_features"))?;
+        config.slots.target_dim = config.target.dim(config.backbone.patch_size, config.backbone.embed_dim);
+    }
+    let source = videos(args, config.input_size(), config.target)?;
     let frames = source.total_frames();
     if args.preset == "solv" {
         config.steps_per_epoch = (frames / config.batch_size).max(1);
@@ -153,48 +163,87 @@ fn smoothed(values: &[f32], window: usize) -> Vec<f64> {
     values.chunks(window).map(|c| c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64).collect()
 }
 
-fn videos(args: &TrainSlotsArgs, size: (usize, usize)) -> Result<Box<dyn VideoSource>> {
+fn videos(args: &TrainSlotsArgs, size: (usize, usize), target: Target) -> Result<Box<dyn VideoSource>> {
     if args.frame_step == 0 {
         bail!("--frame-step must be at least 1");
     }
     match (&args.videos, &args.dataset, args.sim_episodes) {
         (Some(dir), None, None) => Ok(Box::new(FrameFolders::open(dir)?)),
-        (None, Some(dir), None) => dataset_videos(dir, args.frame_step, size).map(|v| Box::new(v) as Box<dyn VideoSource>),
-        (None, None, Some(n)) => expert_videos(args, n, size).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        (None, Some(dir), None) => dataset_videos(dir, args.frame_step, size, target).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        (None, None, Some(n)) => expert_videos(args, n, size, target).map(|v| Box::new(v) as Box<dyn VideoSource>),
         _ => bail!("say what to train on: --videos DIR, --dataset DIR or --sim-episodes N"),
     }
 }
 
-/// Frames resized once to the training size, so each step only normalises them.
-fn resized(frame: RgbImage, (h, w): (usize, usize)) -> RgbImage {
-    image::imageops::resize(&frame, w as u32, h as u32, FilterType::Triangle)
+/// Rendered videos, each frame resized once to the training size (so each step only
+/// normalises it), with its depth map or the videos' background where the target needs them.
+struct Recorder {
+    renderer: Renderer,
+    size: (usize, usize),
+    target: Target,
+    depth: bool,
+    videos: Vec<Vec<RgbImage>>,
+    depths: Vec<Vec<Vec<f32>>>,
 }
 
-fn dataset_videos(dir: &Path, frame_step: usize, size: (usize, usize)) -> Result<InMemoryVideos> {
+impl Recorder {
+    fn new(env: &PourEnv, size: (usize, usize), target: Target) -> Result<Self> {
+        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, target, depth: target.needs_depth(), videos: vec![], depths: vec![] })
+    }
+
+    fn start_video(&mut self) {
+        self.videos.push(vec![]);
+        if self.depth {
+            self.depths.push(vec![]);
+        }
+    }
+
+    fn record(&mut self, env: &PourEnv) -> Result<()> {
+        let (h, w) = self.size;
+        let (frame, depth) = if self.depth {
+            let (f, d) = self.renderer.render_with_depth(env)?;
+            (f, Some(d))
+        } else {
+            (self.renderer.render(env)?, None)
+        };
+        let (fw, fh) = (frame.width, frame.height);
+        let image = RgbImage::from_raw(fw as u32, fh as u32, frame.rgb).context("a rendered frame has the wrong size")?;
+        self.videos.last_mut().context("no video started")?.push(image::imageops::resize(&image, w as u32, h as u32, FilterType::Triangle));
+        if let (Some(d), Some(video)) = (depth, self.depths.last_mut()) {
+            video.push(resize_plane(&d, (fh, fw), self.size));
+        }
+        Ok(())
+    }
+
+    fn finish(self, label: String) -> InMemoryVideos {
+        // The camera is fixed: the median of 500 frames is the empty scene.
+        let background = if self.target == Target::ForegroundPatches { median_frame(&self.videos, 500) } else { None };
+        InMemoryVideos { videos: self.videos, depths: self.depths, background, label }
+    }
+}
+
+fn dataset_videos(dir: &Path, frame_step: usize, size: (usize, usize), target: Target) -> Result<InMemoryVideos> {
     let index = DatasetIndex::load(dir)?;
     let mut env = PourEnv::new(&Scene::parse(&index.config.scene)?)?;
-    let mut renderer = Renderer::task_camera(&env)?;
+    let mut recorder = Recorder::new(&env, size, target)?;
     let bar = ProgressBar::new(index.episodes.len() as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} episodes, eta {eta}").expect("valid template"));
-    let mut videos = Vec::new();
     for record in &index.episodes {
         let episode = Episode::load(dir, record)?;
-        let images = episode.render(&mut env, &mut renderer, (0..=episode.len()).step_by(frame_step))?;
-        let frame = |t: usize| {
-            RgbImage::from_raw(images.width as u32, images.height as u32, images.frame(t).to_vec())
-                .with_context(|| format!("{}: frame {t} is not {}x{} RGB", record.dir, images.width, images.height))
-        };
-        videos.push((0..images.len()).map(|t| frame(t).map(|f| resized(f, size))).collect::<Result<_>>()?);
+        recorder.start_video();
+        for t in (0..=episode.len()).step_by(frame_step) {
+            env.set_state(&episode.sim_state(t))?;
+            recorder.record(&env)?;
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(InMemoryVideos { videos, label: format!("dataset {} every {frame_step} steps", dir.display()) })
+    Ok(recorder.finish(format!("dataset {} every {frame_step} steps", dir.display())))
 }
 
-fn expert_videos(args: &TrainSlotsArgs, n: usize, size: (usize, usize)) -> Result<InMemoryVideos> {
+fn expert_videos(args: &TrainSlotsArgs, n: usize, size: (usize, usize), target: Target) -> Result<InMemoryVideos> {
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
-    let mut renderer = Renderer::task_camera(&env)?;
+    let mut recorder = Recorder::new(&env, size, target)?;
     let bar = ProgressBar::new(n as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
-    let mut videos = Vec::with_capacity(n);
     for i in 0..n as u64 {
         let seed = args.first_seed + i;
         let noise = args.max_noise * rand_chacha::ChaCha8Rng::seed_from_u64(seed).random::<f64>();
@@ -202,18 +251,17 @@ fn expert_videos(args: &TrainSlotsArgs, n: usize, size: (usize, usize)) -> Resul
         // Noisy targets can be out of reach: such a rollout is skipped, as `collect` does.
         let Ok(mut expert) = Expert::plan(&env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
         // The plan's steps (after it the arm only holds still), or until the episode ends.
-        let mut frames = Vec::new();
+        recorder.start_video();
         for t in 0..expert.len() {
             if t % args.frame_step == 0 {
-                frames.push(resized(asolv_eval::repr::render(&mut renderer, &mut env)?, size));
+                recorder.record(&env)?;
             }
             if env.step(&expert.act())?.done {
                 break;
             }
         }
-        videos.push(frames);
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(InMemoryVideos { videos, label: format!("{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", n, args.scene, args.first_seed, args.max_noise, args.frame_step) })
+    Ok(recorder.finish(format!("{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", n, args.scene, args.first_seed, args.max_noise, args.frame_step)))
 }
