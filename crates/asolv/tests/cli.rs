@@ -104,15 +104,18 @@ fn train_slots_trains_on_frame_folders_resumes_and_gives_an_encoder() {
 #[test]
 fn train_slots_renders_depth_and_the_background_for_the_targets_that_need_them() {
     let dir = tempfile::tempdir().unwrap();
-    for target in ["pixel_patches_and_depth", "foreground_patches"] {
+    for (target, starts) in [("pixel_patches_and_depth", None), ("foreground_patches", Some("--centred-slot-starts"))] {
         let out = dir.path().join(target);
-        let o = asolv(&[
+        let mut args = vec![
             "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--target", target, "--epochs", "1", "--steps-per-epoch", "2",
             "--batch-size", "2", "--out", out.to_str().unwrap(), "--json",
-        ]);
+        ];
+        args.extend(starts);
+        let o = asolv(&args);
         assert!(o.status.success(), "{target}: {}", String::from_utf8_lossy(&o.stderr));
         let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         assert_eq!(report["config"]["target"], target);
+        assert_eq!(report["config"]["learned_slot_starts"], starts.is_none());
         assert_eq!(report["steps"], 2);
         assert!(report["final_loss"].as_f64().unwrap().is_finite());
     }

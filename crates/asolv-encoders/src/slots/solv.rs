@@ -71,6 +71,12 @@ impl Solv {
         self
     }
 
+    /// See [`SpatialBinder::with_centred_start`].
+    pub fn with_centred_start(mut self) -> Self {
+        self.s_bind = self.s_bind.with_centred_start();
+        self
+    }
+
     /// From a SOLV checkpoint's state dict (`module.`-prefixed keys are accepted).
     pub fn from_state_dict(dict: &StateDict, c: &SlotConfig, device: &burn::tensor::Device) -> Result<Self, LoadError> {
         let dict = dict.clone().strip_prefix("module.");

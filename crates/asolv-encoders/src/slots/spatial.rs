@@ -5,7 +5,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, Linear};
 use burn::tensor::activation::{relu, sigmoid, softmax, tanh};
-use burn::tensor::{Int, Tensor};
+use burn::tensor::{Int, Tensor, TensorData};
 
 use super::{SlotConfig, abs_grid_values};
 use crate::weights::{Init, ParamLoader};
@@ -147,6 +147,26 @@ impl SpatialBinder {
         }
     }
 
+    /// Every slot's first pass placed at the grid's centre with the whole grid's spread, fixed
+    /// instead of learned: the first attention then tells slots apart by content alone, and
+    /// positions follow from it. (Learned starting positions, under a fixed camera, let each
+    /// slot claim a region of the frame whatever is in it; asolv's from-scratch default.)
+    pub fn with_centred_start(mut self) -> Self {
+        let grid: Vec<f32> = self.abs_grid.val().try_into_vec_as::<f32>().expect("f32 grid");
+        let spread = |axis: usize| {
+            let v: Vec<f32> = grid.iter().skip(axis).step_by(2).copied().collect();
+            let mean = v.iter().sum::<f32>() / v.len() as f32;
+            (v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32).sqrt()
+        };
+        let (x, y) = (spread(0), spread(1));
+        let s = self.s_s.dims()[1];
+        let device = self.s_s.device();
+        let spreads = Tensor::<4>::from_data(TensorData::new((0..s).flat_map(|_| [x, y]).collect::<Vec<f32>>(), [1, s, 1, 2]), &device);
+        self.s_s = Param::initialized(self.s_s.id, spreads).set_require_grad(false);
+        self.s_p = Param::initialized(self.s_p.id, self.s_p.val().zeros_like()).set_require_grad(false);
+        self
+    }
+
     /// `abs_grid` rows of the given tokens: (B, 1, N', 2); all tokens when `token_indices` is None.
     pub(crate) fn token_grid(&self, batch: usize, token_indices: Option<Tensor<2, Int>>) -> Tensor<4> {
         let grid = self.abs_grid.val();
@@ -220,5 +240,26 @@ impl SpatialBinder {
             attn = Some(a);
         }
         SpatialOutput { slots: self.final_layer.forward(slots), attn: attn.expect("at least one pass") }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slots::SlotConfig;
+
+    #[test]
+    fn a_centred_start_places_every_slot_at_the_grid_centre_with_its_spread_untrained() {
+        let device = burn::tensor::Device::flex();
+        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8 };
+        let binder = SpatialBinder::load(&mut ParamLoader::random(1, &device), &c).with_centred_start();
+        let s_p: Vec<f32> = binder.s_p.val().try_into_vec_as::<f32>().unwrap();
+        let s_s: Vec<f32> = binder.s_s.val().try_into_vec_as::<f32>().unwrap();
+        assert!(s_p.iter().all(|&v| v == 0.0));
+        // Columns at -1, -1/3, 1/3, 1 and rows at -1, 0, 1: standard deviations sqrt(5/9), sqrt(2/3).
+        for pair in s_s.chunks(2) {
+            assert!((pair[0] - (5.0f32 / 9.0).sqrt()).abs() < 1e-6 && (pair[1] - (2.0f32 / 3.0).sqrt()).abs() < 1e-6, "{pair:?}");
+        }
+        assert!(!binder.s_p.is_require_grad() && !binder.s_s.is_require_grad());
     }
 }

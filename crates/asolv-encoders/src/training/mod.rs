@@ -94,6 +94,10 @@ pub struct TrainConfig {
     /// Whether the decoder adds SOLV's learned per-position code `pos_dec` (SOLV: yes). Off, it
     /// is zero and untrained (see [`Solv::without_decoder_positions`]).
     pub decoder_positions: bool,
+    /// Whether the spatial binder learns where each slot starts (SOLV: yes). Off, every slot
+    /// starts at the grid's centre with its whole spread ([`Solv::with_centred_start`]).
+    #[serde(default = "yes")]
+    pub learned_slot_starts: bool,
     pub batch_size: usize,
     pub epochs: usize,
     /// Optimizer steps per epoch (the merge-skip schedule counts epochs).
@@ -120,6 +124,7 @@ impl TrainConfig {
             target: Target::BackboneFeatures,
             backbone_positions: true,
             decoder_positions: true,
+            learned_slot_starts: true,
             batch_size: 48,
             epochs: 180,
             steps_per_epoch,
@@ -236,6 +241,7 @@ impl Built {
         };
         let solv = Solv::load(&mut l, &config.slots);
         let solv = if config.decoder_positions { solv } else { solv.without_decoder_positions() };
+        let solv = if config.learned_slot_starts { solv } else { solv.with_centred_start() };
         let slot_records = l.records().to_vec();
         // SOLV checkpoints hold nothing else under `module.`; anything more is reported.
         l.finish().map_err(|e| load_err("slot weights", e))?;
@@ -377,6 +383,10 @@ impl Batch {
         };
         Ok(Batch { frames_per_window: windows[0].len(), pixels, keep, present, skip, depth, background })
     }
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// Zero mean and unit variance over the map (a constant map becomes zeros): the target then

@@ -60,6 +60,9 @@ pub struct TrainSlotsArgs {
     /// backbone_features.
     #[arg(long)]
     pub target: Option<String>,
+    /// Start every slot at the frame's centre instead of at learned positions (see the README).
+    #[arg(long)]
+    pub centred_slot_starts: bool,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
@@ -99,6 +102,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         config.steps_per_epoch = (frames / config.batch_size).max(1);
     }
     config.seed = args.seed;
+    config.learned_slot_starts &= !args.centred_slot_starts;
     config.backbone.depth = args.backbone_depth.unwrap_or(config.backbone.depth);
     config.epochs = args.epochs.unwrap_or(config.epochs);
     config.steps_per_epoch = args.steps_per_epoch.unwrap_or(config.steps_per_epoch);
