@@ -355,6 +355,17 @@ fn bench_table_runs_every_baseline_and_labels_random_ones() {
         "--stride", "100", "--epochs", "1", "--hidden", "32", "--agents", "1", "--rollouts", "1",
         "--cache", cache.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json",
     ];
+    // Weight files that name no row, or no baseline, are refused before any training.
+    for (rows, weight) in [("joints,clip", weights[0].as_str()), ("joints,baselines", "resnet=x.pth"), ("joints,baselines", "clip.pt")] {
+        let mut bad = args.clone();
+        bad[4] = rows;
+        bad.extend(["--baseline-weights", weight]);
+        let o = asolv(&bad);
+        assert!(!o.status.success(), "{rows} {weight}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("not in --rows") || err.contains("unknown encoder") || err.contains("NAME=FILE"), "{err}");
+        assert!(!out.join("agents").exists(), "nothing trained");
+    }
     for w in &weights {
         args.extend(["--baseline-weights", w.as_str()]);
     }

@@ -92,16 +92,21 @@ pub struct BaselineArgs {
 }
 
 impl BaselineArgs {
-    /// The weights of one baseline as a policy records them.
+    /// Every `--baseline-weights` entry, checked: which baseline, which file.
+    pub fn files(&self) -> Result<Vec<(Baseline, PathBuf)>> {
+        self.weights
+            .iter()
+            .map(|entry| {
+                let (name, path) = entry.split_once('=').with_context(|| format!("--baseline-weights {entry:?} is not NAME=FILE"))?;
+                let named = Baseline::parse(name.trim()).with_context(|| format!("--baseline-weights {entry:?}: unknown encoder {name:?} (see `asolv encoders`)"))?;
+                Ok((named, PathBuf::from(path)))
+            })
+            .collect()
+    }
+
+    /// The weights of one baseline as a policy records them (the last file given for it).
     pub fn spec(&self, kind: Baseline) -> Result<BaselineSpec> {
-        let mut file = None;
-        for entry in &self.weights {
-            let (name, path) = entry.split_once('=').with_context(|| format!("--baseline-weights {entry:?} is not NAME=FILE"))?;
-            let named = Baseline::parse(name.trim()).with_context(|| format!("--baseline-weights {entry:?}: unknown encoder {name:?} (see `asolv encoders`)"))?;
-            if named == kind {
-                file = Some(PathBuf::from(path));
-            }
-        }
+        let file = self.files()?.into_iter().filter(|(named, _)| *named == kind).map(|(_, path)| path).last();
         Ok(BaselineSpec { kind, weights: file, seed: self.baseline_seed })
     }
 }

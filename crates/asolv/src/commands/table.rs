@@ -64,9 +64,19 @@ pub struct BenchTableArgs {
 /// A row as asked for: its label and representation.
 fn parse_rows(rows: &str, encoder: &EncoderArgs, baselines: &BaselineArgs) -> Result<Vec<(String, ReprSpec)>> {
     let mut out = Vec::new();
-    let all_baselines = Baseline::ALL.map(Baseline::name).join(",");
-    let rows = rows.replace("baselines", &all_baselines);
-    for name in rows.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+    let names: Vec<&str> = rows
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .flat_map(|name| if name == "baselines" { Baseline::ALL.map(Baseline::name).to_vec() } else { vec![name] })
+        .collect();
+    // A weight file for a baseline that is not a row is a mistake, found before any training.
+    for (kind, path) in baselines.files()? {
+        if !names.iter().any(|n| Baseline::parse(n) == Some(kind)) {
+            bail!("--baseline-weights gives {} for {}, which is not in --rows {rows:?}", path.display(), kind.name());
+        }
+    }
+    for name in names {
         let spec = match name {
             "joints" | "privileged" => ReprSpec::new(name, encoder, baselines)?,
             _ if Baseline::parse(name).is_some() => ReprSpec::new(name, encoder, baselines)?,
