@@ -28,7 +28,7 @@ fn tiny(target: Target) -> TrainConfig {
         decoder_hidden: 8,
         target_dim: target.dim(2, 16),
     };
-    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
+    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
 }
 
 /// Squares of two colours moving across a grey 8x12 background, 1 m from the camera where the
@@ -166,6 +166,13 @@ fn the_frozen_backbone_gets_no_gradient() {
     }
     let untrained: Vec<&str> = s_records.iter().filter(|r| grad_in_file_layout(&grads, r).is_none()).map(|r| r.name.as_str()).collect();
     assert_eq!(untrained, ["s_bind.abs_grid"], "every slot-model parameter but abs_grid (SOLV: requires_grad=False) trains");
+
+    // Centred slot starts (asolv's default) fix the starting positions and spreads too.
+    let centred = TrainConfig { learned_slot_starts: false, ..config };
+    let built = Built::new(&centred, &ModelInit::default(), &ad).unwrap();
+    let grads = GradientsParams::from_grads(built.loss(&centred, &batch).backward(), &built.model);
+    let untrained: Vec<&str> = built.records().1.iter().filter(|r| grad_in_file_layout(&grads, r).is_none()).map(|r| r.name.as_str()).collect();
+    assert_eq!(untrained, ["s_bind.abs_grid", "s_bind.S_s", "s_bind.S_p"]);
 }
 
 #[test]
