@@ -224,10 +224,7 @@ impl PourEnv {
                 self.data.qvel_mut()[sp.dof + k] = 0.0;
             }
         }
-        self.data.forward();
-        self.clear_warnings();
-        self.steps = 0;
-        Ok(self.joints())
+        Ok(self.finish_reset())
     }
 
     /// `_reset_with_states` to the letter, for replaying TOTO's recordings step for step: the
@@ -240,10 +237,15 @@ impl PourEnv {
         for i in 0..self.spheres.len() {
             self.set_body_pos(self.spheres[i].body, mug);
         }
+        Ok(self.finish_reset())
+    }
+
+    /// The last step of either reset, once the spheres are placed: forward, a fresh episode.
+    fn finish_reset(&mut self) -> [f64; 7] {
         self.data.forward();
         self.clear_warnings();
         self.steps = 0;
-        Ok(self.joints())
+        self.joints()
     }
 
     /// The first half of TOTO's reset: reset the data, set the arm's joints and velocities,

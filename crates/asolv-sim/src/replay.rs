@@ -27,8 +27,8 @@ pub struct ReplayResult {
 }
 
 /// Replays `episode` in `env`; `after_step(env, t)` runs after step t (e.g. to render it) and
-/// must not change the simulation.
-pub fn replay(env: &mut PourEnv, episode: &ReplayEpisode, mut after_step: impl FnMut(&mut PourEnv, usize) -> Result<(), SimError>) -> Result<ReplayResult, SimError> {
+/// sees the environment read-only.
+pub fn replay(env: &mut PourEnv, episode: &ReplayEpisode, mut after_step: impl FnMut(&PourEnv, usize) -> Result<(), SimError>) -> Result<ReplayResult, SimError> {
     let start = InitialState { tank_pos: episode.tank_pos, joints: episode.init_joints, joint_vel: episode.init_qvel };
     env.reset_like_toto(&start)?;
     let mut out = ReplayResult { joints: Vec::with_capacity(episode.actions.len()), rewards: Vec::with_capacity(episode.actions.len()), final_particles: vec![] };

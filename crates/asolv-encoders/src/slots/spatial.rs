@@ -5,7 +5,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, Linear};
 use burn::tensor::activation::{relu, sigmoid, softmax, tanh};
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::{Int, Tensor};
 
 use super::{SlotConfig, abs_grid_values};
 use crate::weights::{Init, ParamLoader};
@@ -152,16 +152,12 @@ impl SpatialBinder {
     /// positions follow from it. (Learned starting positions, under a fixed camera, let each
     /// slot claim a region of the frame whatever is in it; asolv's from-scratch default.)
     pub fn with_centred_start(mut self) -> Self {
-        let grid: Vec<f32> = self.abs_grid.val().try_into_vec_as::<f32>().expect("f32 grid");
-        let spread = |axis: usize| {
-            let v: Vec<f32> = grid.iter().skip(axis).step_by(2).copied().collect();
-            let mean = v.iter().sum::<f32>() / v.len() as f32;
-            (v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32).sqrt()
-        };
-        let (x, y) = (spread(0), spread(1));
-        let s = self.s_s.dims()[1];
-        let device = self.s_s.device();
-        let spreads = Tensor::<4>::from_data(TensorData::new((0..s).flat_map(|_| [x, y]).collect::<Vec<f32>>(), [1, s, 1, 2]), &device);
+        // The spread of a slot that attends to every token alike.
+        let grid = self.abs_grid.val(); // (1, 1, N, 2)
+        let n = grid.dims()[2];
+        let uniform = Tensor::<4>::ones([1, 1, 1, n], &grid.device()) / n as f32;
+        let (_, spread) = position_and_spread(uniform, grid); // (1, 1, 1, 2)
+        let spreads = spread.repeat_dim(1, self.s_s.dims()[1]);
         self.s_s = Param::initialized(self.s_s.id, spreads).set_require_grad(false);
         self.s_p = Param::initialized(self.s_p.id, self.s_p.val().zeros_like()).set_require_grad(false);
         self

@@ -185,26 +185,25 @@ struct Recorder {
     renderer: Renderer,
     size: (usize, usize),
     target: Target,
-    depth: bool,
     videos: Vec<Vec<RgbImage>>,
     depths: Vec<Vec<Vec<f32>>>,
 }
 
 impl Recorder {
     fn new(env: &PourEnv, size: (usize, usize), target: Target) -> Result<Self> {
-        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, target, depth: target.needs_depth(), videos: vec![], depths: vec![] })
+        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, target, videos: vec![], depths: vec![] })
     }
 
     fn start_video(&mut self) {
         self.videos.push(vec![]);
-        if self.depth {
+        if self.target.needs_depth() {
             self.depths.push(vec![]);
         }
     }
 
     fn record(&mut self, env: &PourEnv) -> Result<()> {
         let (h, w) = self.size;
-        let (frame, depth) = if self.depth {
+        let (frame, depth) = if self.target.needs_depth() {
             let (f, d) = self.renderer.render_with_depth(env)?;
             (f, Some(d))
         } else {
