@@ -7,7 +7,18 @@ use burn::tensor::{Bool, Tensor};
 
 /// qkv: (B, T, 3D) -> (B, T, D), softmax(q kᵀ / sqrt(D/heads)) v per head.
 /// mask: (B, heads, T, T), true where a key must be ignored.
+/// Inference without a mask takes asolv's own kernel; the rest burn's attention.
 pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize, mask: Option<Tensor<4, Bool>>) -> Tensor<3> {
+    if mask.is_none()
+        && let Some(out) = crate::kernels::fused_qkv_attention(&qkv, heads)
+    {
+        return out;
+    }
+    fused_qkv_attention_burn(qkv, heads, mask)
+}
+
+/// [`fused_qkv_attention`] through burn's ops (differentiable, masks).
+pub(crate) fn fused_qkv_attention_burn(qkv: Tensor<3>, heads: usize, mask: Option<Tensor<4, Bool>>) -> Tensor<3> {
     let [b, t, d3] = qkv.dims();
     let d = d3 / 3;
     let qkv = qkv.reshape([b, t, 3, heads, d / heads]).permute([2, 0, 3, 1, 4]); // (3, B, H, T, hd)

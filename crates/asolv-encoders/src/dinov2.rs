@@ -7,11 +7,11 @@
 use asolv_formats::{HostTensor, StateDict};
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, Linear};
-use burn::tensor::activation::gelu;
 use burn::tensor::{Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::attention::fused_qkv_attention;
+use crate::kernels::gelu;
 use crate::resample::bicubic_matrix;
 use crate::weights::{Init, ParamLoader};
 

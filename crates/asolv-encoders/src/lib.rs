@@ -7,6 +7,7 @@ pub mod default_encoder;
 pub mod dinov2;
 pub mod encoder;
 pub mod head;
+mod kernels;
 pub mod masks;
 pub mod preprocess;
 pub mod resample;

@@ -49,7 +49,24 @@ enum Command {
     BenchSim(commands::bench_sim::BenchSimArgs),
 }
 
+/// Every layer allocates and frees tensors of megabytes. glibc hands blocks above its mmap
+/// threshold (128 KiB at first) straight back to the kernel on free, so the next layer pays page
+/// faults and TLB shootdowns on fresh pages: a fifth of a ViT-S forward's CPU time under perf.
+/// Keeping blocks up to glibc's limit (32 MiB) in the heap, and not trimming it, reuses them.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 fn main() -> std::process::ExitCode {
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

@@ -1,0 +1,291 @@
+//! CPU kernels for the two inference hot spots that burn-flex runs in scalar code: GELU (libm
+//! `erff` per element) and attention (scalar `expf` in its softmax, plus the permute copies
+//! around it). Under perf they were a quarter of a ViT forward's time.
+//!
+//! They run only on tensors outside an autodiff graph, in f32 (inference, the frozen backbone):
+//! a tracked tensor, another dtype or a masked attention goes through burn's own ops, so
+//! training's gradients are untouched. The loops are plain Rust that LLVM vectorises; each is
+//! compiled a second time for AVX-512 and for AVX2 + FMA and picked at run time.
+
+use burn::tensor::activation;
+use burn::tensor::{DType, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// Compiles `$body` (an `#[inline(always)]` function over slices) for the widest vector unit
+/// the CPU has, picked once per call.
+macro_rules! dispatch_simd {
+    ($body:ident($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,fma")]
+            unsafe fn avx512<F: FnOnce()>(f: F) { f() }
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2<F: FnOnce()>(f: F) { f() }
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the features were detected on this CPU.
+                unsafe { avx512(#[inline(always)] || $body($($arg),*)) }
+            } else if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: as above.
+                unsafe { avx2(#[inline(always)] || $body($($arg),*)) }
+            } else {
+                $body($($arg),*)
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $body($($arg),*)
+        }
+    }};
+}
+
+/// e^x in f32 for x in [-87, 88] (clamped outside): e^x = 2^n e^r with n = round(x / ln 2) and
+/// |r| <= ln(2)/2, e^r by its Taylor series to r^7 (truncation error below 6e-9).
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    // Adding 1.5 * 2^23 rounds to an integer held in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    // ln 2 split in two (Cody and Waite) so that n * LN2_HI is exact.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.max(-87.0).min(88.0);
+    let t = x.mul_add(std::f32::consts::LOG2_E, ROUND);
+    let n = t - ROUND;
+    let r = n.mul_add(-LN2_LO, n.mul_add(-LN2_HI, x));
+    let mut p: f32 = 1.0 / 5040.0;
+    for c in [1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = p.mul_add(r, c);
+    }
+    let exponent = t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23;
+    p * f32::from_bits(exponent)
+}
+
+/// GELU with the exact (erf) form, x * Φ(x), as PyTorch's default and DINOv2 use it.
+/// Φ comes from erfc(|x|/√2) by the Chebyshev fit of Numerical Recipes (§6.2, fractional error
+/// below 1.2e-7 everywhere), which keeps the negative tail accurate too.
+#[inline(always)]
+fn gelu_scalar(x: f32) -> f32 {
+    const ERFC: [f32; 10] = [
+        0.170_872_77, -0.822_152_23, 1.488_515_87, -1.135_203_98, 0.278_868_07,
+        -0.186_288_06, 0.096_784_18, 0.374_091_96, 1.000_023_68, -1.265_512_23,
+    ];
+    let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+    let t = 1.0 / 0.5f32.mul_add(z, 1.0);
+    let mut p = 0.0f32;
+    for c in ERFC {
+        p = p.mul_add(t, c);
+    }
+    let half_erfc = 0.5 * t * exp(p - z * z);
+    x * if x >= 0.0 { 1.0 - half_erfc } else { half_erfc }
+}
+
+#[inline(always)]
+fn gelu_slice(v: &mut [f32]) {
+    for x in v {
+        *x = gelu_scalar(*x);
+    }
+}
+
+/// Softmax of `scale * row`, in place; returns nothing to normalise later: the row sums to 1.
+#[inline(always)]
+fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
+    const LANES: usize = 16;
+    for row in rows.chunks_exact_mut(len) {
+        // Lane-wise partial maxima and sums so that the reductions vectorise.
+        let mut lanes = [f32::NEG_INFINITY; LANES];
+        let mut chunks = row.chunks_exact(LANES);
+        for c in &mut chunks {
+            for i in 0..LANES {
+                lanes[i] = lanes[i].max(c[i]);
+            }
+        }
+        let max = chunks.remainder().iter().chain(&lanes).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        let mut sums = [0.0f32; LANES];
+        let mut chunks = row.chunks_exact_mut(LANES);
+        for c in &mut chunks {
+            for i in 0..LANES {
+                c[i] = exp((c[i] - max) * scale);
+                sums[i] += c[i];
+            }
+        }
+        let mut sum: f32 = sums.iter().sum();
+        for x in chunks.into_remainder() {
+            *x = exp((*x - max) * scale);
+            sum += *x;
+        }
+        let inv = 1.0 / sum;
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    }
+}
+
+/// The tensor's values, when the fast kernels may take it: f32 and outside any autodiff graph.
+fn untracked_f32<const D: usize>(x: &Tensor<D>) -> bool {
+    x.dtype() == DType::F32 && !x.is_tracked()
+}
+
+/// GELU (erf form). Same values as `burn::tensor::activation::gelu` within 2e-7 relative.
+pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if !untracked_f32(&x) {
+        return activation::gelu(x);
+    }
+    let (device, shape) = (x.device(), x.shape());
+    let Ok(mut values) = x.into_data().try_into_vec::<f32>() else {
+        unreachable!("an f32 tensor converts to Vec<f32>");
+    };
+    values.par_chunks_mut(1 << 14).for_each(|c| dispatch_simd!(gelu_slice(c)));
+    Tensor::from_data(TensorData::new(values, shape), &device)
+}
+
+/// A raw pointer shared by the attention jobs, each writing its own rows and columns.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: jobs write disjoint (query block, head) regions of the output.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// Through a method, so closures capture the wrapper and not its raw field.
+    fn at(self, offset: usize) -> *mut f32 {
+        // SAFETY: callers pass offsets inside the output buffer.
+        unsafe { self.0.add(offset) }
+    }
+}
+
+/// Query rows per job: a block's scores (64 x T) stay in L2 between the two matmuls.
+const QUERY_BLOCK: usize = 64;
+
+/// Unmasked attention straight from the fused q|k|v layout: qkv (B, T, 3D) -> (B, T, D), with
+/// softmax(q kᵀ / sqrt(D/heads)) v per head. None when the tensor must go through burn's ops.
+pub fn fused_qkv_attention(qkv: &Tensor<3>, heads: usize) -> Option<Tensor<3>> {
+    if !untracked_f32(qkv) {
+        return None;
+    }
+    let [b, t, d3] = qkv.dims();
+    let (d, hd) = (d3 / 3, d3 / 3 / heads);
+    let values = qkv.clone().into_data().try_into_vec::<f32>().ok()?;
+    let mut out = vec![0.0f32; b * t * d];
+    let out_ptr = OutPtr(out.as_mut_ptr());
+    let scale = 1.0 / (hd as f32).sqrt();
+    let blocks = t.div_ceil(QUERY_BLOCK);
+    (0..b * heads * blocks).into_par_iter().for_each_init(
+        || vec![0.0f32; QUERY_BLOCK * t],
+        |scores, job| {
+            let (bh, block) = (job / blocks, job % blocks);
+            let (bi, h) = (bh / heads, bh % heads);
+            let q0 = block * QUERY_BLOCK;
+            let rows = QUERY_BLOCK.min(t - q0);
+            let base = bi * t * d3 + h * hd;
+            let (q, k, v) = (&values[base + q0 * d3..], &values[base + d..], &values[base + 2 * d..]);
+            let scores = &mut scores[..rows * t];
+            // SAFETY (both blocks): every pointer and stride stays inside `values`, `scores` or
+            // this job's (rows, head) block of `out`, which no other job touches.
+            // scores (rows, T) = q (rows, hd) · kᵀ (hd, T)
+            unsafe {
+                gemm::gemm(
+                    rows, t, hd, scores.as_mut_ptr(), 1, t as isize, false,
+                    q.as_ptr(), 1, d3 as isize, k.as_ptr(), d3 as isize, 1,
+                    0.0, 1.0, false, false, false, gemm::Parallelism::None,
+                );
+            }
+            dispatch_simd!(softmax_rows(scores, t, scale));
+            // out (rows, hd) = scores (rows, T) · v (T, hd)
+            unsafe {
+                let dst = out_ptr.at(bi * t * d + q0 * d + h * hd);
+                gemm::gemm(
+                    rows, hd, t, dst, 1, d as isize, false,
+                    scores.as_ptr(), 1, t as isize, v.as_ptr(), 1, d3 as isize,
+                    0.0, 1.0, false, false, false, gemm::Parallelism::None,
+                );
+            }
+        },
+    );
+    Some(Tensor::from_data(TensorData::new(out, [b, t, d]), &qkv.device()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Device;
+    use rand::{Rng, SeedableRng};
+
+    fn random(shape: [usize; 3], spread: f32, seed: u64) -> Tensor<3> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-spread..spread)).collect();
+        Tensor::from_data(TensorData::new(v, shape), &Device::flex())
+    }
+
+    fn max_abs_diff(a: Tensor<3>, b: Tensor<3>) -> f32 {
+        let (a, b) = (a.into_data().try_into_vec::<f32>().unwrap(), b.into_data().try_into_vec::<f32>().unwrap());
+        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn exp_matches_std_over_its_range() {
+        for i in 0..=20_000 {
+            let x = -87.0 + 175.0 * i as f32 / 20_000.0;
+            let (fast, exact) = (exp(x) as f64, (x as f64).exp());
+            assert!(((fast - exact) / exact).abs() < 4e-7, "exp({x}) = {fast}, expected {exact}");
+        }
+    }
+
+    #[test]
+    fn gelu_matches_the_erf_form_including_the_tail() {
+        for i in 0..=24_000 {
+            // The reference at the f32 input, so input rounding is not counted as error.
+            let x = (-12.0 + 24.0 * i as f64 / 24_000.0) as f32 as f64;
+            let half_erfc = 0.5 * reference_erfc(x.abs() / std::f64::consts::SQRT_2);
+            let exact = x * if x >= 0.0 { 1.0 - half_erfc } else { half_erfc };
+            let fast = gelu_scalar(x as f32) as f64;
+            let err = (fast - exact).abs() / exact.abs().max(f64::MIN_POSITIVE);
+            // f32's rounding of z² grows the tail's relative error with x² (1e-5 at |x| = 12).
+            assert!(err < 1e-6 * (1.0 + x * x) || x == 0.0 && fast == 0.0, "gelu({x}) = {fast}, expected {exact}");
+        }
+        // And against burn's GELU on a tensor, through the dispatch.
+        let x = random([2, 33, 70], 6.0, 1);
+        assert!(max_abs_diff(gelu(x.clone()), activation::gelu(x)) < 1e-6);
+    }
+
+    /// erfc in f64 for z >= 0, independent of the kernel under test: 1 - the Maclaurin series of
+    /// erf below 2 (terms at most e^4, so 1e-14 accurate), the continued fraction
+    /// erfc z = e^(-z²)/√π · 1/(z + (1/2)/(z + 1/(z + (3/2)/(z + ...)))) above.
+    fn reference_erfc(z: f64) -> f64 {
+        if z < 2.0 {
+            let (mut term, mut sum) = (z, z);
+            for n in 1..100 {
+                term *= -z * z / n as f64;
+                sum += term / (2 * n + 1) as f64;
+            }
+            return 1.0 - sum * 2.0 / std::f64::consts::PI.sqrt();
+        }
+        let mut k = z;
+        for n in (1..400).rev() {
+            k = z + (n as f64 / 2.0) / k;
+        }
+        (-z * z).exp() / (std::f64::consts::PI.sqrt() * k)
+    }
+
+    #[test]
+    fn attention_matches_burns_for_uneven_blocks_and_heads() {
+        // 150 tokens: two full query blocks and a partial one; 3 heads of 16.
+        let qkv = random([2, 150, 144], 2.0, 2);
+        let fast = fused_qkv_attention(&qkv, 3).expect("untracked f32 takes the fast path");
+        let reference = crate::attention::fused_qkv_attention_burn(qkv, 3, None);
+        assert!(max_abs_diff(fast, reference) < 1e-5);
+    }
+
+    #[test]
+    fn tracked_tensors_keep_burns_ops() {
+        let x = random([1, 4, 6], 1.0, 3);
+        let tracked = Tensor::from_data(x.to_data(), &Device::flex().autodiff()).require_grad();
+        assert!(fused_qkv_attention(&tracked, 1).is_none());
+        let y = gelu(tracked.clone());
+        assert!(y.is_tracked(), "gelu must stay in the graph for training");
+    }
+}
