@@ -9,12 +9,10 @@ use burn::tensor::{Bool, Tensor};
 /// mask: (B, heads, T, T), true where a key must be ignored.
 /// Inference without a mask takes asolv's own kernel; the rest burn's attention.
 pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize, mask: Option<Tensor<4, Bool>>) -> Tensor<3> {
-    if mask.is_none()
-        && let Some(out) = crate::kernels::fused_qkv_attention(&qkv, heads)
-    {
-        return out;
+    if mask.is_some() {
+        return fused_qkv_attention_burn(qkv, heads, mask);
     }
-    fused_qkv_attention_burn(qkv, heads, mask)
+    crate::kernels::fused_qkv_attention(qkv, heads).unwrap_or_else(|qkv| fused_qkv_attention_burn(qkv, heads, None))
 }
 
 /// [`fused_qkv_attention`] through burn's ops (differentiable, masks).

@@ -11,7 +11,7 @@ use burn::tensor::{Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::attention::fused_qkv_attention;
-use crate::kernels::gelu;
+use crate::kernels::{gelu, linear};
 use crate::resample::bicubic_matrix;
 use crate::weights::{Init, ParamLoader};
 
@@ -135,12 +135,12 @@ impl Block {
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let h = self.attn(self.norm1.forward(x.clone()));
         let x = x + h * self.ls1.val().unsqueeze::<3>();
-        let h = self.fc2.forward(gelu(self.fc1.forward(self.norm2.forward(x.clone()))));
+        let h = linear(&self.fc2, gelu(linear(&self.fc1, self.norm2.forward(x.clone()))));
         x + h * self.ls2.val().unsqueeze::<3>()
     }
 
     fn attn(&self, x: Tensor<3>) -> Tensor<3> {
-        self.proj.forward(fused_qkv_attention(self.qkv.forward(x), self.num_heads, None))
+        linear(&self.proj, fused_qkv_attention(linear(&self.qkv, x), self.num_heads, None))
     }
 }
 

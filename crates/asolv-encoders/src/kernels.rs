@@ -1,14 +1,19 @@
-//! CPU kernels for the two inference hot spots that burn-flex runs in scalar code: GELU (libm
-//! `erff` per element) and attention (scalar `expf` in its softmax, plus the permute copies
-//! around it). Under perf they were a quarter of a ViT forward's time.
+//! CPU kernels for the ViT's inference hot spots, where burn-flex spends time outside its
+//! matmul: GELU (libm `erff` per element), attention (scalar `expf` in its softmax, plus the
+//! permute copies around it) and linear layers (each output allocated as bytes, zeroed, then
+//! copied to realign it). Under perf these were a third of a ViT forward's time.
 //!
-//! They run only on tensors outside an autodiff graph, in f32 (inference, the frozen backbone):
-//! a tracked tensor, another dtype or a masked attention goes through burn's own ops, so
-//! training's gradients are untouched. The loops are plain Rust that LLVM vectorises; each is
-//! compiled a second time for AVX-512 and for AVX2 + FMA and picked at run time.
+//! They run only on f32 tensors outside an autodiff graph (inference, the frozen backbone; an
+//! untracked tensor on an autodiff device comes back on it, untracked): a tracked tensor,
+//! another dtype or a masked attention goes through burn's own ops, so training's gradients are
+//! untouched. The loops are plain Rust that LLVM vectorises; each is compiled a second time for
+//! AVX-512 and for AVX2 + FMA and picked at run time. Matmuls go to the gemm crate, burn-flex's
+//! own, called directly.
 
+use burn::nn::Linear;
 use burn::tensor::activation;
 use burn::tensor::{DType, Tensor, TensorData};
+use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 /// Compiles `$body` (an `#[inline(always)]` function over slices) for the widest vector unit
@@ -124,22 +129,91 @@ fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
     }
 }
 
-/// The tensor's values, when the fast kernels may take it: f32 and outside any autodiff graph.
-fn untracked_f32<const D: usize>(x: &Tensor<D>) -> bool {
-    x.dtype() == DType::F32 && !x.is_tracked()
+/// An f32 tensor outside any autodiff graph, as the flex tensor holding it, and whether it
+/// lives on an autodiff device; otherwise the tensor back, for burn's ops.
+fn untracked_flex<const D: usize>(x: Tensor<D>) -> Result<(FlexTensor, bool), Tensor<D>> {
+    if x.dtype() != DType::F32 || x.is_tracked() {
+        return Err(x);
+    }
+    let autodiff = x.is_autodiff();
+    let plain = x.without_autodiff();
+    match plain.clone().try_into_primitive::<Flex>() {
+        Ok(flex) => Ok((flex, autodiff)),
+        Err(_) => Err(if autodiff { plain.autodiff() } else { plain }),
+    }
 }
 
-/// GELU (erf form). Same values as `burn::tensor::activation::gelu` within 2e-7 relative.
+/// A kernel's output as a tensor on the input's kind of device.
+fn to_tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], autodiff: bool) -> Tensor<D> {
+    let out = Tensor::from_primitive::<Flex>(FlexTensor::from_data(TensorData::new(values, shape)));
+    if autodiff { out.autodiff() } else { out }
+}
+
+/// GELU (erf form). Same values as `burn::tensor::activation::gelu` within 2e-7 relative;
+/// in place when the tensor's buffer is not shared.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if !untracked_f32(&x) {
-        return activation::gelu(x);
-    }
-    let (device, shape) = (x.device(), x.shape());
-    let Ok(mut values) = x.into_data().try_into_vec::<f32>() else {
-        unreachable!("an f32 tensor converts to Vec<f32>");
+    let shape = x.dims();
+    let (mut flex, autodiff) = match untracked_flex(x) {
+        Ok(f) => f,
+        Err(x) => return activation::gelu(x),
     };
-    values.par_chunks_mut(1 << 14).for_each(|c| dispatch_simd!(gelu_slice(c)));
-    Tensor::from_data(TensorData::new(values, shape), &device)
+    let n = shape.iter().product::<usize>();
+    let apply = |v: &mut [f32]| v.par_chunks_mut(1 << 14).for_each(|c| dispatch_simd!(gelu_slice(c)));
+    let contiguous = flex.as_slice::<f32>().is_some_and(|v| v.len() == n) && flex.bytes().len() == 4 * n;
+    if contiguous && let Some(values) = flex.try_storage_mut::<f32>() {
+        apply(values);
+        let out = Tensor::from_primitive::<Flex>(flex);
+        return if autodiff { out.autodiff() } else { out };
+    }
+    let mut values = flex.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec();
+    apply(&mut values);
+    to_tensor(values, shape, autodiff)
+}
+
+/// x (..., in) -> x W + b (..., out) for a burn `Linear` (weight stored (in, out)): one gemm
+/// into a fresh f32 buffer that starts as the bias rows.
+pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    let mut shape = x.dims();
+    let [d_in, d_out] = layer.weight.dims();
+    let (x_flex, autodiff) = match untracked_flex(x) {
+        Ok(f) => f,
+        Err(x) => return layer.forward(x),
+    };
+    let weight = untracked_flex(layer.weight.val()).ok().map(|(w, _)| w);
+    let bias = match &layer.bias {
+        None => Some(None),
+        Some(b) => untracked_flex(b.val()).ok().map(|(b, _)| Some(b)),
+    };
+    let (Some(weight), Some(bias)) = (weight, bias) else {
+        return layer.forward(x_from(x_flex, autodiff));
+    };
+    // A bias that is present must be readable too (Some(None) is not).
+    let b = bias.as_ref().map(|b| b.as_slice::<f32>());
+    let (Some(xs), Some(w), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), weight.as_slice::<f32>(), b) else {
+        return layer.forward(x_from(x_flex, autodiff));
+    };
+    let b = b.flatten();
+    let rows = xs.len() / d_in;
+    let mut out = match b {
+        Some(b) => b.repeat(rows),
+        None => vec![0.0f32; rows * d_out],
+    };
+    // SAFETY: (rows, d_in), (d_in, d_out) and (rows, d_out) row-major slices of exactly those
+    // lengths.
+    unsafe {
+        gemm::gemm(
+            rows, d_out, d_in, out.as_mut_ptr(), 1, d_out as isize, b.is_some(),
+            xs.as_ptr(), 1, d_in as isize, w.as_ptr(), 1, d_out as isize,
+            1.0, 1.0, false, false, false, gemm::Parallelism::Rayon(0),
+        );
+    }
+    shape[D - 1] = d_out;
+    to_tensor(out, shape, autodiff)
+}
+
+fn x_from<const D: usize>(flex: FlexTensor, autodiff: bool) -> Tensor<D> {
+    let out = Tensor::from_primitive::<Flex>(flex);
+    if autodiff { out.autodiff() } else { out }
 }
 
 /// A raw pointer shared by the attention jobs, each writing its own rows and columns.
@@ -161,14 +235,14 @@ impl OutPtr {
 const QUERY_BLOCK: usize = 64;
 
 /// Unmasked attention straight from the fused q|k|v layout: qkv (B, T, 3D) -> (B, T, D), with
-/// softmax(q kᵀ / sqrt(D/heads)) v per head. None when the tensor must go through burn's ops.
-pub fn fused_qkv_attention(qkv: &Tensor<3>, heads: usize) -> Option<Tensor<3>> {
-    if !untracked_f32(qkv) {
-        return None;
-    }
+/// softmax(q kᵀ / sqrt(D/heads)) v per head. The tensor back when it must go through burn's ops.
+pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize) -> Result<Tensor<3>, Tensor<3>> {
     let [b, t, d3] = qkv.dims();
+    let (flex, autodiff) = untracked_flex(qkv)?;
+    let Some(values) = flex.as_slice::<f32>() else {
+        return Err(x_from(flex, autodiff));
+    };
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
-    let values = qkv.clone().into_data().try_into_vec::<f32>().ok()?;
     let mut out = vec![0.0f32; b * t * d];
     let out_ptr = OutPtr(out.as_mut_ptr());
     let scale = 1.0 / (hd as f32).sqrt();
@@ -205,7 +279,7 @@ pub fn fused_qkv_attention(qkv: &Tensor<3>, heads: usize) -> Option<Tensor<3>> {
             }
         },
     );
-    Some(Tensor::from_data(TensorData::new(out, [b, t, d]), &qkv.device()))
+    Ok(to_tensor(out, [b, t, d], autodiff))
 }
 
 #[cfg(test)]
@@ -275,17 +349,34 @@ mod tests {
     fn attention_matches_burns_for_uneven_blocks_and_heads() {
         // 150 tokens: two full query blocks and a partial one; 3 heads of 16.
         let qkv = random([2, 150, 144], 2.0, 2);
-        let fast = fused_qkv_attention(&qkv, 3).expect("untracked f32 takes the fast path");
+        let fast = fused_qkv_attention(qkv.clone(), 3).ok().expect("untracked f32 takes the fast path");
         let reference = crate::attention::fused_qkv_attention_burn(qkv, 3, None);
         assert!(max_abs_diff(fast, reference) < 1e-5);
+    }
+
+    #[test]
+    fn linear_matches_burns_with_and_without_bias() {
+        let device = Device::flex();
+        let x = random([3, 17, 40], 1.0, 4);
+        for bias in [true, false] {
+            let layer = burn::nn::LinearConfig::new(40, 24).with_bias(bias).init(&device);
+            let fast = linear(&layer, x.clone());
+            assert_eq!(fast.dims(), [3, 17, 24]);
+            assert!(max_abs_diff(fast, layer.forward(x.clone())) < 1e-5, "bias {bias}");
+        }
     }
 
     #[test]
     fn tracked_tensors_keep_burns_ops() {
         let x = random([1, 4, 6], 1.0, 3);
         let tracked = Tensor::from_data(x.to_data(), &Device::flex().autodiff()).require_grad();
-        assert!(fused_qkv_attention(&tracked, 1).is_none());
+        assert!(fused_qkv_attention(tracked.clone(), 1).is_err());
         let y = gelu(tracked.clone());
         assert!(y.is_tracked(), "gelu must stay in the graph for training");
+        let layer = burn::nn::LinearConfig::new(6, 5).init(&Device::flex().autodiff());
+        assert!(linear(&layer, Tensor::<3>::from_data(x.to_data(), &Device::flex().autodiff())).is_tracked());
+        // Untracked on an autodiff device: the fast path, and the result stays on that device.
+        let frozen = gelu(Tensor::<3>::from_data(x.to_data(), &Device::flex().autodiff()));
+        assert!(frozen.is_autodiff() && !frozen.is_tracked());
     }
 }
