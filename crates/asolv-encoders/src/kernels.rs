@@ -231,8 +231,13 @@ impl OutPtr {
     }
 }
 
-/// Query rows per job: a block's scores (64 x T) stay in L2 between the two matmuls.
-const QUERY_BLOCK: usize = 64;
+/// Query rows per job, about 256 split evenly: a block's scores (rows x T) stay in L2 between
+/// the two matmuls, and gemm repacks a head's K and V once per block, so blocks much smaller
+/// than that cost more in packing (attention 1.4x slower at 64 rows for ViT-B at 336x504).
+fn query_block(t: usize) -> usize {
+    const TARGET: usize = 256;
+    t.div_ceil(t.div_ceil(TARGET).max(1)).max(1)
+}
 
 /// Unmasked attention straight from the fused q|k|v layout: qkv (B, T, 3D) -> (B, T, D), with
 /// softmax(q kᵀ / sqrt(D/heads)) v per head. The tensor back when it must go through burn's ops.
@@ -246,14 +251,15 @@ pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize) -> Result<Tensor<3>, Te
     let mut out = vec![0.0f32; b * t * d];
     let out_ptr = OutPtr(out.as_mut_ptr());
     let scale = 1.0 / (hd as f32).sqrt();
-    let blocks = t.div_ceil(QUERY_BLOCK);
+    let block_rows = query_block(t);
+    let blocks = t.div_ceil(block_rows);
     (0..b * heads * blocks).into_par_iter().for_each_init(
-        || vec![0.0f32; QUERY_BLOCK * t],
+        || vec![0.0f32; block_rows * t],
         |scores, job| {
             let (bh, block) = (job / blocks, job % blocks);
             let (bi, h) = (bh / heads, bh % heads);
-            let q0 = block * QUERY_BLOCK;
-            let rows = QUERY_BLOCK.min(t - q0);
+            let q0 = block * block_rows;
+            let rows = block_rows.min(t - q0);
             let base = bi * t * d3 + h * hd;
             let (q, k, v) = (&values[base + q0 * d3..], &values[base + d..], &values[base + 2 * d..]);
             let scores = &mut scores[..rows * t];
@@ -347,8 +353,9 @@ mod tests {
 
     #[test]
     fn attention_matches_burns_for_uneven_blocks_and_heads() {
-        // 150 tokens: two full query blocks and a partial one; 3 heads of 16.
-        let qkv = random([2, 150, 144], 2.0, 2);
+        // 301 tokens: two query blocks, the second one row short; 3 heads of 16.
+        assert_eq!(query_block(301), 151);
+        let qkv = random([2, 301, 144], 2.0, 2);
         let fast = fused_qkv_attention(qkv.clone(), 3).ok().expect("untracked f32 takes the fast path");
         let reference = crate::attention::fused_qkv_attention_burn(qkv, 3, None);
         assert!(max_abs_diff(fast, reference) < 1e-5);
