@@ -240,7 +240,7 @@ impl DinoV2 {
         let p = self.patch_size;
         let (h, w) = (hh / p, ww / p);
         let d = self.embed_dim;
-        let x = self.patch_proj.forward(patchify(images, p));
+        let x = linear(&self.patch_proj, patchify(images, p));
         let x = Tensor::cat(vec![self.cls_token.val().expand([b, 1, d]), x], 1) + self.position_embedding(h, w);
         let mut x = match keep {
             None => x,

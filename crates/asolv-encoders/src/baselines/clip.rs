@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::fused_qkv_attention;
 use crate::dinov2::patchify;
+use crate::kernels::linear;
 use crate::weights::{Init, ParamLoader};
 
 /// CLIP's `LayerNorm` (PyTorch's default eps).
@@ -90,9 +91,9 @@ impl ResidualBlock {
 
     /// (B, T, W) -> (B, T, W)
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self.out_proj.forward(fused_qkv_attention(self.in_proj.forward(self.ln_1.forward(x.clone())), self.heads, None));
+        let h = linear(&self.out_proj, fused_qkv_attention(linear(&self.in_proj, self.ln_1.forward(x.clone())), self.heads, None));
         let x = x + h;
-        let h = self.c_proj.forward(quick_gelu(self.c_fc.forward(self.ln_2.forward(x.clone()))));
+        let h = linear(&self.c_proj, quick_gelu(linear(&self.c_fc, self.ln_2.forward(x.clone()))));
         x + h
     }
 }
@@ -139,7 +140,7 @@ impl ClipVisual {
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
         let b = images.dims()[0];
         let w = self.config.width;
-        let x = self.conv1.forward(patchify(images, self.config.patch_size)); // (B, grid², W)
+        let x = linear(&self.conv1, patchify(images, self.config.patch_size)); // (B, grid², W)
         let cls = self.class_embedding.clone().reshape([1, 1, w]).expand([b, 1, w]);
         let x = Tensor::cat(vec![cls, x], 1) + self.positional_embedding.clone().unsqueeze::<3>();
         let mut x = self.ln_pre.forward(x);
