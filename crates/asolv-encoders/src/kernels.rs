@@ -95,6 +95,13 @@ fn gelu_slice(v: &mut [f32]) {
     }
 }
 
+#[inline(always)]
+fn quick_gelu_slice(v: &mut [f32]) {
+    for x in v {
+        *x /= 1.0 + exp(-1.702 * *x);
+    }
+}
+
 /// Softmax of `scale * row`, in place; returns nothing to normalise later: the row sums to 1.
 #[inline(always)]
 fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
@@ -149,21 +156,30 @@ fn to_tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], autodiff: bool
     if autodiff { out.autodiff() } else { out }
 }
 
-/// GELU (erf form). Same values as `burn::tensor::activation::gelu` within 2e-7 relative;
-/// in place when the tensor's buffer is not shared.
+/// GELU (erf form). Same values as `burn::tensor::activation::gelu` within 2e-7 relative.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_in_place(x, activation::gelu, |v| dispatch_simd!(gelu_slice(v)))
+}
+
+/// CLIP's QuickGELU, x * sigmoid(1.702 x).
+pub fn quick_gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    map_in_place(x, |x| x.clone() * activation::sigmoid(x * 1.702), |v| dispatch_simd!(quick_gelu_slice(v)))
+}
+
+/// An elementwise kernel over the tensor's values, in place when its buffer is not shared;
+/// `fallback` (burn's ops) where the kernels do not apply.
+fn map_in_place<const D: usize>(x: Tensor<D>, fallback: impl FnOnce(Tensor<D>) -> Tensor<D>, kernel: impl Fn(&mut [f32]) + Sync) -> Tensor<D> {
     let shape = x.dims();
     let (mut flex, autodiff) = match untracked_flex(x) {
         Ok(f) => f,
-        Err(x) => return activation::gelu(x),
+        Err(x) => return fallback(x),
     };
     let n = shape.iter().product::<usize>();
-    let apply = |v: &mut [f32]| v.par_chunks_mut(1 << 14).for_each(|c| dispatch_simd!(gelu_slice(c)));
+    let apply = |v: &mut [f32]| v.par_chunks_mut(1 << 14).for_each(&kernel);
     let contiguous = flex.as_slice::<f32>().is_some_and(|v| v.len() == n) && flex.bytes().len() == 4 * n;
     if contiguous && let Some(values) = flex.try_storage_mut::<f32>() {
         apply(values);
-        let out = Tensor::from_primitive::<Flex>(flex);
-        return if autodiff { out.autodiff() } else { out };
+        return x_from(flex, autodiff);
     }
     let mut values = flex.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec();
     apply(&mut values);
@@ -329,7 +345,9 @@ mod tests {
         }
         // And against burn's GELU on a tensor, through the dispatch.
         let x = random([2, 33, 70], 6.0, 1);
-        assert!(max_abs_diff(gelu(x.clone()), activation::gelu(x)) < 1e-6);
+        assert!(max_abs_diff(gelu(x.clone()), activation::gelu(x.clone())) < 1e-6);
+        let quick = x.clone() * activation::sigmoid(x.clone() * 1.702);
+        assert!(max_abs_diff(quick_gelu(x), quick) < 1e-6);
     }
 
     /// erfc in f64 for z >= 0, independent of the kernel under test: 1 - the Maclaurin series of

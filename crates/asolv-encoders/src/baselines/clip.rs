@@ -5,13 +5,12 @@
 
 use asolv_formats::StateDict;
 use burn::nn::{LayerNorm, Linear};
-use burn::tensor::activation::sigmoid;
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::attention::fused_qkv_attention;
 use crate::dinov2::patchify;
-use crate::kernels::linear;
+use crate::kernels::{linear, quick_gelu};
 use crate::weights::{Init, ParamLoader};
 
 /// CLIP's `LayerNorm` (PyTorch's default eps).
@@ -60,10 +59,6 @@ impl ClipVisualConfig {
 }
 
 /// OpenAI's `QuickGELU`: x * sigmoid(1.702 x).
-fn quick_gelu(x: Tensor<3>) -> Tensor<3> {
-    x.clone() * sigmoid(x * 1.702)
-}
-
 #[derive(Debug)]
 struct ResidualBlock {
     ln_1: LayerNorm,
