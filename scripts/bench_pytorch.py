@@ -88,12 +88,13 @@ class SpatialBinder(nn.Module):
         self.initial = nn.Sequential(nn.LayerNorm(d_in), nn.Linear(d_in, d_in), nn.ReLU(), nn.Linear(d_in, dim), nn.LayerNorm(dim))
         self.final = nn.Linear(dim, dim)
 
-    def forward(self, x):
+    def forward(self, x, token_grid=None):
+        """x (B, N', D_in); token_grid (B, 1, N', 2): the kept tokens' grid rows (None = all)."""
         b, n, _ = x.shape
         s = self.slots.shape[1]
         slots = self.slots.expand(b, -1, -1)
         x = self.initial(x).unsqueeze(1)
-        grid = self.abs_grid.expand(b, s, n, 2)
+        grid = (self.abs_grid if token_grid is None else token_grid).expand(b, s, n, 2)
         S_s, S_p = self.S_s.expand(b, -1, -1, -1), self.S_p.expand(b, -1, -1, -1)
         kx, vx = self.K(x), self.V(x)
         for t in range(self.iters + 1):
@@ -132,6 +133,97 @@ def complete_linkage_labels(vectors, k):
         for m in members:
             labels[m] = c
     return labels
+
+
+def threshold_labels(vectors, distance):
+    """SOLV's merger: complete-linkage merging while the closest clusters are nearer than
+    `distance` (cosine); cluster ids by smallest member."""
+    v = F.normalize(vectors, dim=-1)
+    dist = (1 - v @ v.T).tolist()
+    clusters = [[i] for i in range(len(dist))]
+    while len(clusters) > 1:
+        d, a, b = min((max(dist[i][j] for i in clusters[a] for j in clusters[b]), a, b)
+                      for a in range(len(clusters)) for b in range(a + 1, len(clusters)))
+        if d >= distance:
+            break
+        clusters[a] += clusters.pop(b)
+    labels = [0] * len(dist)
+    for c, members in enumerate(sorted(clusters, key=min)):
+        for m in members:
+            labels[m] = c
+    return labels
+
+
+class SlotModel(nn.Module):
+    """SOLV's slot model as it trains on frozen features (models/model.py): the spatial binder
+    on every frame of 5-frame windows, the temporal binder (a 3-layer Transformer over each
+    slot's window), the merger on the middle frame, and the spatial-broadcast decoder
+    reconstructing every token's features with alpha masks over the slots."""
+
+    def __init__(self, d_in, grid, slots=8, dim=128, hidden=1024, window=5):
+        super().__init__()
+        self.s_bind = SpatialBinder(d_in, grid, slots, dim)
+        self.h = nn.Linear(2, dim)
+        self.pos_embed_temporal = nn.Parameter(torch.randn(1, window, 1, dim) * 0.02)
+        layer = nn.TransformerEncoderLayer(dim, 8, 4 * dim, batch_first=True)
+        self.t_bind = nn.TransformerEncoder(layer, 3, enable_nested_tensor=False)
+        self.pos_dec = nn.Parameter(torch.randn(1, grid[0] * grid[1], dim) * 0.02)
+        widths = [dim, hidden, hidden, hidden, hidden, d_in + 1]
+        layers = []
+        for i, (a, b) in enumerate(zip(widths, widths[1:])):
+            layers += [nn.Linear(a, b)] + ([nn.ReLU()] if i < len(widths) - 2 else [])
+        self.dec = nn.Sequential(*layers)
+        self.window, self.dim = window, dim
+
+    def forward(self, features, token_indices, distance=0.12):
+        bf, n_kept, _ = features.shape
+        f = self.window
+        b = bf // f
+        grid = self.s_bind.abs_grid[0, 0][token_indices].unsqueeze(1)  # (B*F, 1, N', 2)
+        slots, attn = self.s_bind(features, grid)
+        s, d = slots.shape[1], self.dim
+        mid = f // 2
+        attn_mid = attn.reshape(b, f, s, n_kept)[:, mid]
+        x = slots.reshape(b, f, s, d) + self.pos_embed_temporal
+        x = self.t_bind(x.transpose(1, 2).reshape(b * s, f, d))
+        temporal = x.reshape(b, s, f, d)[:, :, mid]
+        assign = torch.zeros(b, s, s)
+        for i in range(b):
+            for j, c in enumerate(threshold_labels(temporal[i].detach(), distance)):
+                assign[i, c, j] = 1
+        sizes = assign.sum(2, keepdim=True)
+        merged = assign @ temporal / (sizes + 1e-8)
+        a = assign @ attn_mid + 1e-8
+        a = (a / a.sum(-1, keepdim=True)).unsqueeze(2)  # (B, S, 1, N')
+        kept_grid = grid.reshape(b, f, 1, n_kept, 2)[:, 0].expand(b, s, n_kept, 2)  # SOLV: the first B frames
+        s_p = a @ kept_grid
+        s_s = (a @ (kept_grid - s_p) ** 2).sqrt()
+        rel = self.h((self.s_bind.abs_grid - s_p) / (s_s * 5))  # (B, S, N, D)
+        out = self.dec(merged.unsqueeze(2) + self.pos_dec.unsqueeze(0) + rel)
+        logits = out[..., -1:].masked_fill((sizes == 0).unsqueeze(-1), float("-inf"))
+        alpha = logits.softmax(1)
+        return (out[..., :-1] * alpha).sum(1)
+
+
+def train_step_for(c):
+    """One optimizer step of the slot model on random backbone features, as asolv's."""
+    d = BACKBONES[c["backbone"]][0]
+    grid = (c["height"] // 14, c["width"] // 14)
+    n, b, f = grid[0] * grid[1], c["batch"], 5
+    model = SlotModel(d, grid).train()
+    optim = torch.optim.Adam(model.parameters(), lr=4e-4, eps=1e-8)
+    features = torch.rand(b * f, n // 2, d) * 2 - 1
+    indices = torch.stack([torch.randperm(n)[: n // 2].sort().values for _ in range(b * f)])
+    target = torch.rand(b, n, d) * 2 - 1
+
+    def step(_):
+        optim.zero_grad()
+        loss = F.mse_loss(model(features, indices), target)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        optim.step()
+
+    return step
 
 
 def what_where(slots, attn, grid, k=4):
@@ -196,6 +288,8 @@ def baseline_for(name):
 
 
 def model_for(c):
+    if c["model"] == "train-step":
+        return train_step_for(c)
     if c["model"] == "baseline":
         return baseline_for(c["backbone"])
     vit = ViT(c["backbone"]).eval()
@@ -225,7 +319,7 @@ def main():
             results.append(None)
             continue
         x = torch.randn(c["batch"], 3, c["height"], c["width"])
-        with torch.inference_mode():
+        with torch.inference_mode(c["model"] != "train-step"):
             for _ in range(args.warmup):
                 f(x)
             times = []

@@ -49,15 +49,18 @@ enum Command {
     BenchSim(commands::bench_sim::BenchSimArgs),
 }
 
-/// Every layer allocates and frees tensors of megabytes. glibc hands blocks above its mmap
-/// threshold (128 KiB at first) straight back to the kernel on free, so the next layer pays page
-/// faults and TLB shootdowns on fresh pages: a fifth of a ViT-S forward's CPU time under perf.
-/// Keeping blocks up to glibc's limit (32 MiB) in the heap, and not trimming it, reuses them.
+/// Every layer allocates and frees tensors of megabytes, a training step's decoder activations
+/// hundreds. glibc serves blocks above its mmap threshold (128 KiB at first, 32 MiB at most)
+/// with their own mappings and unmaps them on free, so the next layer pays page faults and the
+/// zeroing of fresh pages: under perf, a fifth of a ViT forward's CPU time and a third of a slot
+/// training step's (29 s -> 16.5 s once gone). Serving every block from the heap, and never
+/// trimming it, reuses freed memory instead, the way a caching allocator does: the process
+/// keeps its peak footprint until it exits.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory() {
     // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_MMAP_MAX, 0);
         libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
     }
 }

@@ -1,19 +1,24 @@
-//! `asolv bench`: frames/s of the backbone and of the whole A-SOLV encoder, beside the same
-//! models in PyTorch (scripts/bench_pytorch.py) run in the same invocation where PyTorch is
-//! importable. A benchmark, not a test: it asserts nothing.
+//! `asolv bench`: frames/s of the backbone, of the whole A-SOLV encoder, of the Table I
+//! baselines, and of a SOLV slot-model training step, beside the same models in PyTorch
+//! (scripts/bench_pytorch.py) run in the same invocation where PyTorch is importable.
+//! A benchmark, not a test: it asserts nothing.
 
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
+use asolv_encoders::burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use asolv_encoders::burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
 use asolv_encoders::head::HeadConfig;
 use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::slots::solv::{MergeMode, Solv, reconstruction_loss};
+use asolv_encoders::training::schedule::clip_global_norm;
 use asolv_encoders::weights::ParamLoader;
 use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder};
 use clap::Args;
+use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
@@ -46,8 +51,9 @@ pub struct BenchArgs {
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {
     pub name: String,
-    /// "backbone" (DINOv2 forward), "encoder" (DINOv2 -> slots -> merge -> what/where) or
-    /// "baseline" (a Table I encoder, named by `backbone`).
+    /// "backbone" (DINOv2 forward), "encoder" (DINOv2 -> slots -> merge -> what/where),
+    /// "baseline" (a Table I encoder, named by `backbone`) or "train-step" (one optimizer step
+    /// of SOLV's slot model on `backbone` features: `batch` windows of 5 frames).
     pub model: &'static str,
     pub backbone: &'static str,
     pub height: usize,
@@ -85,7 +91,15 @@ fn configs() -> Vec<BenchConfig> {
         c("baseline", "clip", 224, 224, 8),
         c("baseline", "dinov2", 224, 224, 8),
         c("baseline", "resnet50", 224, 224, 1),
+        c("train-step", "vitb14", 336, 504, 16),
     ]
+}
+
+impl BenchConfig {
+    /// Frames one run processes: a training step's windows hold 5 frames each.
+    fn frames(&self) -> usize {
+        if self.model == "train-step" { self.batch * SlotConfig::solv().window() } else { self.batch }
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -101,6 +115,9 @@ fn random_images(c: &BenchConfig, device: &Device) -> Tensor<4> {
 }
 
 fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64> {
+    if c.model == "train-step" {
+        return time_train_step(c, args, device);
+    }
     let images = random_images(c, device);
     if c.model == "baseline" {
         let encoder = BaselineEncoder::random(Baseline::parse(c.backbone).context("unknown baseline")?, 0, device);
@@ -130,6 +147,42 @@ fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64>
         }
     };
     time_runs(args, run)
+}
+
+/// One optimizer step of SOLV's slot model as it trains on frozen backbone features: B windows
+/// of 5 frames with half of each frame's tokens kept, spatial and temporal binders, the merger
+/// (never skipped), the decoder over all tokens, MSE to the middle frame's features, backward,
+/// gradient clipping at 1 and Adam. The features are random: the backbone is not timed.
+fn time_train_step(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64> {
+    let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
+    let ad = device.clone().autodiff();
+    let slots = SlotConfig::for_backbone(backbone.embed_dim, (c.height / backbone.patch_size, c.width / backbone.patch_size));
+    let (b, f, n, d) = (c.batch, slots.window(), slots.tokens(), backbone.embed_dim);
+    let kept = n / 2;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut random = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let features = Tensor::<3>::from_data(TensorData::new(random(b * f * kept * d), [b * f, kept, d]), &ad);
+    let target = Tensor::<3>::from_data(TensorData::new(random(b * n * d), [b, n, d]), &ad);
+    let mut indices = Vec::with_capacity(b * f * kept);
+    for _ in 0..b * f {
+        let mut frame: Vec<i64> = sample(&mut rng, n, kept).into_iter().map(|i| i as i64).collect();
+        frame.sort_unstable();
+        indices.extend(frame);
+    }
+    let indices = Tensor::<2, Int>::from_data(TensorData::new(indices, [b * f, kept]), &ad);
+    let present = Tensor::<2, Bool>::from_data(TensorData::new(vec![true; b * f], [b, f]), &ad);
+    let mode = MergeMode::Threshold { distance: 0.12, skip: vec![false; b] };
+    let mut model = Some(Solv::load(&mut ParamLoader::random(0, &ad), &slots));
+    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    time_runs(args, || {
+        let solv = model.take().context("the model is returned by every step")?;
+        let out = solv.forward(features.clone(), indices.clone(), present.clone(), &mode);
+        let loss = reconstruction_loss(out.reconstruction, target.clone());
+        let mut grads = GradientsParams::from_grads(loss.backward(), &solv);
+        clip_global_norm(&solv, &mut grads, 1.0);
+        model = Some(optim.step(4e-4, solv, grads));
+        Ok(())
+    })
 }
 
 /// Median seconds of `args.runs` calls after `args.warmup` untimed ones.
@@ -197,7 +250,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             BenchRow {
                 name: c.name.clone(),
                 asolv_seconds: asolv[i],
-                asolv_frames_per_second: c.batch as f64 / asolv[i],
+                asolv_frames_per_second: c.frames() as f64 / asolv[i],
                 pytorch_seconds: pt,
                 speed_ratio: pt.map(|p| p / asolv[i]),
             }
