@@ -236,17 +236,23 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .into_iter()
         .filter(|c| args.only.as_ref().is_none_or(|o| c.name.contains(o.as_str())))
         .collect();
+    // Each configuration's PyTorch run follows its asolv run, so that both see the same load on
+    // a shared machine (timings there drift by tens of percent over minutes).
     let mut asolv = Vec::new();
+    let mut torch = Vec::new();
+    let mut has_torch = !args.no_pytorch;
     for c in &configs {
         tracing::info!(config = %c.name, "timing asolv");
         asolv.push(time_asolv(c, args, &device)?);
+        let pt = if has_torch { time_pytorch(std::slice::from_ref(c), args)? } else { None };
+        has_torch &= pt.is_some();
+        torch.push(pt.and_then(|t| t[0]));
     }
-    let torch = if args.no_pytorch { None } else { time_pytorch(&configs, args)? };
     let rows: Vec<BenchRow> = configs
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let pt = torch.as_ref().and_then(|t| t[i]);
+            let pt = torch[i];
             BenchRow {
                 name: c.name.clone(),
                 asolv_seconds: asolv[i],
