@@ -114,37 +114,17 @@ class SpatialBinder(nn.Module):
         return self.final(slots), attn
 
 
-def complete_linkage_labels(vectors, k):
-    """Cluster ids (by smallest member) after complete-linkage merging to k clusters."""
+def complete_linkage_labels(vectors, k=1, distance=None):
+    """Cluster ids (by smallest member) after complete-linkage merging on cosine distance down
+    to k clusters, or, with `distance`, while the closest two are nearer than it (SOLV's
+    merger)."""
     v = F.normalize(vectors, dim=-1)
     dist = (1 - v @ v.T).tolist()
     clusters = [[i] for i in range(len(dist))]
     while len(clusters) > k:
-        best = None
-        for a in range(len(clusters)):
-            for b in range(a + 1, len(clusters)):
-                d = max(dist[i][j] for i in clusters[a] for j in clusters[b])
-                if best is None or d < best[0]:
-                    best = (d, a, b)
-        _, a, b = best
-        clusters[a] += clusters.pop(b)
-    labels = [0] * len(dist)
-    for c, members in enumerate(sorted(clusters, key=min)):
-        for m in members:
-            labels[m] = c
-    return labels
-
-
-def threshold_labels(vectors, distance):
-    """SOLV's merger: complete-linkage merging while the closest clusters are nearer than
-    `distance` (cosine); cluster ids by smallest member."""
-    v = F.normalize(vectors, dim=-1)
-    dist = (1 - v @ v.T).tolist()
-    clusters = [[i] for i in range(len(dist))]
-    while len(clusters) > 1:
         d, a, b = min((max(dist[i][j] for i in clusters[a] for j in clusters[b]), a, b)
                       for a in range(len(clusters)) for b in range(a + 1, len(clusters)))
-        if d >= distance:
+        if distance is not None and d >= distance:
             break
         clusters[a] += clusters.pop(b)
     labels = [0] * len(dist)
@@ -189,7 +169,7 @@ class SlotModel(nn.Module):
         temporal = x.reshape(b, s, f, d)[:, :, mid]
         assign = torch.zeros(b, s, s)
         for i in range(b):
-            for j, c in enumerate(threshold_labels(temporal[i].detach(), distance)):
+            for j, c in enumerate(complete_linkage_labels(temporal[i].detach(), distance=distance)):
                 assign[i, c, j] = 1
         sizes = assign.sum(2, keepdim=True)
         merged = assign @ temporal / (sizes + 1e-8)
