@@ -152,7 +152,12 @@ fn untracked_flex<const D: usize>(x: Tensor<D>) -> Result<(FlexTensor, bool), Te
 
 /// A kernel's output as a tensor on the input's kind of device.
 fn to_tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], autodiff: bool) -> Tensor<D> {
-    let out = Tensor::from_primitive::<Flex>(FlexTensor::from_data(TensorData::new(values, shape)));
+    x_from(FlexTensor::from_data(TensorData::new(values, shape)), autodiff)
+}
+
+/// A flex tensor back as a tensor, on an autodiff device if it came from one.
+fn x_from<const D: usize>(flex: FlexTensor, autodiff: bool) -> Tensor<D> {
+    let out = Tensor::from_primitive::<Flex>(flex);
     if autodiff { out.autodiff() } else { out }
 }
 
@@ -195,17 +200,12 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
         Ok(f) => f,
         Err(x) => return layer.forward(x),
     };
+    // The weight, and the bias where there is one, must be plain f32 values too.
     let weight = untracked_flex(layer.weight.val()).ok().map(|(w, _)| w);
-    let bias = match &layer.bias {
-        None => Some(None),
-        Some(b) => untracked_flex(b.val()).ok().map(|(b, _)| Some(b)),
-    };
-    let (Some(weight), Some(bias)) = (weight, bias) else {
-        return layer.forward(x_from(x_flex, autodiff));
-    };
-    // A bias that is present must be readable too (Some(None) is not).
-    let b = bias.as_ref().map(|b| b.as_slice::<f32>());
-    let (Some(xs), Some(w), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), weight.as_slice::<f32>(), b) else {
+    let bias = layer.bias.as_ref().map(|b| untracked_flex(b.val()).ok().map(|(b, _)| b));
+    let w = weight.as_ref().and_then(|w| w.as_slice::<f32>());
+    let b = bias.as_ref().map(|b| b.as_ref().and_then(|b| b.as_slice::<f32>()));
+    let (Some(xs), Some(w), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), w, b) else {
         return layer.forward(x_from(x_flex, autodiff));
     };
     let b = b.flatten();
@@ -225,11 +225,6 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     }
     shape[D - 1] = d_out;
     to_tensor(out, shape, autodiff)
-}
-
-fn x_from<const D: usize>(flex: FlexTensor, autodiff: bool) -> Tensor<D> {
-    let out = Tensor::from_primitive::<Flex>(flex);
-    if autodiff { out.autodiff() } else { out }
 }
 
 /// A raw pointer shared by the attention jobs, each writing its own rows and columns.
