@@ -10,6 +10,8 @@
 //! AVX-512 and for AVX2 + FMA and picked at run time. Matmuls go to the gemm crate, burn-flex's
 //! own, called directly.
 
+
+
 use burn::nn::Linear;
 use burn::tensor::activation;
 use burn::tensor::{DType, Tensor, TensorData};
@@ -47,6 +49,7 @@ macro_rules! dispatch_simd {
         }
     }};
 }
+pub(crate) use dispatch_simd;
 
 /// e^x in f32 for x in [-87, 88] (clamped outside): e^x = 2^n e^r with n = round(x / ln 2) and
 /// |r| <= ln(2)/2, e^r by its Taylor series to r^7 (truncation error below 6e-9).
@@ -150,39 +153,47 @@ fn untracked_flex<const D: usize>(x: Tensor<D>) -> Result<(FlexTensor, bool), Te
     }
 }
 
+/// The `n` f32 values of a flex tensor that holds exactly them, contiguously from its start.
+pub(crate) fn contiguous_f32(t: &FlexTensor, n: usize) -> Option<&[f32]> {
+    t.as_slice::<f32>().filter(|v| v.len() == n && t.bytes().len() == 4 * n)
+}
+
 /// A kernel's output as a tensor on the input's kind of device.
 fn to_tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], autodiff: bool) -> Tensor<D> {
     x_from(FlexTensor::from_data(TensorData::new(values, shape)), autodiff)
 }
 
 /// A flex tensor back as a tensor, on an autodiff device if it came from one.
-fn x_from<const D: usize>(flex: FlexTensor, autodiff: bool) -> Tensor<D> {
+pub(crate) fn x_from<const D: usize>(flex: FlexTensor, autodiff: bool) -> Tensor<D> {
     let out = Tensor::from_primitive::<Flex>(flex);
     if autodiff { out.autodiff() } else { out }
 }
 
 /// GELU (erf form). Same values as `burn::tensor::activation::gelu` within 2e-7 relative.
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    map_in_place(x, activation::gelu, |v| dispatch_simd!(gelu_slice(v)))
+    map_in_place(x, activation::gelu, |_, v| dispatch_simd!(gelu_slice(v)))
 }
 
 /// CLIP's QuickGELU, x * sigmoid(1.702 x).
 pub fn quick_gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    map_in_place(x, |x| x.clone() * activation::sigmoid(x * 1.702), |v| dispatch_simd!(quick_gelu_slice(v)))
+    map_in_place(x, |x| x.clone() * activation::sigmoid(x * 1.702), |_, v| dispatch_simd!(quick_gelu_slice(v)))
 }
 
+/// Values per parallel job of an elementwise kernel.
+const MAP_CHUNK: usize = 1 << 14;
+
 /// An elementwise kernel over the tensor's values, in place when its buffer is not shared;
-/// `fallback` (burn's ops) where the kernels do not apply.
-fn map_in_place<const D: usize>(x: Tensor<D>, fallback: impl FnOnce(Tensor<D>) -> Tensor<D>, kernel: impl Fn(&mut [f32]) + Sync) -> Tensor<D> {
+/// `fallback` (burn's ops) where the kernels do not apply. The kernel gets each chunk's offset
+/// in the flat values with the chunk.
+fn map_in_place<const D: usize>(x: Tensor<D>, fallback: impl FnOnce(Tensor<D>) -> Tensor<D>, kernel: impl Fn(usize, &mut [f32]) + Sync) -> Tensor<D> {
     let shape = x.dims();
     let (mut flex, autodiff) = match untracked_flex(x) {
         Ok(f) => f,
         Err(x) => return fallback(x),
     };
     let n = shape.iter().product::<usize>();
-    let apply = |v: &mut [f32]| v.par_chunks_mut(1 << 14).for_each(&kernel);
-    let contiguous = flex.as_slice::<f32>().is_some_and(|v| v.len() == n) && flex.bytes().len() == 4 * n;
-    if contiguous && let Some(values) = flex.try_storage_mut::<f32>() {
+    let apply = |v: &mut [f32]| v.par_chunks_mut(MAP_CHUNK).enumerate().for_each(|(i, v)| kernel(i * MAP_CHUNK, v));
+    if contiguous_f32(&flex, n).is_some() && let Some(values) = flex.try_storage_mut::<f32>() {
         apply(values);
         return x_from(flex, autodiff);
     }

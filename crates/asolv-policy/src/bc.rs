@@ -15,7 +15,8 @@ use std::path::{Path, PathBuf};
 use asolv_encoders::weights::ParamLoader;
 use asolv_formats::{HostTensor, StateDict, safetensors_io, write_atomic};
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use asolv_encoders::training::adam::adam;
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -213,7 +214,7 @@ pub fn train_bc(
     let x_all = normalise(&samples.inputs, &inp);
 
     let mut progress = TrainProgress { config: config.clone(), samples: n, epochs_done: 0, losses: vec![] };
-    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut optim: ModuleOptimizer = adam();
     let mut net = BcPolicy::build(&mut ParamLoader::random(config.seed, &ad), config, in_dim);
     if let Some(dir) = checkpoint {
         std::fs::create_dir_all(dir).map_err(|e| checkpoint_err(dir, e))?;

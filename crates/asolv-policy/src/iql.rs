@@ -26,7 +26,8 @@ use std::path::Path;
 use asolv_encoders::weights::{Init, ParamLoader};
 use asolv_formats::{HostTensor, StateDict, safetensors_io, write_atomic};
 use burn::module::{Module, Param, ParamId};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use asolv_encoders::training::adam::adam;
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -272,10 +273,8 @@ pub fn train_iql(
     let mut l = Learner::build(&mut ParamLoader::random(config.seed, &ad), d, a, config.hidden);
     // Targets start as copies of the critics.
     l.targets = Critics { q1: l.targets.q1.soft_update(&l.critics.q1, 1.0), q2: l.targets.q2.soft_update(&l.critics.q2, 1.0) };
-    let adam = |lr: f64| (AdamConfig::new().with_epsilon(1e-8).init(), lr);
-    let (mut actor_opt, actor_lr) = adam(config.actor_lr);
-    let (mut critic_opt, critic_lr) = adam(config.critic_lr);
-    let (mut value_opt, _) = adam(config.critic_lr);
+    let (mut actor_opt, mut critic_opt, mut value_opt) = (adam(), adam(), adam());
+    let (actor_lr, critic_lr) = (config.actor_lr, config.critic_lr);
     let mut progress = IqlProgress { config: config.clone(), transitions: n, steps_done: 0, losses: vec![] };
     if let Some(dir) = checkpoint {
         std::fs::create_dir_all(dir).map_err(|e| checkpoint_err(dir, e))?;

@@ -21,6 +21,7 @@
 //!
 //! Not reproduced: PyTorch's dropout on the temporal transformer's attention weights.
 
+pub mod adam;
 pub mod schedule;
 pub mod videos;
 
@@ -30,7 +31,8 @@ use std::time::Instant;
 
 use asolv_formats::{StateDict, safetensors_io, write_atomic};
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use adam::adam;
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
@@ -449,7 +451,7 @@ pub fn train_slots(
     std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
     let mut progress = TrainProgress { config: config.clone(), data: source.fingerprint(), steps_done: 0, losses: vec![], grad_norms: vec![], seconds: 0.0 };
     let mut built = Built::new(config, init, &ad)?;
-    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut optim: ModuleOptimizer = adam();
     if let Some(found) = read_progress(&ckpt)? {
         if !resume {
             return Err(checkpoint_err(&ckpt, format!("already holds a run ({} of {} steps); pass --resume to continue it, or use another folder", found.steps_done, found.config.steps())));

@@ -8,7 +8,8 @@ use std::process::Command;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use asolv_encoders::burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use asolv_encoders::burn::optim::{GradientsParams, ModuleOptimizer};
+use asolv_encoders::training::adam::adam;
 use asolv_encoders::burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
 use asolv_encoders::head::HeadConfig;
@@ -173,7 +174,7 @@ fn time_train_step(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result
     let present = Tensor::<2, Bool>::from_data(TensorData::new(vec![true; b * f], [b, f]), &ad);
     let mode = MergeMode::Threshold { distance: 0.12, skip: vec![false; b] };
     let mut model = Some(Solv::load(&mut ParamLoader::random(0, &ad), &slots));
-    let mut optim: ModuleOptimizer = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut optim: ModuleOptimizer = adam();
     time_runs(args, || {
         let solv = model.take().context("the model is returned by every step")?;
         let out = solv.forward(features.clone(), indices.clone(), present.clone(), &mode);
