@@ -10,7 +10,7 @@
 //! AVX-512 and for AVX2 + FMA and picked at run time. Matmuls go to the gemm crate, burn-flex's
 //! own, called directly.
 
-
+pub mod conv;
 
 use burn::nn::Linear;
 use burn::tensor::activation;

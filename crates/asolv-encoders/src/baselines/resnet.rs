@@ -6,12 +6,10 @@
 //! rescaled kernel and a bias), so a block costs its convolutions only.
 
 use asolv_formats::StateDict;
-use burn::tensor::activation::relu;
-use burn::tensor::module::{conv2d, max_pool2d};
-use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::kernels::conv::{ConvGeometry, add_relu, conv2d, max_pool2d};
 use crate::weights::{Init, ParamLoader};
 
 /// torchvision's `BatchNorm2d` default.
@@ -80,8 +78,7 @@ impl ResNetConfig {
 struct ConvBn {
     weight: Tensor<4>,
     bias: Tensor<1>,
-    stride: usize,
-    padding: usize,
+    geometry: ConvGeometry,
 }
 
 impl ConvBn {
@@ -110,14 +107,13 @@ impl ConvBn {
         ConvBn {
             weight: Tensor::from_data(TensorData::new(w, [c_out, c_in, k, k]), &device),
             bias: Tensor::from_data(TensorData::new(bias, [c_out]), &device),
-            stride,
-            padding: k / 2,
+            geometry: ConvGeometry { kernel: k, stride, padding: k / 2 },
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
-        conv2d(x, self.weight.clone(), Some(self.bias.clone()), options)
+    /// The convolution, then ReLU if `relu`.
+    fn forward(&self, x: Tensor<4>, relu: bool) -> Tensor<4> {
+        conv2d(x, &self.weight, &self.bias, self.geometry, relu)
     }
 }
 
@@ -149,18 +145,15 @@ impl Block {
     /// (B, C_in, H, W) -> (B, C_out, H/stride, W/stride)
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => d.forward(x.clone()),
+            Some(d) => d.forward(x.clone(), false),
             None => x.clone(),
         };
         let last = self.convs.len() - 1;
         let mut h = x;
         for (i, conv) in self.convs.iter().enumerate() {
-            h = conv.forward(h);
-            if i < last {
-                h = relu(h);
-            }
+            h = conv.forward(h, i < last);
         }
-        relu(h + identity)
+        add_relu(h, identity)
     }
 }
 
@@ -196,8 +189,8 @@ impl ResNet {
 
     /// Normalised images (B, 3, H, W) -> globally average-pooled features (B, dim).
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
-        let x = relu(self.stem.forward(images));
-        let mut x = max_pool2d(x, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]));
+        let x = self.stem.forward(images, true);
+        let mut x = max_pool2d(x, ConvGeometry { kernel: 3, stride: 2, padding: 1 });
         for block in &self.blocks {
             x = block.forward(x);
         }

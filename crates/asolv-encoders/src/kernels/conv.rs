@@ -1,0 +1,244 @@
+//! 2-D convolution for inference, as the ResNet baselines run it: per image, an im2col matrix
+//! (the 1x1 stride-1 case reads the input as it is) and one gemm with the weight, straight
+//! from burn's (C_out, C_in, k, k) layout, into an output that starts as the bias rows;
+//! optionally ReLU while the image's output is still in cache. Images go to the two cores in
+//! parallel. burn-flex's conv2d converts to NHWC, im2cols in tiles, allocates each tile's
+//! product and copies it out: under perf half of a ResNet-50 forward was outside its matmul.
+
+use burn::tensor::module::conv2d as burn_conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Tensor, activation};
+use rayon::prelude::*;
+
+use super::{contiguous_f32, map_in_place, to_tensor, untracked_flex};
+
+/// A square convolution's geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvGeometry {
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl ConvGeometry {
+    fn out(&self, size: usize) -> usize {
+        (size + 2 * self.padding - self.kernel) / self.stride + 1
+    }
+}
+
+/// (B, C_in, H, W) -> (B, C_out, H', W'): `conv(x, weight) + bias`, then ReLU if asked.
+/// Tracked tensors and other dtypes go through burn's conv2d.
+pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometry, relu: bool) -> Tensor<4> {
+    let burn = |x: Tensor<4>| {
+        let options = ConvOptions::new([g.stride; 2], [g.padding; 2], [1, 1], 1);
+        let y = burn_conv2d(x, weight.clone(), Some(bias.clone()), options);
+        if relu { activation::relu(y) } else { y }
+    };
+    let [b, c_in, h, w] = x.dims();
+    let [c_out, w_in, kh, kw] = weight.dims();
+    let (x_flex, autodiff) = match untracked_flex(x) {
+        Ok(f) => f,
+        Err(x) => return burn(x),
+    };
+    let weights = untracked_flex(weight.clone()).ok().map(|(w, _)| w);
+    let biases = untracked_flex(bias.clone()).ok().map(|(b, _)| b);
+    let k = c_in * g.kernel * g.kernel;
+    let (Some(xs), Some(ws), Some(bs)) = (
+        contiguous_f32(&x_flex, b * c_in * h * w),
+        weights.as_ref().and_then(|t| contiguous_f32(t, c_out * k)),
+        biases.as_ref().and_then(|t| contiguous_f32(t, c_out)),
+    ) else {
+        return burn(super::x_from(x_flex, autodiff));
+    };
+    assert_eq!((w_in, kh, kw), (c_in, g.kernel, g.kernel), "weight {:?} for {c_in} channels and kernel {}", weight.dims(), g.kernel);
+    let (ho, wo) = (g.out(h), g.out(w));
+    let plane = ho * wo;
+    // The output starts as the bias rows (written once, no zeroing first).
+    let mut out = Vec::with_capacity(b * c_out * plane);
+    for _ in 0..b {
+        bs.iter().for_each(|&bias| out.extend(std::iter::repeat_n(bias, plane)));
+    }
+    let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
+    // One image per job; a single image gets both cores inside its gemm instead.
+    let inner = if b == 1 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    out.par_chunks_mut(c_out * plane).enumerate().for_each(|(i, out)| {
+        let image = &xs[i * c_in * h * w..(i + 1) * c_in * h * w];
+        let cols;
+        let rhs = if direct {
+            image
+        } else {
+            cols = im2col(image, [c_in, h, w], g, [ho, wo]);
+            &cols
+        };
+        // SAFETY: out (c_out, plane), ws (c_out, k) and rhs (k, plane), all row-major and of
+        // exactly those lengths.
+        unsafe {
+            gemm::gemm(
+                c_out, plane, k, out.as_mut_ptr(), 1, plane as isize, true,
+                ws.as_ptr(), 1, k as isize, rhs.as_ptr(), 1, plane as isize,
+                1.0, 1.0, false, false, false, inner,
+            );
+        }
+        if relu {
+            out.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+    });
+    to_tensor(out, [b, c_out, ho, wo], autodiff)
+}
+
+/// One image (C, H, W) -> its (C k k, H' W') patch matrix, rows ordered (channel, ky, kx) as
+/// the weight's columns are; zeros where a patch overlaps the padding. Every value is written
+/// once: the copies of each output row's valid span, and the zeros around it.
+fn im2col(image: &[f32], [c, h, w]: [usize; 3], g: ConvGeometry, [ho, wo]: [usize; 2]) -> Vec<f32> {
+    let (k, s, p) = (g.kernel, g.stride, g.padding);
+    let mut cols = Vec::with_capacity(c * k * k * ho * wo);
+    for r in 0..c * k * k {
+        let (ch, ky, kx) = (r / (k * k), r / k % k, r % k);
+        let plane = &image[ch * h * w..(ch + 1) * h * w];
+        // Output columns whose input column ox s + kx - p lies inside the image.
+        let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
+        let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
+        for oy in 0..ho {
+            let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
+                cols.extend(std::iter::repeat_n(0.0, wo));
+                continue;
+            };
+            let src = &plane[iy * w..(iy + 1) * w];
+            cols.extend(std::iter::repeat_n(0.0, lo));
+            let first = lo * s + kx - p;
+            if s == 1 {
+                cols.extend_from_slice(&src[first..first + hi - lo]);
+            } else {
+                cols.extend(src[first..].iter().step_by(s).take(hi - lo));
+            }
+            cols.extend(std::iter::repeat_n(0.0, wo - hi));
+        }
+    }
+    cols
+}
+
+/// `relu(x + residual)`, a residual block's end, in one pass into `x`'s buffer where nothing
+/// else holds it.
+pub fn add_relu(x: Tensor<4>, residual: Tensor<4>) -> Tensor<4> {
+    let shape = x.dims();
+    let n = shape.iter().product::<usize>();
+    let held = untracked_flex(residual.clone()).ok().filter(|(r, _)| residual.dims() == shape && contiguous_f32(r, n).is_some());
+    let Some((r, _)) = held else {
+        return activation::relu(x + residual);
+    };
+    let rs = contiguous_f32(&r, n).expect("checked above");
+    map_in_place(x, |x| activation::relu(x + residual.clone()), |offset, v| {
+        v.iter_mut().zip(&rs[offset..]).for_each(|(v, &r)| *v = (*v + r).max(0.0));
+    })
+}
+
+/// (B, C, H, W) -> (B, C, H', W'): the maximum over each window (padding never wins), as
+/// `max_pool2d` computes it for finite inputs; a horizontal then a vertical pass per plane, so
+/// the second vectorises. burn-flex's pooling is a scalar loop, a tenth of a ResNet-50 forward.
+pub fn max_pool2d(x: Tensor<4>, g: ConvGeometry) -> Tensor<4> {
+    let [b, c, h, w] = x.dims();
+    let burn = |x: Tensor<4>| {
+        use burn::tensor::ops::MaxPoolOptions;
+        burn::tensor::module::max_pool2d(x, MaxPoolOptions::new([g.kernel; 2]).with_stride([g.stride; 2]).with_padding([g.padding; 2]))
+    };
+    let (flex, autodiff) = match untracked_flex(x) {
+        Ok(f) => f,
+        Err(x) => return burn(x),
+    };
+    let Some(xs) = contiguous_f32(&flex, b * c * h * w) else {
+        return burn(super::x_from(flex, autodiff));
+    };
+    let (ho, wo) = (g.out(h), g.out(w));
+    let (k, s, p) = (g.kernel, g.stride, g.padding);
+    // Window [start, end) of output position o along an axis of length n.
+    let window = |o: usize, n: usize| ((o * s).saturating_sub(p), (o * s + k - p).min(n));
+    let mut out = vec![0.0f32; b * c * ho * wo];
+    out.par_chunks_mut(ho * wo).zip(xs.par_chunks(h * w)).for_each(|(out, plane)| {
+        let mut rows = vec![f32::NEG_INFINITY; h * wo];
+        for (row, src) in rows.chunks_exact_mut(wo).zip(plane.chunks_exact(w)) {
+            for (ox, r) in row.iter_mut().enumerate() {
+                let (a, e) = window(ox, w);
+                *r = src[a..e].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            }
+        }
+        for (oy, dst) in out.chunks_exact_mut(wo).enumerate() {
+            let (a, e) = window(oy, h);
+            dst.fill(f32::NEG_INFINITY);
+            for row in rows[a * wo..e * wo].chunks_exact(wo) {
+                dst.iter_mut().zip(row).for_each(|(d, &v)| *d = d.max(v));
+            }
+        }
+    });
+    to_tensor(out, [b, c, ho, wo], autodiff)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, TensorData};
+    use rand::{Rng, SeedableRng};
+
+    fn random<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..shape.iter().product()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_data(TensorData::new(v, shape), &Device::flex())
+    }
+
+    #[test]
+    fn matches_burns_conv2d_for_every_resnet_shape() {
+        // Stem (7x7 / 2), 3x3 at stride 1 and 2, 1x1 direct and strided (downsample), one
+        // image and several, odd sizes so that padding meets both edges unevenly.
+        for (i, (b, c_in, c_out, size, kernel, stride)) in
+            [(2, 3, 8, 23, 7, 2), (3, 5, 6, 9, 3, 1), (1, 4, 7, 11, 3, 2), (2, 6, 5, 8, 1, 1), (1, 6, 4, 9, 1, 2)].into_iter().enumerate()
+        {
+            let g = ConvGeometry { kernel, stride, padding: kernel / 2 };
+            let x = random([b, c_in, size, size + 2], i as u64);
+            let w = random([c_out, c_in, kernel, kernel], 10 + i as u64);
+            let bias = random([c_out], 20 + i as u64);
+            for relu in [false, true] {
+                let ours = conv2d(x.clone(), &w, &bias, g, relu);
+                let options = ConvOptions::new([stride; 2], [g.padding; 2], [1, 1], 1);
+                let mut theirs = burn_conv2d(x.clone(), w.clone(), Some(bias.clone()), options);
+                if relu {
+                    theirs = activation::relu(theirs);
+                }
+                assert_eq!(ours.dims(), theirs.dims());
+                let (a, e) = (ours.into_data().try_into_vec::<f32>().unwrap(), theirs.into_data().try_into_vec::<f32>().unwrap());
+                let err = a.iter().zip(&e).map(|(a, e)| (a - e).abs()).fold(0.0f32, f32::max);
+                assert!(err < 1e-5, "case {i} relu {relu}: max error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn add_relu_matches_burns() {
+        let (x, r) = (random([2, 3, 4, 5], 40), random([2, 3, 4, 5], 41));
+        let theirs = activation::relu(x.clone() + r.clone()).into_data().try_into_vec::<f32>().unwrap();
+        // Shared (a clone is alive) and unshared input buffers.
+        assert_eq!(add_relu(x.clone(), r.clone()).into_data().try_into_vec::<f32>().unwrap(), theirs);
+        assert_eq!(add_relu(x, r).into_data().try_into_vec::<f32>().unwrap(), theirs);
+    }
+
+    #[test]
+    fn max_pool_matches_burns() {
+        for (i, (size, kernel, stride)) in [(112, 3, 2), (9, 3, 2), (8, 3, 1), (10, 2, 2)].into_iter().enumerate() {
+            let g = ConvGeometry { kernel, stride, padding: kernel / 2 };
+            let x = random([2, 3, size, size + 1], 30 + i as u64);
+            let options = burn::tensor::ops::MaxPoolOptions::new([kernel; 2]).with_stride([stride; 2]).with_padding([g.padding; 2]);
+            let theirs = burn::tensor::module::max_pool2d(x.clone(), options);
+            let ours = max_pool2d(x, g);
+            assert_eq!(ours.dims(), theirs.dims(), "case {i}");
+            assert_eq!(ours.into_data().try_into_vec::<f32>().unwrap(), theirs.into_data().try_into_vec::<f32>().unwrap(), "case {i}");
+        }
+    }
+
+    #[test]
+    fn tracked_inputs_keep_burns_conv() {
+        let device = Device::flex().autodiff();
+        let x = random([1, 2, 5, 5], 1).autodiff().require_grad();
+        let (w, b) = (random([3, 2, 3, 3], 2).autodiff(), random([3], 3).autodiff());
+        let y = conv2d(x, &w, &b, ConvGeometry { kernel: 3, stride: 1, padding: 1 }, true);
+        assert!(y.is_tracked());
+        assert_eq!(y.device(), device);
+    }
+}
