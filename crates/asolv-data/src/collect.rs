@@ -19,7 +19,10 @@ use serde::{Deserialize, Serialize};
 use crate::DataError;
 
 pub const FORMAT: &str = "asolv-pouring-dataset";
-pub const VERSION: u32 = 2;
+/// v3: a demonstration ends with the expert's plan. v2 recorded on to the 2000-step horizon;
+/// its datasets are still read, but a v2 collection is not continued.
+pub const VERSION: u32 = 3;
+const OLDEST_READABLE: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CollectConfig {
@@ -89,8 +92,8 @@ impl DatasetIndex {
         let text = std::fs::read_to_string(&path).map_err(|e| DataError::File { path: path.display().to_string(), reason: e.to_string() })?;
         let index: DatasetIndex =
             serde_json::from_str(&text).map_err(|e| DataError::File { path: path.display().to_string(), reason: format!("not a dataset index: {e}") })?;
-        if index.format != FORMAT || index.version != VERSION {
-            return Err(DataError::File { path: path.display().to_string(), reason: format!("format {} v{}, expected {FORMAT} v{VERSION}", index.format, index.version) });
+        if index.format != FORMAT || !(OLDEST_READABLE..=VERSION).contains(&index.version) {
+            return Err(DataError::File { path: path.display().to_string(), reason: format!("format {} v{}, expected {FORMAT} v{OLDEST_READABLE} to v{VERSION}", index.format, index.version) });
         }
         Ok(index)
     }
@@ -145,7 +148,10 @@ fn record(env: &mut PourEnv, seed: u64, noise: f64, mut camera: Option<(&mut Ren
         rec.rewards.push(step.reward);
         rec.states.extend_from_slice(&env.state().physics);
         keep_frame(env, rec.actions.len(), &mut rec.frames)?;
-        if step.done {
+        // The demonstration ends when the expert is back (as a teleoperator stops recording),
+        // not at the horizon: otherwise most of a partial pour's steps are the idle wait at
+        // the carry pose, the same pose the expert tilts from, and BC learns to stay there.
+        if step.done || expert.finished() {
             break;
         }
     }
@@ -191,6 +197,13 @@ pub fn collect(dir: &Path, config: &CollectConfig, mut progress: impl FnMut(&Dat
     std::fs::create_dir_all(dir).map_err(|e| DataError::File { path: dir.display().to_string(), reason: e.to_string() })?;
     let mut index = if dir.join("dataset.json").exists() {
         let found = DatasetIndex::load(dir)?;
+        if found.version != VERSION {
+            return Err(DataError::Invalid(format!(
+                "{} holds a v{} collection, whose demonstrations run on to the horizon; this asolv ends them with the expert's plan (v{VERSION}): use another folder",
+                dir.display(),
+                found.version
+            )));
+        }
         if found.config != *config {
             return Err(DataError::Invalid(format!(
                 "{} holds a collection with other settings ({:?}); use another folder",

@@ -26,6 +26,9 @@ fn collects_counts_deterministically_and_resumes_to_the_same_dataset() {
     let full = collect(&a, &config(), |_, _, _| {}).unwrap().index;
     assert_eq!((full.successes(), full.failures()), (2, 1));
     assert!(full.episodes.iter().all(|e| e.success == (e.final_reward > 0.0)));
+    // Each demonstration ends with the expert's plan, or earlier when all 12 spheres are in.
+    let plan: usize = asolv_sim::expert::ExpertConfig::default().phases.iter().sum();
+    assert!(full.episodes.iter().all(|e| if e.final_reward == 100.0 { e.length <= plan } else { e.length == plan }), "{:?}", full.episodes.iter().map(|e| (e.length, e.final_reward)).collect::<Vec<_>>());
 
     // A kill after the first kept episode: its folder and the index as they were then, plus
     // the next kept episode's folder written but not yet indexed.
@@ -47,6 +50,12 @@ fn collects_counts_deterministically_and_resumes_to_the_same_dataset() {
     assert_eq!(collect(&a, &config(), |_, _, _| {}).unwrap().tried, 0);
     let other = CollectConfig { seed: 1, ..config() };
     assert!(collect(&a, &other, |_, _, _| {}).is_err());
+    // A v2 dataset (demonstrations to the horizon) is still read, but not continued.
+    let old = DatasetIndex { version: 2, ..full.clone() };
+    std::fs::write(a.join("dataset.json"), serde_json::to_string(&old).unwrap()).unwrap();
+    assert_eq!(DatasetIndex::load(&a).unwrap(), old);
+    let err = collect(&a, &config(), |_, _, _| {}).err().expect("a v2 collection is not continued").to_string();
+    assert!(err.contains("v2 collection"), "{err}");
 }
 
 #[test]

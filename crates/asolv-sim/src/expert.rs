@@ -107,6 +107,11 @@ impl Expert {
         self.targets.len()
     }
 
+    /// Whether every planned target has been sent (the cup is back at the carry pose).
+    pub fn finished(&self) -> bool {
+        self.t >= self.targets.len()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.targets.is_empty()
     }
