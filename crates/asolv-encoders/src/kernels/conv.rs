@@ -67,7 +67,7 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
         let rhs = if direct {
             image
         } else {
-            cols = im2col(image, [c_in, h, w], g, [ho, wo]);
+            cols = im2col(image, [c_in, h, w], g, [ho, wo], b == 1);
             &cols
         };
         // SAFETY: out (c_out, plane), ws (c_out, k) and rhs (k, plane), all row-major and of
@@ -87,34 +87,41 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
 }
 
 /// One image (C, H, W) -> its (C k k, H' W') patch matrix, rows ordered (channel, ky, kx) as
-/// the weight's columns are; zeros where a patch overlaps the padding. Every value is written
-/// once: the copies of each output row's valid span, and the zeros around it.
-fn im2col(image: &[f32], [c, h, w]: [usize; 3], g: ConvGeometry, [ho, wo]: [usize; 2]) -> Vec<f32> {
-    let (k, s, p) = (g.kernel, g.stride, g.padding);
-    let mut cols = Vec::with_capacity(c * k * k * ho * wo);
-    for r in 0..c * k * k {
-        let (ch, ky, kx) = (r / (k * k), r / k % k, r % k);
-        let plane = &image[ch * h * w..(ch + 1) * h * w];
-        // Output columns whose input column ox s + kx - p lies inside the image.
-        let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
-        let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
-        for oy in 0..ho {
-            let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
-                cols.extend(std::iter::repeat_n(0.0, wo));
-                continue;
-            };
-            let src = &plane[iy * w..(iy + 1) * w];
-            cols.extend(std::iter::repeat_n(0.0, lo));
-            let first = lo * s + kx - p;
-            if s == 1 {
-                cols.extend_from_slice(&src[first..first + hi - lo]);
-            } else {
-                cols.extend(src[first..].iter().step_by(s).take(hi - lo));
-            }
-            cols.extend(std::iter::repeat_n(0.0, wo - hi));
-        }
+/// the weight's columns are; zeros where a patch overlaps the padding. Rows are filled in
+/// parallel when `parallel` (a batch of one image; otherwise the images are the parallel jobs).
+fn im2col(image: &[f32], dims: [usize; 3], g: ConvGeometry, out: [usize; 2], parallel: bool) -> Vec<f32> {
+    let [c, _, _] = dims;
+    let k = g.kernel;
+    let mut cols = vec![0.0f32; c * k * k * out[0] * out[1]];
+    let fill = |(r, row): (usize, &mut [f32])| im2col_row(image, dims, g, out, r, row);
+    if parallel {
+        cols.par_chunks_mut(out[0] * out[1]).enumerate().for_each(fill);
+    } else {
+        cols.chunks_mut(out[0] * out[1]).enumerate().for_each(fill);
     }
     cols
+}
+
+/// Row `r` = (channel, ky, kx) of the patch matrix: for each output position, the input value
+/// under kernel tap (ky, kx), or 0 in the padding (`row` starts zeroed).
+fn im2col_row(image: &[f32], [_, h, w]: [usize; 3], g: ConvGeometry, [ho, wo]: [usize; 2], r: usize, row: &mut [f32]) {
+    let (k, s, p) = (g.kernel, g.stride, g.padding);
+    let (ch, ky, kx) = (r / (k * k), r / k % k, r % k);
+    let plane = &image[ch * h * w..(ch + 1) * h * w];
+    // Output columns whose input column ox s + kx - p lies inside the image.
+    let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
+    let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
+    for (oy, dst) in row.chunks_exact_mut(wo).enumerate().take(ho) {
+        let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else { continue };
+        let src = &plane[iy * w..(iy + 1) * w];
+        let first = lo * s + kx - p;
+        let dst = &mut dst[lo..hi];
+        if s == 1 {
+            dst.copy_from_slice(&src[first..first + dst.len()]);
+        } else {
+            dst.iter_mut().zip(src[first..].iter().step_by(s)).for_each(|(d, &v)| *d = v);
+        }
+    }
 }
 
 /// `relu(x + residual)`, a residual block's end, in one pass into `x`'s buffer where nothing
