@@ -141,7 +141,7 @@ fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
 
 /// An f32 tensor outside any autodiff graph, as the flex tensor holding it, and whether it
 /// lives on an autodiff device; otherwise the tensor back, for burn's ops.
-fn untracked_flex<const D: usize>(x: Tensor<D>) -> Result<(FlexTensor, bool), Tensor<D>> {
+pub(crate) fn untracked_flex<const D: usize>(x: Tensor<D>) -> Result<(FlexTensor, bool), Tensor<D>> {
     if x.dtype() != DType::F32 || x.is_tracked() {
         return Err(x);
     }

@@ -9,11 +9,11 @@
 //! burn's `Adam`.
 
 use burn::optim::{Adam, AdamConfig, AdamState, AdaptiveMomentumState, LearningRate, ModuleOptimizer, Optimizer};
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::kernels::{contiguous_f32, dispatch_simd, x_from};
+use crate::kernels::{contiguous_f32, dispatch_simd, untracked_flex, x_from};
 
 /// PyTorch's Adam defaults (betas 0.9 and 0.999, no weight decay) with its eps, 1e-8: how
 /// asolv trains every model.
@@ -55,13 +55,9 @@ fn adam_slice(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], s: StepSca
 /// A plain (not autodiff) f32 tensor as its contiguous flex buffer of `n` values; otherwise
 /// the tensor back.
 fn flex_buffer<const D: usize>(t: Tensor<D>, n: usize) -> Result<FlexTensor, Tensor<D>> {
-    if t.dtype() != DType::F32 || t.is_autodiff() {
-        return Err(t);
-    }
-    // On success `t` is dropped here, so the buffer is the flex tensor's alone again.
-    match t.clone().try_into_primitive::<Flex>() {
-        Ok(f) if contiguous_f32(&f, n).is_some() => Ok(f),
-        _ => Err(t),
+    match untracked_flex(t)? {
+        (f, false) if contiguous_f32(&f, n).is_some() => Ok(f),
+        (f, autodiff) => Err(x_from(f, autodiff)),
     }
 }
 
