@@ -277,6 +277,19 @@ pub(crate) unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_str
     }
 }
 
+/// A fresh buffer of `len` values, written by `fill` through its pointer: [`matmul`] writes
+/// every value of its dst (the bias first, or gemm without reading dst), so the buffer is not
+/// zeroed first, a pass over the output saved.
+///
+/// SAFETY: `fill` must write all `len` values.
+pub(crate) unsafe fn written_by(len: usize, fill: impl FnOnce(*mut f32)) -> Vec<f32> {
+    let mut out = Vec::with_capacity(len);
+    fill(out.as_mut_ptr());
+    // SAFETY: the caller's contract: all `len` values are written.
+    unsafe { out.set_len(len) };
+    out
+}
+
 /// dst = lhs rhs (+= with `accumulate`) on the gemm crate.
 #[allow(clippy::too_many_arguments)]
 unsafe fn fma_matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, accumulate: bool, lhs: Strided, rhs: Strided, parallel: bool) {
@@ -288,7 +301,7 @@ unsafe fn fma_matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: us
 }
 
 /// x (..., in) -> x W + b (..., out) for a burn `Linear` (weight stored (in, out)): one
-/// [`matmul`] into a fresh f32 buffer.
+/// [`matmul`] into a fresh f32 buffer, never zeroed.
 pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     let mut shape = x.dims();
     let [d_in, d_out] = layer.weight.dims();
@@ -306,12 +319,11 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     };
     let bias = b.flatten().map_or(Bias::None, Bias::Columns);
     let rows = xs.len() / d_in;
-    let mut out = vec![0.0f32; rows * d_out];
     let x_view = Strided { ptr: xs.as_ptr(), row_stride: d_in as isize, col_stride: 1 };
     let w_view = Strided { ptr: w.as_ptr(), row_stride: d_out as isize, col_stride: 1 };
-    // SAFETY: (rows, d_in), (d_in, d_out) and (rows, d_out) row-major slices of exactly those
-    // lengths.
-    unsafe { matmul(rows, d_out, d_in, out.as_mut_ptr(), d_out, bias, x_view, w_view, true) };
+    // SAFETY: (rows, d_in) and (d_in, d_out) row-major slices of exactly those lengths, into a
+    // (rows, d_out) buffer that matmul writes in full.
+    let out = unsafe { written_by(rows * d_out, |dst| matmul(rows, d_out, d_in, dst, d_out, bias, x_view, w_view, true)) };
     shape[D - 1] = d_out;
     to_tensor(out, shape, autodiff)
 }

@@ -54,10 +54,11 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     assert_eq!((w_in, kh, kw), (c_in, g.kernel, g.kernel), "weight {:?} for {c_in} channels and kernel {}", weight.dims(), g.kernel);
     let (ho, wo) = (g.out(h), g.out(w));
     let plane = ho * wo;
-    let mut out = vec![0.0f32; b * c_out * plane];
     let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
-    // One image per job; a single image gets both cores inside its gemm instead.
-    out.par_chunks_mut(c_out * plane).enumerate().for_each(|(i, out)| {
+    let mut out: Vec<f32> = Vec::with_capacity(b * c_out * plane);
+    // One image per job; a single image gets both cores inside its gemm instead. Each job's
+    // matmul writes all of its image's values (the bias first), so nothing is zeroed.
+    out.spare_capacity_mut()[..b * c_out * plane].par_chunks_mut(c_out * plane).enumerate().for_each(|(i, out)| {
         let image = &xs[i * c_in * h * w..(i + 1) * c_in * h * w];
         let cols;
         let rhs = if direct {
@@ -70,11 +71,15 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
         // exactly those lengths.
         let w_view = Strided { ptr: ws.as_ptr(), row_stride: k as isize, col_stride: 1 };
         let cols_view = Strided { ptr: rhs.as_ptr(), row_stride: plane as isize, col_stride: 1 };
-        unsafe { matmul(c_out, plane, k, out.as_mut_ptr(), plane, Bias::Rows(bs), w_view, cols_view, b == 1) };
+        unsafe { matmul(c_out, plane, k, out.as_mut_ptr().cast(), plane, Bias::Rows(bs), w_view, cols_view, b == 1) };
         if relu {
+            // SAFETY: the matmul has written every value of this image.
+            let out = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<f32>(), out.len()) };
             out.iter_mut().for_each(|v| *v = v.max(0.0));
         }
     });
+    // SAFETY: every image's values were written above.
+    unsafe { out.set_len(b * c_out * plane) };
     to_tensor(out, [b, c_out, ho, wo], autodiff)
 }
 
