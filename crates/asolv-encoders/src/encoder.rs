@@ -12,8 +12,9 @@ use crate::EncoderError;
 use crate::dinov2::{DinoV2, DinoV2Config, from_hf_names};
 use crate::head::{HeadConfig, what_where};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, to_tensor};
-use crate::slots::SlotConfig;
+use crate::slots::merger::merge_weights;
 use crate::slots::solv::Solv;
+use crate::slots::{Segmentation, SlotConfig};
 use crate::weights::ParamLoader;
 
 /// What a frame encoder offers; every encoder (A-SOLV, baselines) implements it.
@@ -173,10 +174,12 @@ impl AsolvEncoder {
         self.run(images, false).map(|(out, _)| out)
     }
 
-    /// [`Self::forward`] plus the segmentation into the K merged slots: SOLV's decoder masks
-    /// ([`Solv::segment_frames`]), (B, K, N), per token weights over the K slots summing to 1.
-    /// SOLV evaluates segmentation so (argmax over slots); the spatial attention of the masks
-    /// is normalised over tokens, which favours small slots.
+    /// [`Self::forward`] plus the segmentation into the K merged slots, (B, K, N), per token
+    /// weights over the K slots summing to 1 (less a background layer's share, if the decoder
+    /// has one): SOLV's decoder masks ([`Solv::segment_frames`]), as SOLV evaluates
+    /// segmentation (argmax over slots), or the spatial binder's assignment where the model
+    /// says so ([`Segmentation::Binder`]). The spatial attention of `masks` is normalised over
+    /// tokens, which favours small slots.
     pub fn segment(&self, frames: &[RgbImage]) -> Result<(AsolvOutput, Tensor<3>), EncoderError> {
         let (out, segments) = self.run(self.preprocess(frames)?, true)?;
         Ok((out, segments.expect("segments were asked for")))
@@ -199,7 +202,11 @@ impl AsolvEncoder {
         if !out.representation.clone().is_finite().all().into_scalar::<bool>() {
             return Err(EncoderError::NonFinite("the representation".into()));
         }
-        let segments = segment.then(|| self.solv.segment_frames(s.slots, s.attn, &out.labels, out.masks.dims()[1]));
+        let k = out.masks.dims()[1];
+        let segments = segment.then(|| match self.config.slots.segmentation {
+            Segmentation::Decoder => self.solv.segment_frames(s.slots, s.attn, &out.labels, k),
+            Segmentation::Binder => merge_weights(s.assign, &out.labels, k, &self.device),
+        });
         Ok((AsolvOutput { representation: out.representation, masks: out.masks }, segments))
     }
 
@@ -262,5 +269,31 @@ impl AsolvConfig {
             None
         };
         problem.map_or(Ok(()), |p| Err(EncoderError::Config(p)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_binder_segmentation_is_the_binders_assignment_merged_and_leaves_the_encoding_alone() {
+        let device = Device::flex();
+        let backbone = DinoV2Config { embed_dim: 32, depth: 1, num_heads: 2, patch_size: 8, pos_grid: 4, ..DinoV2Config::vit_s14() };
+        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Binder };
+        let config = AsolvConfig { backbone, slots, head: HeadConfig { k: 3, ..Default::default() } };
+        let binder = AsolvEncoder::random(config, 1, &device).unwrap();
+        let decoder = AsolvEncoder::random(AsolvConfig { slots: SlotConfig { segmentation: Segmentation::Decoder, ..slots }, ..config }, 1, &device).unwrap();
+        let frames: Vec<RgbImage> = (0..2).map(|i| RgbImage::from_fn(32, 24, |x, y| image::Rgb([(x * 8) as u8, (y * 10 + i * 90) as u8, ((x + y) * 5) as u8]))).collect();
+        let (out_b, seg_b) = binder.segment(&frames).unwrap();
+        let (out_d, seg_d) = decoder.segment(&frames).unwrap();
+        let (rb, rd) = (read_floats(out_b.representation).unwrap(), read_floats(out_d.representation).unwrap());
+        assert_eq!(rb, rd, "where masks are read does not change the representation");
+        assert_eq!(seg_b.dims(), [2, 3, 12]);
+        // The binder's assignment sums to 1 over the slots, so its merged form does over K.
+        let off = (seg_b.clone().sum_dim(1) - 1.0).abs().max().into_scalar::<f32>();
+        assert!(off < 1e-5, "{off}");
+        let diff = (seg_b - seg_d).abs().max().into_scalar::<f32>();
+        assert!(diff > 1e-3, "the two segmentations are different masks");
     }
 }

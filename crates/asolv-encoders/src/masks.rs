@@ -1,5 +1,8 @@
 //! Slot masks made visible: each pixel coloured by the slot whose (bilinearly upsampled) mask
-//! is largest there, blended over the frame, with slot borders drawn dark.
+//! is largest there, blended over the frame, with slot borders drawn dark. Where the decoder
+//! has a background layer, the weight the slots leave (1 less their sum) is the background's:
+//! pixels where it is at least half (the slots together cover less than half of the layer
+//! behind them) are background, left untinted.
 
 use image::{Rgb, RgbImage};
 
@@ -15,8 +18,10 @@ pub const PALETTE: [[u8; 3]; 8] = [
     [240, 50, 230],
 ];
 
-/// Slot index per pixel of a `width` x `height` image from masks over a (rows, cols) token grid.
-/// masks: K * rows * cols floats, slot-major.
+/// Slot index per pixel of a `width` x `height` image from masks over a (rows, cols) token grid,
+/// or K where what the slots leave (1 less their sum: the decoder's background layer) is at
+/// least half. masks: K * rows * cols floats, slot-major. Without a background layer the masks
+/// sum to 1 and no pixel gets K.
 pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), width: u32, height: u32) -> Vec<u8> {
     let (rows, cols) = grid;
     let sample = |slot: usize, y: f32, x: f32| {
@@ -32,10 +37,10 @@ pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), width: u32, 
     let mut out = Vec::with_capacity((width * height) as usize);
     for y in 0..height {
         for x in 0..width {
-            let best = (0..k)
-                .map(|s| (s, sample(s, y as f32, x as f32)))
-                .fold((0, f32::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-            out.push(best.0 as u8);
+            let weights: Vec<f32> = (0..k).map(|s| sample(s, y as f32, x as f32)).collect();
+            let best = weights.iter().enumerate().fold((0, f32::NEG_INFINITY), |a, (s, &w)| if w > a.1 { (s, w) } else { a });
+            let background = 1.0 - weights.iter().sum::<f32>();
+            out.push(if background >= 0.5 { k as u8 } else { best.0 as u8 });
         }
     }
     out
@@ -53,6 +58,8 @@ pub fn overlay(frame: &RgbImage, masks: &[f32], k: usize, grid: (usize, usize)) 
         let c = PALETTE[l as usize % PALETTE.len()];
         *px = if border {
             Rgb([0, 0, 0])
+        } else if l as usize == k {
+            *px
         } else {
             Rgb(std::array::from_fn(|j| ((px.0[j] as u16 + c[j] as u16) / 2) as u8))
         };
@@ -75,5 +82,15 @@ mod tests {
         assert_eq!(o.get_pixel(0, 0).0, [115, 12, 37]);
         assert_eq!(o.get_pixel(1, 0).0, [0, 0, 0]); // border between the two regions
         assert_eq!(o.get_pixel(3, 0).0, [30, 90, 37]);
+    }
+
+    #[test]
+    fn what_the_slots_leave_is_the_background_where_it_is_half_or_more() {
+        // Four tokens; the slots leave 0.7, 0.6, 0.3 and 0.4 of them to a background layer.
+        let masks = [0.2, 0.1, 0.6, 0.1, 0.1, 0.3, 0.1, 0.5];
+        assert_eq!(assign_pixels(&masks, 2, (1, 4), 4, 1), vec![2, 2, 0, 1]);
+        let frame = RgbImage::from_pixel(4, 1, Rgb([10, 20, 30]));
+        let o = overlay(&frame, &masks, 2, (1, 4));
+        assert_eq!(o.get_pixel(0, 0).0, [10, 20, 30], "the background is not tinted");
     }
 }

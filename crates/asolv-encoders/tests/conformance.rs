@@ -145,6 +145,7 @@ fn solv_forward_matches_reference_from_solv_checkpoint() {
             host_int::<2>(&fx, "input.token_indices", &device),
             present,
             &mode,
+            None,
         );
         let r = |n: &str| fx.get(&format!("output.{n}")).unwrap_or_else(|| panic!("fixture lacks output.{n}"));
         let name = |n: &str| format!("{label}:{n}");
@@ -181,6 +182,8 @@ fn asolv_head_matches_reference_labels_and_representations() {
             context_frames: 0,
             decoder_hidden: 1024,
             target_dim: features.shape[2],
+            background_layer: false,
+            segmentation: Default::default(),
         };
         let weights = fx.sub("weights.s_bind.");
         let mut l = ParamLoader::from_dict(&weights, &device);

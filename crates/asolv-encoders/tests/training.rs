@@ -27,6 +27,8 @@ fn tiny(target: Target) -> TrainConfig {
         context_frames: 1,
         decoder_hidden: 8,
         target_dim: target.dim(2, 16),
+        background_layer: false,
+        segmentation: Default::default(),
     };
     TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
 }
@@ -54,6 +56,11 @@ fn videos() -> InMemoryVideos {
             .collect()
     };
     InMemoryVideos { videos: vec![video([220, 30, 30], 1), video([30, 30, 220], 2)], depths: vec![depths(1), depths(2)], background: Some(RgbImage::from_pixel(12, 8, Rgb([120, 120, 120]))), label: "squares".into() }
+}
+
+/// The decoder's background layer and the motion-mask loss on.
+fn with_motion_masks(config: TrainConfig) -> TrainConfig {
+    TrainConfig { slots: SlotConfig { background_layer: true, ..config.slots }, motion_mask_weight: 0.5, ..config }
 }
 
 fn loss_of(config: &TrainConfig, backbone: &StateDict, slots: &StateDict, batch: &Batch) -> f64 {
@@ -98,7 +105,9 @@ fn perturbed(dict: &StateDict, name: &str, direction: &[f32], delta: f32) -> Sta
 #[test]
 fn every_trainable_gradient_matches_finite_differences() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let config = tiny(Target::PixelPatches);
+    // With the decoder's background layer, the motion-mask loss and the clustering loss, so
+    // that they are checked too.
+    let config = TrainConfig { cluster_weight: 0.5, ..with_motion_masks(tiny(Target::PixelPatches)) };
     let source = videos();
     let mut batch = Batch::draw(&source, &config, 0).unwrap();
     // The merger's cluster labels are piecewise constant; the gradient is checked without it.
@@ -110,6 +119,7 @@ fn every_trainable_gradient_matches_finite_differences() {
     let grads = GradientsParams::from_grads(built.loss(&config, &batch).backward(), &built.model);
     let (backbone, slots) = built.state_dicts();
     let (b_records, s_records) = built.records();
+    assert!(s_records.iter().any(|r| r.name == "dec.background_logit"));
     let (mut checked, mut strong) = (0, 0);
     for (r, dict, is_backbone) in b_records.iter().map(|r| (r, &backbone, true)).chain(s_records.iter().map(|r| (r, &slots, false))) {
         let g = grad_in_file_layout(&grads, r);
@@ -126,7 +136,8 @@ fn every_trainable_gradient_matches_finite_differences() {
             HostData::I64(_) => unreachable!(),
         };
         let rms = (values.iter().map(|x| x * x).sum::<f32>() / values.len() as f32).sqrt();
-        let eps = 1e-2 * rms.clamp(0.1, 1.0);
+        // (3e-3 rather than 1e-2: the clustering and mask terms curve sharply in the spreads.)
+        let eps = 3e-3 * rms.clamp(0.1, 1.0);
         let resolution = 1e-7 / eps as f64;
         // Along the gradient itself (the slope there is |g|) and along the largest entry alone.
         let norm = g.iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -258,12 +269,47 @@ fn the_foreground_target_is_the_frame_minus_its_background() {
 }
 
 #[test]
-fn impossible_slot_counts_clips_and_warm_ups_are_configuration_errors() {
+fn motion_masks_are_the_pixels_that_differ_from_the_background() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let config = with_motion_masks(tiny(Target::PixelPatches));
+    let batch = Batch::draw(&videos(), &config, 0).unwrap();
+    let n = config.slots.tokens();
+    assert_eq!(batch.moving.len(), config.batch_size * n);
+    for (i, shares) in batch.moving.chunks(n).enumerate() {
+        // Each middle frame's square covers 16 pixels, 4 per token of 2x2 pixels: whole tokens
+        // or halves of them, as its column falls; everything else is the background.
+        let pixels: f32 = shares.iter().sum::<f32>() * 4.0;
+        assert!((pixels - 16.0).abs() < 1e-4, "sample {i}: {pixels} moving pixels");
+        assert!(shares.iter().all(|&s| [0.0, 0.5, 1.0].iter().any(|v| (s - v).abs() < 1e-6)), "{shares:?}");
+    }
+    let built = Built::new(&config, &ModelInit::default(), &Device::flex()).unwrap();
+    let with = built.loss(&config, &batch).into_scalar::<f32>();
+    let without = built.loss(&TrainConfig { motion_mask_weight: 0.0, ..config.clone() }, &batch).into_scalar::<f32>();
+    // A fresh model leaves about 1 / (S + 1) to the background everywhere: the cross-entropy
+    // is large where the square is not.
+    assert!(with - without > 0.1, "motion-mask term {}", with - without);
+}
+
+#[test]
+fn impossible_slot_counts_clips_warm_ups_and_background_layers_are_configuration_errors() {
     let base = tiny(Target::PixelPatches);
     let no_slots = TrainConfig { slots: SlotConfig { num_slots: 0, ..base.slots }, ..base.clone() };
     let no_clip = TrainConfig { grad_clip: 0.0, ..base.clone() };
     let all_warm_up = TrainConfig { warmup_fraction: 1.0, ..base.clone() };
-    for (config, expected) in [(no_slots, "at least one slot"), (no_clip, "gradient clip"), (all_warm_up, "warm-up fraction")] {
+    let foreground = tiny(Target::ForegroundPatches);
+    let layer_on_foreground = TrainConfig { slots: SlotConfig { background_layer: true, ..foreground.slots }, ..foreground };
+    let masks_without_layer = TrainConfig { motion_mask_weight: 0.5, ..base.clone() };
+    let negative_masks = TrainConfig { motion_mask_weight: -1.0, ..with_motion_masks(base.clone()) };
+    let negative_clusters = TrainConfig { cluster_weight: -1.0, ..base.clone() };
+    for (config, expected) in [
+        (no_slots, "at least one slot"),
+        (no_clip, "gradient clip"),
+        (all_warm_up, "warm-up fraction"),
+        (layer_on_foreground, "needs the pixel_patches target"),
+        (masks_without_layer, "only with the decoder's background layer"),
+        (negative_masks, "must be at least 0"),
+        (negative_clusters, "clustering weight"),
+    ] {
         let err = Built::new(&config, &ModelInit::default(), &Device::flex()).err().expect("refused").to_string();
         assert!(err.contains(expected), "{err}");
     }

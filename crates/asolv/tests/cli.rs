@@ -156,6 +156,41 @@ fn train_slots_renders_depth_and_the_background_for_the_targets_that_need_them()
 }
 
 #[test]
+fn train_slots_clusters_by_chromaticity_and_paints_a_background_on_request() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("c");
+    let o = asolv(&[
+        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "2",
+        "--patch-size", "4", "--cluster-weight", "1", "--background-layer", "--motion-mask-weight", "0.5", "--out", out.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let config = &report["config"];
+    assert_eq!((config["cluster_weight"].as_f64(), config["motion_mask_weight"].as_f64()), (Some(1.0), Some(0.5)));
+    assert_eq!(config["slots"]["segmentation"], "binder", "a clustered model segments by its binder");
+    assert_eq!(config["slots"]["background_layer"], true);
+    assert_eq!((config["slots"]["grid"].clone(), config["backbone"]["patch_size"].clone()), (serde_json::json!([24, 32]), serde_json::json!(4)));
+    assert!(report["final_loss"].as_f64().unwrap().is_finite());
+    // The files carry all of it: eval-seg reads the model back and segments with it.
+    let o = asolv(&[
+        "eval-seg", "--backbone-weights", out.join("backbone.safetensors").to_str().unwrap(), "--slot-weights",
+        out.join("slots.safetensors").to_str().unwrap(), "--frames", "1", "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let seg: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(seg["frames"], 1);
+
+    let bad = dir.path().join("bad");
+    for (extra, expected) in [(["--patch-size", "5"], "must divide"), (["--motion-mask-weight", "1"], "only with the decoder's background layer")] {
+        let mut args = vec!["train-slots", "--sim-episodes", "1", "--frame-step", "50", "--out", bad.to_str().unwrap()];
+        args.extend(extra);
+        let o = asolv(&args);
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains(expected), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+}
+
+#[test]
 fn encode_reports_undecodable_images_by_name() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("bad.jpg"), b"not a jpeg").unwrap();

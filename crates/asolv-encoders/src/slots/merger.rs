@@ -184,23 +184,32 @@ pub struct Merged {
 /// Applies per-sample cluster labels (values < `rows`): `rows` = S for SOLV, K for the head.
 /// slots: (B, S, D); attn: (B, S, N).
 pub fn merge(slots: Tensor<3>, attn: Tensor<3>, labels: &[Vec<usize>], rows: usize, device: &Device) -> Merged {
-    let [b, s, _] = slots.dims();
-    let mut assign = vec![0.0f32; b * rows * s];
-    let mut sizes = vec![0.0f32; b * rows];
-    let mut counts = Vec::with_capacity(b);
-    for (i, l) in labels.iter().enumerate() {
-        for (j, &c) in l.iter().enumerate() {
-            assign[(i * rows + c) * s + j] = 1.0;
-            sizes[i * rows + c] += 1.0;
-        }
-        counts.push((0..rows).filter(|&c| sizes[i * rows + c] > 0.0).count());
-    }
-    let assign = Tensor::<3>::from_data(TensorData::new(assign, [b, rows, s]), device);
-    let sizes = Tensor::<3>::from_data(TensorData::new(sizes, [b, rows, 1]), device);
-    let slots = assign.clone().matmul(slots) / (sizes + 1e-8);
-    let attn = assign.matmul(attn) + 1e-8;
+    let member = membership(labels, rows, slots.dims()[1], device);
+    let counts = labels.iter().map(|l| (0..rows).filter(|c| l.contains(c)).count()).collect();
+    let sizes = member.clone().sum_dim(2); // (B, rows, 1)
+    let slots = member.clone().matmul(slots) / (sizes + 1e-8);
+    let attn = member.matmul(attn) + 1e-8;
     let attn = attn.clone() / attn.sum_dim(2);
     Merged { slots, attn, counts }
+}
+
+/// (B, rows, S): 1 where slot j of sample i is in cluster `labels[i][j]`.
+fn membership(labels: &[Vec<usize>], rows: usize, s: usize, device: &Device) -> Tensor<3> {
+    let b = labels.len();
+    let mut member = vec![0.0f32; b * rows * s];
+    for (i, l) in labels.iter().enumerate() {
+        for (j, &c) in l.iter().enumerate() {
+            member[(i * rows + c) * s + j] = 1.0;
+        }
+    }
+    Tensor::<3>::from_data(TensorData::new(member, [b, rows, s]), device)
+}
+
+/// Per-token weights (B, S, N) of S slots summed into `rows` clusters by `labels` (each
+/// sample's cluster per slot): (B, rows, N). Weights that sum to 1 over the slots still do
+/// over the clusters.
+pub fn merge_weights(weights: Tensor<3>, labels: &[Vec<usize>], rows: usize, device: &Device) -> Tensor<3> {
+    membership(labels, rows, weights.dims()[1], device).matmul(weights)
 }
 
 /// Host copies of (B, S, D) slots, one Vec per slot, for clustering.

@@ -29,6 +29,26 @@ pub struct SlotConfig {
     /// DINOv2 features), 3 * patch^2 when trained from scratch on pixel patches (see
     /// [`crate::training::Target::dim`]).
     pub target_dim: usize,
+    /// Whether the decoder has a background layer behind the slots (asolv's from-scratch
+    /// default; not in SOLV): see [`decoder::Decoder::background_logit`].
+    #[serde(default)]
+    pub background_layer: bool,
+    /// Where the model's segmentation into slots is read (SOLV: the decoder's alpha masks).
+    #[serde(default)]
+    pub segmentation: Segmentation,
+}
+
+/// Which masks segment a frame into its (merged) slots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Segmentation {
+    /// The decoder's alpha masks, as SOLV evaluates segmentation.
+    #[default]
+    Decoder,
+    /// The spatial binder's assignment of tokens to slots (its attention's softmax over
+    /// slots): for models whose binder is trained to cluster tokens
+    /// ([`crate::training::TrainConfig::cluster_weight`]).
+    Binder,
 }
 
 impl SlotConfig {
@@ -43,6 +63,8 @@ impl SlotConfig {
             context_frames: 2,
             decoder_hidden: 1024,
             target_dim: 768,
+            background_layer: false,
+            segmentation: Segmentation::Decoder,
         }
     }
 
@@ -94,6 +116,8 @@ impl SlotConfig {
             context_frames: n("N", 2)?,
             decoder_hidden: 1024,
             target_dim: input_dim,
+            background_layer: false,
+            segmentation: Segmentation::Decoder,
         })
     }
 }
@@ -127,7 +151,7 @@ impl SlotConfig {
             return Err(format!("grid {grid:?} does not hold abs_grid's {grid_rows} positions"));
         }
         let [_, num_slots, slot_dim] = slots[..] else { return Err(format!("s_bind.slots has shape {slots:?}")) };
-        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim })
+        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim, background_layer: dict.get("dec.background_logit").is_some(), segmentation: Segmentation::Decoder })
     }
 }
 

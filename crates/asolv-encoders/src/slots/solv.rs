@@ -38,6 +38,8 @@ pub struct SolvOutput {
     pub spatial_slots: Tensor<3>,
     /// Middle frame's spatial attention: (B, S, N').
     pub spatial_attn_mid: Tensor<3>,
+    /// Middle frame's assignment of tokens to slots (softmax over slots): (B, S, N').
+    pub spatial_assign_mid: Tensor<3>,
     /// (B, S, D_slot)
     pub temporal_slot_mid: Tensor<3>,
     /// (B, S, D_slot), rows past `slot_nums[i]` zero.
@@ -86,13 +88,16 @@ impl Solv {
     }
 
     /// features: (B*F, N', D_in) backbone tokens of B windows of F frames, frame-major;
-    /// token_indices: (B*F, N') grid positions of those tokens; present: (B, F) real frames.
+    /// token_indices: (B*F, N') grid positions of those tokens; present: (B, F) real frames;
+    /// background: (1 or B, N, D_target) what the decoder's background layer paints, where the
+    /// model has one (None: zeros).
     pub fn forward(
         &self,
         features: Tensor<3>,
         token_indices: Tensor<2, Int>,
         present: Tensor<2, Bool>,
         merge_mode: &MergeMode,
+        background: Option<Tensor<3>>,
     ) -> SolvOutput {
         let device = features.device();
         let [bf, n_kept, _] = features.dims();
@@ -101,7 +106,9 @@ impl Solv {
         let s = self.num_slots;
 
         let spatial = self.s_bind.forward(features, Some(token_indices.clone()));
-        let spatial_attn_mid = spatial.attn.reshape([b, f, s, n_kept]).narrow(1, self.context, 1).reshape([b, s, n_kept]);
+        let middle = |t: Tensor<3>| t.reshape([b, f, s, n_kept]).narrow(1, self.context, 1).reshape([b, s, n_kept]);
+        let spatial_attn_mid = middle(spatial.attn);
+        let spatial_assign_mid = middle(spatial.assign);
         let temporal = self.t_bind.forward(spatial.slots.clone(), present);
 
         let (slots, attn, slot_nums) = match merge_mode {
@@ -125,8 +132,8 @@ impl Solv {
 
         // SOLV's get_rel_grid takes token_indices[i] for i < B (the first B frames, not each
         // window's middle frame); kept as is so trained weights see what they were trained on.
-        let (reconstruction, masks) = self.decode(slots.clone(), attn, Some(token_indices.narrow(0, 0, b)), &slot_nums);
-        SolvOutput { spatial_slots: spatial.slots, spatial_attn_mid, temporal_slot_mid: temporal, merged_slots: slots, slot_nums, reconstruction, masks }
+        let (reconstruction, masks) = self.decode(slots.clone(), attn, Some(token_indices.narrow(0, 0, b)), &slot_nums, background);
+        SolvOutput { spatial_slots: spatial.slots, spatial_attn_mid, spatial_assign_mid, temporal_slot_mid: temporal, merged_slots: slots, slot_nums, reconstruction, masks }
     }
 
     /// SOLV's segmentation of single frames into given clusters of their slots, as SOLV
@@ -134,7 +141,7 @@ impl Solv {
     /// video's ends), the clusters merged, the decoder. spatial_slots (B, S, D_slot) and
     /// spatial_attn (B, S, N) from the spatial binder over all N tokens; labels: each slot's
     /// cluster (< k). Returns the decoder's alpha masks (B, k, N): per token, weights over the
-    /// clusters summing to 1.
+    /// clusters summing to 1 (to 1 less the background layer's weight, where there is one).
     pub fn segment_frames(&self, spatial_slots: Tensor<3>, spatial_attn: Tensor<3>, labels: &[Vec<usize>], k: usize) -> Tensor<3> {
         let device = spatial_slots.device();
         let [b, s, d] = spatial_slots.dims();
@@ -145,13 +152,14 @@ impl Solv {
         let present = Tensor::<2, Bool>::from_data(TensorData::new(present, [b, 2 * c + 1]), &device);
         let temporal = self.t_bind.forward(window, present);
         let m = merge(temporal, spatial_attn, labels, k, &device);
-        self.decode(m.slots, m.attn, None, &m.counts).1
+        self.decode(m.slots, m.attn, None, &m.counts, None).1
     }
 
     /// The decoder on (B, S, D_slot) slots placed by their attention (B, S, N') over the kept
     /// tokens (`token_indices`, None = all N): the reconstruction (B, N, D_target) and the alpha
-    /// masks (B, S, N), normalised over each sample's first `slot_nums[i]` slots (zero past them).
-    fn decode(&self, slots: Tensor<3>, attn: Tensor<3>, token_indices: Option<Tensor<2, Int>>, slot_nums: &[usize]) -> (Tensor<3>, Tensor<3>) {
+    /// masks (B, S, N), normalised over each sample's first `slot_nums[i]` slots (zero past them)
+    /// and the background layer, if any, which paints `background` (1 or B, N, D_target).
+    fn decode(&self, slots: Tensor<3>, attn: Tensor<3>, token_indices: Option<Tensor<2, Int>>, slot_nums: &[usize], background: Option<Tensor<3>>) -> (Tensor<3>, Tensor<3>) {
         let device = slots.device();
         let [b, s, _] = slots.dims();
         let rel = self.relative_grid(attn, token_indices); // (B, S, N, D_slot)
@@ -172,9 +180,22 @@ impl Solv {
             }
         }
         let unused = Tensor::<4, Bool>::from_data(TensorData::new(unused, [b, s, 1, 1]), &device).expand([b, s, n, 1]);
-        let alpha = softmax(logits.mask_fill(unused, f32::NEG_INFINITY), 1);
-        let reconstruction = (channels * alpha.clone()).sum_dim(1).reshape([b, n, d_in]);
-        (reconstruction, alpha.reshape([b, s, n]))
+        let logits = logits.mask_fill(unused, f32::NEG_INFINITY);
+        let Some(background_logit) = &self.dec.background_logit else {
+            let alpha = softmax(logits, 1);
+            let reconstruction = (channels * alpha.clone()).sum_dim(1).reshape([b, n, d_in]);
+            return (reconstruction, alpha.reshape([b, s, n]));
+        };
+        // The background layer is one more alpha in the softmax, behind every slot.
+        let background_logit = background_logit.val().reshape([1, 1, n, 1]).expand([b, 1, n, 1]);
+        let alpha = softmax(Tensor::cat(vec![logits, background_logit], 1), 1); // (B, S + 1, N, 1)
+        let slot_alpha = alpha.clone().narrow(1, 0, s);
+        let mut reconstruction = (channels * slot_alpha.clone()).sum_dim(1).reshape([b, n, d_in]);
+        if let Some(painted) = background {
+            let background_alpha = alpha.narrow(1, s, 1).reshape([b, n, 1]);
+            reconstruction = reconstruction + background_alpha * painted.expand([b, n, d_in]);
+        }
+        (reconstruction, slot_alpha.reshape([b, s, n]))
     }
 
     /// SOLV's `get_rel_grid`: each slot's attention-weighted position and spread over the kept
@@ -202,7 +223,7 @@ mod tests {
     #[test]
     fn single_frame_segmentation_is_solvs_forward_on_a_window_without_neighbours() {
         let device = burn::tensor::Device::flex();
-        let c = SlotConfig { num_slots: 4, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 1, decoder_hidden: 16, target_dim: 8 };
+        let c = SlotConfig { num_slots: 4, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 1, decoder_hidden: 16, target_dim: 8, background_layer: false, segmentation: Default::default() };
         let model = Solv::load(&mut ParamLoader::random(3, &device), &c);
         let (b, n, f) = (2, c.tokens(), c.window());
         // Windows of 3 frames whose outer frames are missing (zero features, masked).
@@ -212,7 +233,7 @@ mod tests {
         let all: Vec<i64> = (0..b * f).flat_map(|_| 0..n as i64).collect();
         let indices = Tensor::<2, Int>::from_data(TensorData::new(all, [b * f, n]), &device);
         let present = Tensor::<2, Bool>::from_data(TensorData::new(vec![false, true, false, false, true, false], [b, f]), &device);
-        let full = model.forward(windows, indices, present, &MergeMode::Off);
+        let full = model.forward(windows, indices, present, &MergeMode::Off, None);
 
         let spatial = model.s_bind.forward(frames, None);
         let identity: Vec<Vec<usize>> = vec![(0..c.num_slots).collect(); b];
@@ -226,5 +247,53 @@ mod tests {
         assert_eq!(merged.dims(), [b, 2, n]);
         let off = (merged.sum_dim(1) - 1.0).abs().max().into_scalar::<f32>();
         assert!(off < 1e-5, "{off}");
+    }
+
+    #[test]
+    fn the_background_layer_competes_with_the_slots_and_paints_the_background() {
+        let device = burn::tensor::Device::flex();
+        let c = SlotConfig { num_slots: 3, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 16, target_dim: 6, background_layer: true, segmentation: Default::default() };
+        let mut l = ParamLoader::random(4, &device);
+        let dict = crate::weights::export_state_dict(&Solv::load(&mut l, &c), l.records());
+        assert_eq!(dict.get("dec.background_logit").map(|t| t.shape.clone()), Some(vec![1, c.tokens()]));
+        let with_logit = |v: f32| {
+            let mut d = dict.clone();
+            d.tensors.get_mut("dec.background_logit").unwrap().data = asolv_formats::HostData::F32(vec![v; c.tokens()]);
+            Solv::from_state_dict(&d, &c, &device).unwrap()
+        };
+        let (b, n) = (2, c.tokens());
+        let features = Tensor::<3>::random([b, n, c.input_dim], Distribution::Normal(0.0, 1.0), &device);
+        let all: Vec<i64> = (0..b).flat_map(|_| 0..n as i64).collect();
+        let indices = Tensor::<2, Int>::from_data(TensorData::new(all, [b, n]), &device);
+        let present = Tensor::<2, Bool>::from_data(TensorData::new(vec![true; b], [b, 1]), &device);
+        let painted = Tensor::<3>::random([1, n, c.target_dim], Distribution::Normal(0.0, 1.0), &device);
+        let run = |model: &Solv, background: Option<Tensor<3>>| model.forward(features.clone(), indices.clone(), present.clone(), &MergeMode::Off, background);
+        let max_abs = |t: Tensor<3>| t.abs().max().into_scalar::<f32>();
+
+        // A dominant background layer paints every token and leaves the slots no weight.
+        let out = run(&with_logit(40.0), Some(painted.clone()));
+        assert!(max_abs(out.reconstruction - painted.clone().expand([b, n, c.target_dim])) < 1e-5);
+        assert!(max_abs(out.masks) < 1e-6);
+
+        // A vanishing one is SOLV's decoder: the model without the layer, to the last digit.
+        let mut plain = dict.clone();
+        plain.tensors.remove("dec.background_logit");
+        let plain = Solv::from_state_dict(&plain, &SlotConfig { background_layer: false, ..c }, &device).unwrap();
+        let (a, z) = (run(&with_logit(-200.0), Some(painted.clone())), run(&plain, None));
+        assert!(max_abs(a.reconstruction - z.reconstruction) < 1e-6);
+        assert!(max_abs(a.masks - z.masks.clone()) < 1e-6);
+
+        // In between, the slots share what the background leaves them in SOLV's proportions,
+        // and what it paints is mixed in by its weight.
+        let even = with_logit(0.0);
+        let (with, without) = (run(&even, Some(painted.clone())), run(&even, None));
+        let slot_share = with.masks.clone().sum_dim(1); // (B, 1, N)
+        let (lo, hi) = (slot_share.clone().min().into_scalar::<f32>(), slot_share.clone().max().into_scalar::<f32>());
+        assert!(lo > 0.0 && hi < 1.0, "slots' share {lo}..{hi}");
+        let renormalised = with.masks.clone() / slot_share.clone();
+        assert!(max_abs(renormalised - z.masks) < 1e-5);
+        let background_share = (slot_share.neg() + 1.0).reshape([b, n, 1]);
+        let mixed = without.reconstruction + background_share * painted.expand([b, n, c.target_dim]);
+        assert!(max_abs(with.reconstruction - mixed) < 1e-5);
     }
 }

@@ -111,6 +111,9 @@ pub struct SpatialOutput {
     pub slots: Tensor<3>,
     /// Last pass's attention, normalised over tokens: (B, S, N').
     pub attn: Tensor<3>,
+    /// Last pass's assignment of each token to the slots, the attention's softmax over slots
+    /// before it is normalised over tokens: (B, S, N'), summing to 1 over S.
+    pub assign: Tensor<3>,
 }
 
 impl SpatialBinder {
@@ -212,7 +215,7 @@ impl SpatialBinder {
         let mut slots = self.slots.val().expand([b, s, d]);
         let mut s_p = self.s_p.val().expand([b, s, 1, 2]);
         let mut s_s = self.s_s.val().expand([b, s, 1, 2]);
-        let mut attn = None;
+        let mut last = None;
         for t in 0..=self.iters {
             let prev = slots.clone();
             slots = self.norm.forward(slots);
@@ -224,7 +227,8 @@ impl SpatialBinder {
             let q_in = q.clone().reshape([b * s, d]).matmul(w2_t.clone()).reshape([b, s, d]); // W_2 q
             let q_b = (q * b2.clone().unsqueeze::<3>()).sum_dim(2); // b_2 . q, (B, S, 1)
             let dots = (hk.matmul(q_in.unsqueeze_dim::<4>(3)).reshape([b, s, n]) + q_b) * (d as f32).powf(-0.5);
-            let a = softmax(dots, 1) + EPSILON;
+            let assign = softmax(dots, 1);
+            let a = assign.clone() + EPSILON;
             let a = a.clone() / a.sum_dim(2); // (B, S, N')
             let a4 = a.clone().unsqueeze_dim::<4>(2); // (B, S, 1, N')
             let updates = self.f2.forward(a4.clone().matmul(hv).reshape([b, s, d]));
@@ -233,9 +237,10 @@ impl SpatialBinder {
                 slots = self.gru.forward(updates, prev);
                 slots = self.mlp.forward(slots);
             }
-            attn = Some(a);
+            last = Some((a, assign));
         }
-        SpatialOutput { slots: self.final_layer.forward(slots), attn: attn.expect("at least one pass") }
+        let (attn, assign) = last.expect("at least one pass");
+        SpatialOutput { slots: self.final_layer.forward(slots), attn, assign }
     }
 }
 
@@ -247,7 +252,7 @@ mod tests {
     #[test]
     fn a_centred_start_places_every_slot_at_the_grid_centre_with_its_spread_untrained() {
         let device = burn::tensor::Device::flex();
-        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8 };
+        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default() };
         let binder = SpatialBinder::load(&mut ParamLoader::random(1, &device), &c).with_centred_start();
         let s_p: Vec<f32> = binder.s_p.val().try_into_vec_as::<f32>().unwrap();
         let s_s: Vec<f32> = binder.s_s.val().try_into_vec_as::<f32>().unwrap();

@@ -113,6 +113,23 @@ pub struct TrainConfig {
     pub token_keep: f64,
     /// The merger's cosine-distance cut (SOLV: 0.12).
     pub merge_distance: f64,
+    /// Weight of the motion-mask loss, with the decoder's background layer (0: none): the
+    /// binary cross-entropy between each token's share of slots (1 less the background's
+    /// alpha) and the share of its pixels that differ from the videos' median frame, as Bao et
+    /// al. (2022) supervise slot masks with motion segments. Without it the background layer
+    /// learns to explain every pixel and the slots none (the frame differs from the median on
+    /// a few percent of it).
+    #[serde(default)]
+    pub motion_mask_weight: f64,
+    /// Weight of the chromaticity clustering loss (0: none): soft k-means of the middle
+    /// frame's kept tokens by their pixels' chromaticity (colour without brightness) under the
+    /// spatial binder's assignment of tokens to slots, the centroids the assignment's weighted
+    /// means. Colour without shading tells apart the scene's objects (the grey robot, the
+    /// yellow container, the red cup) where brightness does not, so the binder is taught to
+    /// group tokens by object; such a model segments by that assignment
+    /// ([`crate::slots::Segmentation::Binder`]).
+    #[serde(default)]
+    pub cluster_weight: f64,
     pub seed: u64,
     pub checkpoint_every: usize,
 }
@@ -135,6 +152,8 @@ impl TrainConfig {
             grad_clip: 1.0,
             token_keep: 0.5,
             merge_distance: 0.12,
+            motion_mask_weight: 0.0,
+            cluster_weight: 0.0,
             seed: 0,
             checkpoint_every: 500,
         }
@@ -157,6 +176,8 @@ impl TrainConfig {
             context_frames: 0,
             decoder_hidden: 128,
             target_dim: 3 * 8 * 8,
+            background_layer: false,
+            segmentation: Default::default(),
         };
         TrainConfig {
             backbone,
@@ -169,6 +190,11 @@ impl TrainConfig {
             checkpoint_every: 100,
             ..Self::solv(100)
         }
+    }
+
+    /// Whether training needs the videos' background (their median frame).
+    pub fn needs_background(&self) -> bool {
+        self.target == Target::ForegroundPatches || self.slots.background_layer
     }
 
     pub fn steps(&self) -> usize {
@@ -196,6 +222,12 @@ impl TrainConfig {
             Some("the spatial binder needs at least one slot".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) {
             Some(format!("gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.grad_clip, self.warmup_fraction))
+        } else if s.background_layer && self.target != Target::PixelPatches {
+            Some(format!("the decoder's background layer paints the videos' median frame, so it needs the pixel_patches target, not {:?}", self.target))
+        } else if !(self.cluster_weight >= 0.0) {
+            Some(format!("clustering weight {} must be at least 0", self.cluster_weight))
+        } else if !(self.motion_mask_weight >= 0.0) || (self.motion_mask_weight > 0.0 && !s.background_layer) {
+            Some(format!("motion-mask weight {} must be at least 0, and above 0 only with the decoder's background layer", self.motion_mask_weight))
         } else if s.slot_dim % 8 != 0 {
             Some(format!("slot width {} is not divisible by the temporal binder's 8 heads", s.slot_dim))
         } else {
@@ -293,6 +325,7 @@ impl Built {
         let keep = Tensor::<2, Int>::from_data(TensorData::new(batch.keep.clone(), [b * f, n_keep]), device);
         let present = Tensor::<2, Bool>::from_data(TensorData::new(batch.present.clone(), [b, f]), device);
         let middle = images.clone().reshape([b, f, 3, h, w]).narrow(1, f / 2, 1).reshape([b, 3, h, w]);
+        let chroma = (config.cluster_weight > 0.0).then(|| chromaticity_patches(middle.clone(), config.backbone.patch_size));
         let target = match config.target {
             Target::BackboneFeatures => {
                 let t = self.model.backbone.tokens(middle, None);
@@ -313,8 +346,23 @@ impl Built {
         let tokens = self.model.backbone.tokens(images, Some(keep.clone()));
         let features = tokens.narrow(1, 1, n_keep);
         let mode = MergeMode::Threshold { distance: config.merge_distance, skip: batch.skip.clone() };
-        let out = self.model.solv.forward(features, keep, present, &mode);
-        reconstruction_loss(out.reconstruction, target)
+        let background = config.slots.background_layer.then(|| {
+            let image = Tensor::<4>::from_data(TensorData::new(batch.background.clone(), [1, 3, h, w]), device);
+            patchify(image, config.backbone.patch_size)
+        });
+        let kept_mid = keep.clone().reshape([b, f, n_keep]).narrow(1, f / 2, 1).reshape([b, n_keep]);
+        let out = self.model.solv.forward(features, keep, present, &mode, background);
+        let mut loss = reconstruction_loss(out.reconstruction, target);
+        if let Some(chroma) = chroma {
+            let d = chroma.dims()[2];
+            let kept = chroma.gather(1, kept_mid.unsqueeze_dim::<3>(2).expand([b, n_keep, d]));
+            loss = loss + clustering_loss(out.spatial_assign_mid, kept) * config.cluster_weight;
+        }
+        if config.motion_mask_weight > 0.0 {
+            let moving = Tensor::<2>::from_data(TensorData::new(batch.moving.clone(), [b, config.slots.tokens()]), device);
+            loss = loss + motion_mask_loss(out.masks, moving) * config.motion_mask_weight;
+        }
+        loss
     }
 }
 
@@ -333,8 +381,12 @@ pub struct Batch {
     /// (B, H, W) the middle frames' depth maps, each standardised, for a depth target; else
     /// empty.
     pub depth: Vec<f32>,
-    /// (3, H, W) the videos' normalised background, for the foreground target; else empty.
+    /// (3, H, W) the videos' normalised background, for the foreground target or the
+    /// decoder's background layer; else empty.
     pub background: Vec<f32>,
+    /// (B, N) per token of each middle frame, the share of its pixels that differ from the
+    /// background (for the motion-mask loss; else empty).
+    pub moving: Vec<f32>,
 }
 
 impl Batch {
@@ -380,19 +432,76 @@ impl Batch {
                 depth.extend(standardised(map));
             }
         }
-        let background = match (config.target, source.background()) {
-            (Target::ForegroundPatches, Some(image)) => normalised(image, size, IMAGENET_MEAN, IMAGENET_STD),
-            (Target::ForegroundPatches, None) => {
-                return Err(EncoderError::Config("the foreground target needs the videos' background (a fixed camera's median frame; simulator videos have one)".into()));
+        let background = match (config.needs_background(), source.background()) {
+            (true, Some(image)) => normalised(image, size, IMAGENET_MEAN, IMAGENET_STD),
+            (true, None) => {
+                return Err(EncoderError::Config("the foreground target and the background layer need the videos' background (a fixed camera's median frame; simulator videos have one)".into()));
             }
-            _ => Vec::new(),
+            (false, _) => Vec::new(),
         };
-        Ok(Batch { frames_per_window: windows[0].len(), pixels, keep, present, skip, depth, background })
+        let moving = if config.motion_mask_weight > 0.0 {
+            let (f, per_frame) = (windows[0].len(), 3 * size.0 * size.1);
+            let middle = |i: usize| &pixels[(i * f + config.slots.context_frames) * per_frame..][..per_frame];
+            (0..windows.len()).flat_map(|i| moving_share(middle(i), &background, size, config.backbone.patch_size)).collect()
+        } else {
+            Vec::new()
+        };
+        Ok(Batch { frames_per_window: windows[0].len(), pixels, keep, present, skip, depth, background, moving })
     }
 }
 
 fn yes() -> bool {
     true
+}
+
+/// ImageNet-normalised frames (B, 3, H, W) -> each pixel's chromaticity, its colour over its
+/// brightness scaled so that grey is (1, 1, 1), in patches of `p`: (B, N, 3 p^2).
+fn chromaticity_patches(frames: Tensor<4>, p: usize) -> Tensor<3> {
+    let device = frames.device();
+    let channel = |v: [f32; 3]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), &device);
+    let rgb = frames * channel(IMAGENET_STD) + channel(IMAGENET_MEAN);
+    // The small floor keeps black pixels (no colour to speak of) from dividing by zero.
+    let chroma = rgb.clone() * 3.0 / (rgb.sum_dim(1) + 1e-2);
+    patchify(chroma, p).detach()
+}
+
+/// Binary cross-entropy between each token's share of slots, from the decoder's alpha masks
+/// (B, S, N) next to a background layer, and the share of its pixels that move (B, N).
+fn motion_mask_loss(masks: Tensor<3>, moving: Tensor<2>) -> Tensor<1> {
+    let [b, _, n] = masks.dims();
+    let slot_share = masks.sum_dim(1).reshape([b, n]).clamp(1e-6, 1.0 - 1e-6);
+    (moving.clone() * slot_share.clone().log() + (moving.neg() + 1.0) * (slot_share.neg() + 1.0).log()).mean().neg()
+}
+
+/// Soft k-means cost of tokens' values (B, N', D) under an assignment to slots (B, S, N')
+/// that sums to 1 over slots: each slot's centroid is its assignment-weighted mean, each
+/// token's estimate its assignment-weighted mix of centroids; the mean squared error.
+pub fn clustering_loss(assign: Tensor<3>, values: Tensor<3>) -> Tensor<1> {
+    let centroids = assign.clone().matmul(values.clone()) / (assign.clone().sum_dim(2) + 1e-6); // (B, S, D)
+    let estimate = assign.swap_dims(1, 2).matmul(centroids); // (B, N', D)
+    (values - estimate).powi_scalar(2).mean()
+}
+
+/// A pixel moves when one of its colour channels is this far from the background's, in 0..1
+/// (10/255: above the renderer's noise-free shading, below any object's contrast).
+const MOVING_THRESHOLD: f32 = 10.0 / 255.0;
+
+/// Per token (patches of `p` pixels, row-major), the share of its pixels in `frame` that
+/// differ from `background`: both (3, H, W) ImageNet-normalised.
+fn moving_share(frame: &[f32], background: &[f32], (h, w): (usize, usize), p: usize) -> Vec<f32> {
+    let plane = h * w;
+    let (rows, cols) = (h / p, w / p);
+    let mut share = vec![0.0f32; rows * cols];
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let moved = (0..3).any(|c| (frame[c * plane + i] - background[c * plane + i]).abs() * IMAGENET_STD[c] > MOVING_THRESHOLD);
+            if moved {
+                share[(y / p) * cols + x / p] += 1.0 / (p * p) as f32;
+            }
+        }
+    }
+    share
 }
 
 /// Zero mean and unit variance over the map (a constant map becomes zeros): the target then
@@ -563,4 +672,42 @@ fn save_checkpoint(ckpt: &Path, built: &Built, optim: &ModuleOptimizer, progress
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tensor3(values: Vec<f32>, shape: [usize; 3]) -> Tensor<3> {
+        Tensor::<3>::from_data(TensorData::new(values, shape), &Device::flex())
+    }
+
+    #[test]
+    fn the_clustering_loss_is_the_soft_k_means_cost() {
+        // Four tokens with values 0, 0, 2, 4 (one feature) and two slots.
+        let values = tensor3(vec![0.0, 0.0, 2.0, 4.0], [1, 4, 1]);
+        let cost = |assign: Vec<f32>| clustering_loss(tensor3(assign, [1, 2, 4]), values.clone()).into_scalar::<f32>();
+        // Tokens {0, 1} and {2, 4}: centroids 0 and 3, squared errors 0, 0, 1, 1.
+        assert!((cost(vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]) - 0.5).abs() < 1e-5);
+        // One cluster of all: centroid 1.5, errors 2.25, 2.25, 0.25, 6.25.
+        assert!((cost(vec![1.0; 4].into_iter().chain([0.0; 4]).collect()) - 2.75).abs() < 1e-5);
+        // Half to each slot everywhere: both centroids 1.5, the same cost as one cluster.
+        assert!((cost(vec![0.5; 8]) - 2.75).abs() < 1e-5);
+        // Tokens {0, 1, 2} and {4}: centroids 2/3 and 4, errors 4/9, 4/9, 16/9, 0.
+        assert!((cost(vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]) - 2.0 / 3.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn chromaticity_is_colour_without_brightness() {
+        // A 1x2 image (patch 1): a dark and a bright pixel of the same orange, in 0..1.
+        let (dark, bright) = ([0.2f32, 0.1, 0.0], [0.8f32, 0.4, 0.0]);
+        let normalised: Vec<f32> = (0..3).flat_map(|c| [dark[c], bright[c]].map(|v| (v - IMAGENET_MEAN[c]) / IMAGENET_STD[c])).collect();
+        let frames = Tensor::<4>::from_data(TensorData::new(normalised, [1, 3, 1, 2]), &Device::flex());
+        let chroma: Vec<f32> = chromaticity_patches(frames, 1).try_into_vec_as::<f32>().unwrap();
+        // (B, N, 3): the two tokens' three channels sum to 3 (but for the small floor) and agree.
+        let (a, b) = (&chroma[0..3], &chroma[3..6]);
+        assert!((a.iter().sum::<f32>() - 3.0 * 0.3 / 0.31).abs() < 1e-3 && (b.iter().sum::<f32>() - 3.0 * 1.2 / 1.21).abs() < 1e-3);
+        assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 0.1), "{a:?} vs {b:?}");
+        assert!((b[0] - 2.0 * b[1]).abs() < 1e-3 && b[2].abs() < 1e-4);
+    }
 }

@@ -194,7 +194,7 @@ fn time_train_step(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result
     let mut optim: ModuleOptimizer = adam();
     let (seconds, ()) = time_runs(args, || {
         let solv = model.take().context("the model is returned by every step")?;
-        let out = solv.forward(features.clone(), indices.clone(), present.clone(), &mode);
+        let out = solv.forward(features.clone(), indices.clone(), present.clone(), &mode, None);
         let loss = reconstruction_loss(out.reconstruction, target.clone());
         let mut grads = GradientsParams::from_grads(loss.backward(), &solv);
         clip_global_norm(&solv, &mut grads, 1.0);

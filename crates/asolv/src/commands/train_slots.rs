@@ -9,6 +9,7 @@ use asolv_data::{DatasetIndex, Episode};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::from_hf_names;
 use asolv_encoders::preprocess::resize_plane;
+use asolv_encoders::slots::Segmentation;
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
 use asolv_encoders::training::{ModelInit, Target, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
@@ -55,6 +56,10 @@ pub struct TrainSlotsArgs {
     /// Transformer blocks of the from-scratch backbone (sim-default: 2; 0 = patch embedding only).
     #[arg(long)]
     pub backbone_depth: Option<usize>,
+    /// Patch size of the from-scratch backbone, at the preset's input size (sim-default: 8,
+    /// a 12 x 16 token grid at 96 x 128).
+    #[arg(long)]
+    pub patch_size: Option<usize>,
     /// What the decoder reconstructs (default: the preset's): pixel_patches,
     /// pixel_patches_and_depth or foreground_patches (simulator videos only), or
     /// backbone_features.
@@ -63,6 +68,19 @@ pub struct TrainSlotsArgs {
     /// Start every slot at the frame's centre instead of at learned positions (see the README).
     #[arg(long)]
     pub centred_slot_starts: bool,
+    /// Give the decoder a background layer behind the slots that paints the videos' median
+    /// frame (pixel_patches target; a fixed camera's videos): slots are left to what moves or
+    /// differs between videos.
+    #[arg(long)]
+    pub background_layer: bool,
+    /// Weight of the motion-mask loss (with --background-layer): slots must take the pixels
+    /// that differ from the median frame, the background the rest.
+    #[arg(long)]
+    pub motion_mask_weight: Option<f64>,
+    /// Weight of the chromaticity clustering loss on the spatial binder's assignment; the
+    /// trained model then segments by that assignment (see the README).
+    #[arg(long)]
+    pub cluster_weight: Option<f64>,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
@@ -105,7 +123,17 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         config.target = serde_json::from_value(serde_json::json!(target)).map_err(|_| anyhow::anyhow!("unknown target {target:?}: pixel_patches, pixel_patches_and_depth, foreground_patches or backbone_features"))?;
         config.slots.target_dim = config.target.dim(config.backbone.patch_size, config.backbone.embed_dim);
     }
-    let source = videos(args, config.input_size(), config.target)?;
+    if let Some(p) = args.patch_size {
+        let (h, w) = config.input_size();
+        if p == 0 || h % p != 0 || w % p != 0 || args.backbone_weights.is_some() {
+            bail!("--patch-size {p} must divide the {h}x{w} input, and applies to a backbone trained from scratch only");
+        }
+        config.backbone.patch_size = p;
+        config.slots.grid = (h / p, w / p);
+        config.slots.target_dim = config.target.dim(p, config.backbone.embed_dim);
+    }
+    config.slots.background_layer |= args.background_layer;
+    let source = videos(args, &config)?;
     let frames = source.total_frames();
     if args.preset == "solv" {
         config.steps_per_epoch = (frames / config.batch_size).max(1);
@@ -121,6 +149,11 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.grad_clip = args.grad_clip.unwrap_or(config.grad_clip);
     config.warmup_fraction = args.warmup_fraction.unwrap_or(config.warmup_fraction);
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
+    config.motion_mask_weight = args.motion_mask_weight.unwrap_or(config.motion_mask_weight);
+    config.cluster_weight = args.cluster_weight.unwrap_or(config.cluster_weight);
+    if config.cluster_weight > 0.0 {
+        config.slots.segmentation = Segmentation::Binder;
+    }
 
     let mut init = ModelInit::default();
     if let Some(path) = &args.backbone_weights {
@@ -179,31 +212,33 @@ fn smoothed(values: &[f32], window: usize) -> Vec<f64> {
     values.chunks(window).map(|c| c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64).collect()
 }
 
-fn videos(args: &TrainSlotsArgs, size: (usize, usize), target: Target) -> Result<Box<dyn VideoSource>> {
+fn videos(args: &TrainSlotsArgs, config: &TrainConfig) -> Result<Box<dyn VideoSource>> {
     if args.frame_step == 0 {
         bail!("--frame-step must be at least 1");
     }
     match (&args.videos, &args.dataset, args.sim_episodes) {
         (Some(dir), None, None) => Ok(Box::new(FrameFolders::open(dir)?)),
-        (None, Some(dir), None) => dataset_videos(dir, args.frame_step, size, target).map(|v| Box::new(v) as Box<dyn VideoSource>),
-        (None, None, Some(n)) => expert_videos(args, n, size, target).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        (None, Some(dir), None) => dataset_videos(dir, args.frame_step, config).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        (None, None, Some(n)) => expert_videos(args, n, config).map(|v| Box::new(v) as Box<dyn VideoSource>),
         _ => bail!("say what to train on: --videos DIR, --dataset DIR or --sim-episodes N"),
     }
 }
 
 /// Rendered videos, each frame resized once to the training size (so each step only
-/// normalises it), with its depth map or the videos' background where the target needs them.
+/// normalises it), with its depth map or the videos' background where training needs them.
 struct Recorder {
     renderer: Renderer,
     size: (usize, usize),
     target: Target,
+    needs_background: bool,
     videos: Vec<Vec<RgbImage>>,
     depths: Vec<Vec<Vec<f32>>>,
 }
 
 impl Recorder {
-    fn new(env: &PourEnv, size: (usize, usize), target: Target) -> Result<Self> {
-        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, target, videos: vec![], depths: vec![] })
+    fn new(env: &PourEnv, config: &TrainConfig) -> Result<Self> {
+        let (size, target, needs_background) = (config.input_size(), config.target, config.needs_background());
+        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, target, needs_background, videos: vec![], depths: vec![] })
     }
 
     fn start_video(&mut self) {
@@ -232,15 +267,15 @@ impl Recorder {
 
     fn finish(self, label: String) -> InMemoryVideos {
         // The camera is fixed: the median of 500 frames is the empty scene.
-        let background = if self.target == Target::ForegroundPatches { median_frame(&self.videos, 500) } else { None };
+        let background = if self.needs_background { median_frame(&self.videos, 500) } else { None };
         InMemoryVideos { videos: self.videos, depths: self.depths, background, label }
     }
 }
 
-fn dataset_videos(dir: &Path, frame_step: usize, size: (usize, usize), target: Target) -> Result<InMemoryVideos> {
+fn dataset_videos(dir: &Path, frame_step: usize, config: &TrainConfig) -> Result<InMemoryVideos> {
     let index = DatasetIndex::load(dir)?;
     let mut env = PourEnv::new(&Scene::parse(&index.config.scene)?)?;
-    let mut recorder = Recorder::new(&env, size, target)?;
+    let mut recorder = Recorder::new(&env, config)?;
     let bar = ProgressBar::new(index.episodes.len() as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} episodes, eta {eta}").expect("valid template"));
     for record in &index.episodes {
         let episode = Episode::load(dir, record)?;
@@ -255,9 +290,9 @@ fn dataset_videos(dir: &Path, frame_step: usize, size: (usize, usize), target: T
     Ok(recorder.finish(format!("dataset {} every {frame_step} steps", dir.display())))
 }
 
-fn expert_videos(args: &TrainSlotsArgs, n: usize, size: (usize, usize), target: Target) -> Result<InMemoryVideos> {
+fn expert_videos(args: &TrainSlotsArgs, n: usize, config: &TrainConfig) -> Result<InMemoryVideos> {
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
-    let mut recorder = Recorder::new(&env, size, target)?;
+    let mut recorder = Recorder::new(&env, config)?;
     let bar = ProgressBar::new(n as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
     for i in 0..n as u64 {
         let seed = args.first_seed + i;
