@@ -37,10 +37,12 @@ pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), width: u32, 
     let mut out = Vec::with_capacity((width * height) as usize);
     for y in 0..height {
         for x in 0..width {
-            let weights: Vec<f32> = (0..k).map(|s| sample(s, y as f32, x as f32)).collect();
-            let best = weights.iter().enumerate().fold((0, f32::NEG_INFINITY), |a, (s, &w)| if w > a.1 { (s, w) } else { a });
-            let background = 1.0 - weights.iter().sum::<f32>();
-            out.push(if background >= 0.5 { k as u8 } else { best.0 as u8 });
+            // The strongest slot and the slots' total in one pass, no per-pixel buffer.
+            let (best, _, total) = (0..k).fold((0, f32::NEG_INFINITY, 0.0f32), |(best, top, total), s| {
+                let w = sample(s, y as f32, x as f32);
+                if w > top { (s, w, total + w) } else { (best, top, total + w) }
+            });
+            out.push(if 1.0 - total >= 0.5 { k as u8 } else { best as u8 });
         }
     }
     out

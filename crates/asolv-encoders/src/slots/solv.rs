@@ -181,19 +181,19 @@ impl Solv {
         }
         let unused = Tensor::<4, Bool>::from_data(TensorData::new(unused, [b, s, 1, 1]), &device).expand([b, s, n, 1]);
         let logits = logits.mask_fill(unused, f32::NEG_INFINITY);
-        let Some(background_logit) = &self.dec.background_logit else {
-            let alpha = softmax(logits, 1);
-            let reconstruction = (channels * alpha.clone()).sum_dim(1).reshape([b, n, d_in]);
-            return (reconstruction, alpha.reshape([b, s, n]));
+        // The background layer, where there is one, is one more alpha in the softmax, behind
+        // every slot: (B, S, N, 1) for the slots and (B, 1, N, 1) for it.
+        let (slot_alpha, background_alpha) = match &self.dec.background_logit {
+            None => (softmax(logits, 1), None),
+            Some(background_logit) => {
+                let background_logit = background_logit.val().reshape([1, 1, n, 1]).expand([b, 1, n, 1]);
+                let alpha = softmax(Tensor::cat(vec![logits, background_logit], 1), 1);
+                (alpha.clone().narrow(1, 0, s), Some(alpha.narrow(1, s, 1)))
+            }
         };
-        // The background layer is one more alpha in the softmax, behind every slot.
-        let background_logit = background_logit.val().reshape([1, 1, n, 1]).expand([b, 1, n, 1]);
-        let alpha = softmax(Tensor::cat(vec![logits, background_logit], 1), 1); // (B, S + 1, N, 1)
-        let slot_alpha = alpha.clone().narrow(1, 0, s);
         let mut reconstruction = (channels * slot_alpha.clone()).sum_dim(1).reshape([b, n, d_in]);
-        if let Some(painted) = background {
-            let background_alpha = alpha.narrow(1, s, 1).reshape([b, n, 1]);
-            reconstruction = reconstruction + background_alpha * painted.expand([b, n, d_in]);
+        if let (Some(alpha), Some(painted)) = (background_alpha, background) {
+            reconstruction = reconstruction + alpha.reshape([b, n, 1]) * painted.expand([b, n, d_in]);
         }
         (reconstruction, slot_alpha.reshape([b, s, n]))
     }

@@ -11,7 +11,7 @@ use asolv_encoders::dinov2::from_hf_names;
 use asolv_encoders::preprocess::resize_plane;
 use asolv_encoders::slots::Segmentation;
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
-use asolv_encoders::training::{ModelInit, Target, TrainConfig, train_slots};
+use asolv_encoders::training::{ModelInit, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
 use asolv_formats::StateDict;
 use asolv_sim::expert::{Expert, ExpertConfig};
@@ -229,7 +229,7 @@ fn videos(args: &TrainSlotsArgs, config: &TrainConfig) -> Result<Box<dyn VideoSo
 struct Recorder {
     renderer: Renderer,
     size: (usize, usize),
-    target: Target,
+    needs_depth: bool,
     needs_background: bool,
     videos: Vec<Vec<RgbImage>>,
     depths: Vec<Vec<Vec<f32>>>,
@@ -237,20 +237,20 @@ struct Recorder {
 
 impl Recorder {
     fn new(env: &PourEnv, config: &TrainConfig) -> Result<Self> {
-        let (size, target, needs_background) = (config.input_size(), config.target, config.needs_background());
-        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, target, needs_background, videos: vec![], depths: vec![] })
+        let (size, needs_depth, needs_background) = (config.input_size(), config.target.needs_depth(), config.needs_background());
+        Ok(Recorder { renderer: Renderer::task_camera(env)?, size, needs_depth, needs_background, videos: vec![], depths: vec![] })
     }
 
     fn start_video(&mut self) {
         self.videos.push(vec![]);
-        if self.target.needs_depth() {
+        if self.needs_depth {
             self.depths.push(vec![]);
         }
     }
 
     fn record(&mut self, env: &PourEnv) -> Result<()> {
         let (h, w) = self.size;
-        let (frame, depth) = if self.target.needs_depth() {
+        let (frame, depth) = if self.needs_depth {
             let (f, d) = self.renderer.render_with_depth(env)?;
             (f, Some(d))
         } else {
