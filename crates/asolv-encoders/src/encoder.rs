@@ -14,7 +14,7 @@ use crate::head::{HeadConfig, what_where};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, to_tensor};
 use crate::slots::merger::merge_weights;
 use crate::slots::solv::Solv;
-use crate::slots::{Segmentation, SlotConfig};
+use crate::slots::{PixelReadout, Segmentation, SlotConfig};
 use crate::weights::ParamLoader;
 
 /// What a frame encoder offers; every encoder (A-SOLV, baselines) implements it.
@@ -157,6 +157,15 @@ impl AsolvEncoder {
         Ok(AsolvEncoder { backbone, solv, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
     }
 
+    /// Reads segmentations from other masks or pixels than the model's configuration says (to
+    /// compare readouts of the same weights); the representation is unchanged.
+    pub fn with_readout(mut self, segmentation: Option<Segmentation>, pixels: Option<PixelReadout>) -> Self {
+        let slots = &mut self.config.slots;
+        slots.segmentation = segmentation.unwrap_or(slots.segmentation);
+        slots.pixels = pixels.unwrap_or(slots.pixels);
+        self
+    }
+
     pub fn config(&self) -> &AsolvConfig {
         &self.config
     }
@@ -246,8 +255,12 @@ impl Encoder for AsolvEncoder {
         let (out, segments) = self.segment(frames)?;
         let masks = read_floats(segments)?;
         let per = masks.len() / frames.len();
-        let (k, grid) = (self.config.head.k, self.config.slots.grid);
-        let overlays = frames.iter().enumerate().map(|(i, f)| crate::masks::overlay(f, &masks[i * per..(i + 1) * per], k, grid)).collect();
+        let (k, grid, readout) = (self.config.head.k, self.config.slots.grid, self.config.slots.pixels);
+        let overlays = frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| crate::masks::overlay(f, &crate::masks::assign_pixels(&masks[i * per..(i + 1) * per], k, grid, f, readout), k))
+            .collect();
         Ok((read_floats(out.representation)?, Some(overlays)))
     }
 }
@@ -280,7 +293,7 @@ mod tests {
     fn a_binder_segmentation_is_the_binders_assignment_merged_and_leaves_the_encoding_alone() {
         let device = Device::flex();
         let backbone = DinoV2Config { embed_dim: 32, depth: 1, num_heads: 2, patch_size: 8, pos_grid: 4, ..DinoV2Config::vit_s14() };
-        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Binder };
+        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Binder, pixels: Default::default() };
         let config = AsolvConfig { backbone, slots, head: HeadConfig { k: 3, ..Default::default() } };
         let binder = AsolvEncoder::random(config, 1, &device).unwrap();
         let decoder = AsolvEncoder::random(AsolvConfig { slots: SlotConfig { segmentation: Segmentation::Decoder, ..slots }, ..config }, 1, &device).unwrap();

@@ -1,10 +1,13 @@
-//! Slot masks made visible: each pixel coloured by the slot whose (bilinearly upsampled) mask
-//! is largest there, blended over the frame, with slot borders drawn dark. Where the decoder
-//! has a background layer, the weight the slots leave (1 less their sum) is the background's:
+//! Slot masks at pixel resolution and made visible: each pixel goes to one slot, by its
+//! (bilinearly upsampled) masks alone or by their posterior given the pixel's chromaticity, and
+//! is coloured by that slot over the frame, with slot borders drawn dark. Where the decoder has
+//! a background layer, the weight the slots leave (1 less their sum) is the background's:
 //! pixels where it is at least half (the slots together cover less than half of the layer
 //! behind them) are background, left untinted.
 
 use image::{Rgb, RgbImage};
+
+use crate::slots::PixelReadout;
 
 /// Distinct colours for up to 8 slots (repeats after).
 pub const PALETTE: [[u8; 3]; 8] = [
@@ -18,40 +21,92 @@ pub const PALETTE: [[u8; 3]; 8] = [
     [240, 50, 230],
 ];
 
-/// Slot index per pixel of a `width` x `height` image from masks over a (rows, cols) token grid,
-/// or K where what the slots leave (1 less their sum: the decoder's background layer) is at
-/// least half. masks: K * rows * cols floats, slot-major. Without a background layer the masks
-/// sum to 1 and no pixel gets K.
-pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), width: u32, height: u32) -> Vec<u8> {
+/// Slot index per pixel of `frame` from masks over a (rows, cols) token grid, or K where what
+/// the slots leave (1 less their sum: the decoder's background layer) is at least half.
+/// masks: K * rows * cols floats, slot-major. Without a background layer the masks sum to 1
+/// and no pixel gets K. The masks are upsampled bilinearly to the frame; `readout` says how a
+/// pixel's slot is read from them ([`PixelReadout`]).
+pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), frame: &RgbImage, readout: PixelReadout) -> Vec<u8> {
+    let priors = upsample(masks, k, grid, frame.width(), frame.height());
+    let label = |p: &[f32], best: usize| if 1.0 - p.iter().sum::<f32>() >= 0.5 { k as u8 } else { best as u8 };
+    match readout {
+        PixelReadout::Upsampled => priors.chunks(k).map(|p| label(p, argmax(p.iter().copied()))).collect(),
+        PixelReadout::Chromaticity => {
+            let chroma: Vec<[f32; 3]> = frame.pixels().map(|px| chromaticity(px.0)).collect();
+            let (centroids, variance) = mixture(&priors, &chroma, k);
+            priors
+                .chunks(k)
+                .zip(&chroma)
+                .map(|(p, c)| {
+                    let log_posterior = (0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance));
+                    label(p, argmax(log_posterior))
+                })
+                .collect()
+        }
+    }
+}
+
+/// The masks sampled at every pixel centre: (height * width) * K, pixel-major.
+fn upsample(masks: &[f32], k: usize, grid: (usize, usize), width: u32, height: u32) -> Vec<f32> {
     let (rows, cols) = grid;
-    let sample = |slot: usize, y: f32, x: f32| {
-        // Bilinear with align_corners=False, edges clamped (as F.interpolate).
-        let fy = ((y + 0.5) * rows as f32 / height as f32 - 0.5).clamp(0.0, (rows - 1) as f32);
-        let fx = ((x + 0.5) * cols as f32 / width as f32 - 0.5).clamp(0.0, (cols - 1) as f32);
-        let (y0, x0) = (fy as usize, fx as usize);
-        let (y1, x1) = ((y0 + 1).min(rows - 1), (x0 + 1).min(cols - 1));
-        let (ty, tx) = (fy - y0 as f32, fx - x0 as f32);
-        let at = |r: usize, c: usize| masks[(slot * rows + r) * cols + c];
-        (1.0 - ty) * ((1.0 - tx) * at(y0, x0) + tx * at(y0, x1)) + ty * ((1.0 - tx) * at(y1, x0) + tx * at(y1, x1))
+    // Bilinear with align_corners=False, edges clamped (as F.interpolate).
+    let taps = |x: u32, size: u32, cells: usize| {
+        let f = ((x as f32 + 0.5) * cells as f32 / size as f32 - 0.5).clamp(0.0, (cells - 1) as f32);
+        let i = f as usize;
+        (i, (i + 1).min(cells - 1), f - i as f32)
     };
-    let mut out = Vec::with_capacity((width * height) as usize);
+    let mut out = Vec::with_capacity((width * height) as usize * k);
     for y in 0..height {
+        let (y0, y1, ty) = taps(y, height, rows);
         for x in 0..width {
-            // The strongest slot and the slots' total in one pass, no per-pixel buffer.
-            let (best, _, total) = (0..k).fold((0, f32::NEG_INFINITY, 0.0f32), |(best, top, total), s| {
-                let w = sample(s, y as f32, x as f32);
-                if w > top { (s, w, total + w) } else { (best, top, total + w) }
-            });
-            out.push(if 1.0 - total >= 0.5 { k as u8 } else { best as u8 });
+            let (x0, x1, tx) = taps(x, width, cols);
+            for slot in 0..k {
+                let at = |r: usize, c: usize| masks[(slot * rows + r) * cols + c];
+                out.push((1.0 - ty) * ((1.0 - tx) * at(y0, x0) + tx * at(y0, x1)) + ty * ((1.0 - tx) * at(y1, x0) + tx * at(y1, x1)));
+            }
         }
     }
     out
 }
 
-/// The frame with each slot's region tinted in its palette colour (alpha 0.5).
-pub fn overlay(frame: &RgbImage, masks: &[f32], k: usize, grid: (usize, usize)) -> RgbImage {
+fn argmax(values: impl Iterator<Item = f32>) -> usize {
+    values.enumerate().fold((0, f32::NEG_INFINITY), |(best, top), (i, v)| if v > top { (i, v) } else { (best, top) }).0
+}
+
+/// A pixel's colour over its brightness, grey = (1, 1, 1), as the clustering loss computes it
+/// (the small floor keeps black pixels from dividing by zero).
+fn chromaticity(rgb: [u8; 3]) -> [f32; 3] {
+    let c = rgb.map(|v| v as f32 / 255.0);
+    let sum = c.iter().sum::<f32>() + 1e-2;
+    c.map(|v| 3.0 * v / sum)
+}
+
+fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    (0..3).map(|j| (a[j] - b[j]).powi(2)).sum()
+}
+
+/// The M-step of a mixture of isotropic Gaussians with shared variance under per-pixel
+/// weights `priors` (pixel-major, K per pixel): each slot's centroid is its weighted mean
+/// chromaticity, the variance the weighted mean squared distance per channel.
+fn mixture(priors: &[f32], chroma: &[[f32; 3]], k: usize) -> (Vec<[f32; 3]>, f32) {
+    let mut mass = vec![0.0f64; k];
+    let mut sums = vec![[0.0f64; 3]; k];
+    for (p, c) in priors.chunks(k).zip(chroma) {
+        for s in 0..k {
+            mass[s] += p[s] as f64;
+            (0..3).for_each(|j| sums[s][j] += (p[s] * c[j]) as f64);
+        }
+    }
+    let centroids: Vec<[f32; 3]> = (0..k).map(|s| sums[s].map(|v| (v / mass[s].max(1e-9)) as f32)).collect();
+    let spread: f64 = priors.chunks(k).zip(chroma).map(|(p, c)| (0..k).map(|s| (p[s] * squared_distance(c, &centroids[s])) as f64).sum::<f64>()).sum();
+    let variance = spread / (3.0 * mass.iter().sum::<f64>()).max(1e-9);
+    (centroids, (variance as f32).max(1e-6))
+}
+
+/// The frame with each slot's region tinted in its palette colour (alpha 0.5): `labels` from
+/// [`assign_pixels`], K for background (untinted).
+pub fn overlay(frame: &RgbImage, labels: &[u8], k: usize) -> RgbImage {
     let (w, h) = frame.dimensions();
-    let labels = assign_pixels(masks, k, grid, w, h);
     let mut out = frame.clone();
     for (x, y, px) in out.enumerate_pixels_mut() {
         let i = (y * w + x) as usize;
@@ -77,10 +132,10 @@ mod tests {
     fn pixels_follow_the_strongest_mask() {
         // Two slots on a 1x2 grid: slot 0 owns the left token, slot 1 the right.
         let masks = [0.9, 0.1, 0.1, 0.9];
-        let labels = assign_pixels(&masks, 2, (1, 2), 4, 1);
-        assert_eq!(labels, vec![0, 0, 1, 1]);
         let frame = RgbImage::from_pixel(4, 1, Rgb([0, 0, 0]));
-        let o = overlay(&frame, &masks, 2, (1, 2));
+        let labels = assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Upsampled);
+        assert_eq!(labels, vec![0, 0, 1, 1]);
+        let o = overlay(&frame, &labels, 2);
         assert_eq!(o.get_pixel(0, 0).0, [115, 12, 37]);
         assert_eq!(o.get_pixel(1, 0).0, [0, 0, 0]); // border between the two regions
         assert_eq!(o.get_pixel(3, 0).0, [30, 90, 37]);
@@ -90,9 +145,39 @@ mod tests {
     fn what_the_slots_leave_is_the_background_where_it_is_half_or_more() {
         // Four tokens; the slots leave 0.7, 0.6, 0.3 and 0.4 of them to a background layer.
         let masks = [0.2, 0.1, 0.6, 0.1, 0.1, 0.3, 0.1, 0.5];
-        assert_eq!(assign_pixels(&masks, 2, (1, 4), 4, 1), vec![2, 2, 0, 1]);
         let frame = RgbImage::from_pixel(4, 1, Rgb([10, 20, 30]));
-        let o = overlay(&frame, &masks, 2, (1, 4));
+        for readout in [PixelReadout::Upsampled, PixelReadout::Chromaticity] {
+            assert_eq!(assign_pixels(&masks, 2, (1, 4), &frame, readout), vec![2, 2, 0, 1], "{readout:?}");
+        }
+        let o = overlay(&frame, &assign_pixels(&masks, 2, (1, 4), &frame, PixelReadout::Upsampled), 2);
         assert_eq!(o.get_pixel(0, 0).0, [10, 20, 30], "the background is not tinted");
+    }
+
+    #[test]
+    fn the_chromaticity_posterior_moves_an_edge_inside_a_token_to_where_the_colour_changes() {
+        // A 1x2 token grid over 8 pixels: red in pixels 0-2, grey in 3-7. The token masks say
+        // slot 0 (red) on the left token, slot 1 (grey) on the right, so upsampling splits at
+        // pixel 4 whatever the colours; the posterior follows the colours, shading and all.
+        let masks = [0.8, 0.2, 0.2, 0.8];
+        let mut frame = RgbImage::from_pixel(8, 1, Rgb([120, 120, 120]));
+        for (x, c) in [(0, [200, 20, 20]), (1, [100, 10, 10]), (2, [220, 30, 25]), (6, [40, 40, 40])] {
+            frame.put_pixel(x, 0, Rgb(c));
+        }
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Upsampled), vec![0, 0, 0, 0, 1, 1, 1, 1]);
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Chromaticity), vec![0, 0, 0, 1, 1, 1, 1, 1]);
+        // A dark grey pixel is grey: chromaticity (1, 1, 1), less what the floor takes.
+        let dark = chromaticity([40, 40, 40]);
+        assert!(dark[0] == dark[1] && dark[1] == dark[2] && (0.97..1.0).contains(&dark[0]), "{dark:?}");
+    }
+
+    #[test]
+    fn the_mixture_is_the_weighted_mean_and_spread_of_the_chromaticities() {
+        // Two pixels, two slots: slot 0 weighs them 1 and 0, slot 1 0.5 and 0.5.
+        let priors = [1.0, 0.5, 0.0, 0.5];
+        let chroma = [[3.0, 0.0, 0.0], [1.0, 1.0, 1.0]];
+        let (centroids, variance) = mixture(&priors, &chroma, 2);
+        assert_eq!(centroids, vec![[3.0, 0.0, 0.0], [2.0, 0.5, 0.5]]);
+        // Spreads: slot 0 0; slot 1 0.5 * 1.5 twice; over 3 channels and a mass of 2.
+        assert!((variance - 1.5 / 6.0).abs() < 1e-6, "{variance}");
     }
 }

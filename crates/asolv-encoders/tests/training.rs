@@ -29,8 +29,9 @@ fn tiny(target: Target) -> TrainConfig {
         target_dim: target.dim(2, 16),
         background_layer: false,
         segmentation: Default::default(),
+        pixels: Default::default(),
     };
-    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, ..TrainConfig::sim_default() }
+    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, cluster_weight: 0.0, ..TrainConfig::sim_default() }
 }
 
 /// Squares of two colours moving across a grey 8x12 background, 1 m from the camera where the

@@ -168,6 +168,7 @@ fn train_slots_clusters_by_chromaticity_and_paints_a_background_on_request() {
     let config = &report["config"];
     assert_eq!((config["cluster_weight"].as_f64(), config["motion_mask_weight"].as_f64()), (Some(1.0), Some(0.5)));
     assert_eq!(config["slots"]["segmentation"], "binder", "a clustered model segments by its binder");
+    assert_eq!(config["slots"]["pixels"], "chromaticity", "and reads its pixels by the same clustering");
     assert_eq!(config["slots"]["background_layer"], true);
     assert_eq!((config["slots"]["grid"].clone(), config["backbone"]["patch_size"].clone()), (serde_json::json!([24, 32]), serde_json::json!(4)));
     assert!(report["final_loss"].as_f64().unwrap().is_finite());
@@ -178,7 +179,28 @@ fn train_slots_clusters_by_chromaticity_and_paints_a_background_on_request() {
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let seg: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(seg["frames"], 1);
+    assert_eq!((seg["frames"].clone(), seg["segmentation"].clone(), seg["pixels"].clone()), (serde_json::json!(1), serde_json::json!("binder"), serde_json::json!("chromaticity")));
+    // The same weights read as SOLV reads them, on request.
+    let o = asolv(&[
+        "eval-seg", "--backbone-weights", out.join("backbone.safetensors").to_str().unwrap(), "--slot-weights",
+        out.join("slots.safetensors").to_str().unwrap(), "--frames", "1", "--segmentation", "decoder", "--pixels", "upsampled", "--out",
+        dir.path().join("seg2").to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let seg: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((seg["segmentation"].clone(), seg["pixels"].clone()), (serde_json::json!("decoder"), serde_json::json!("upsampled")));
+    let o = asolv(&["eval-seg", "--random-init", "0", "--backbone", "demo", "--image-size", "112x112", "--pixels", "edges", "--out", dir.path().join("seg3").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown pixel readout"), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // Without the clustering loss, SOLV's decoder masks, upsampled.
+    let plain = dir.path().join("p");
+    let o = asolv(&[
+        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--epochs", "1", "--steps-per-epoch", "1", "--batch-size", "2", "--cluster-weight", "0",
+        "--out", plain.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let slots = serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()["config"]["slots"].clone();
+    assert_eq!((slots["segmentation"].clone(), slots["pixels"].clone()), (serde_json::json!("decoder"), serde_json::json!("upsampled")));
 
     let bad = dir.path().join("bad");
     for (extra, expected) in [(["--patch-size", "5"], "must divide"), (["--motion-mask-weight", "1"], "only with the decoder's background layer")] {
@@ -321,6 +343,20 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
         let img = image::open(out.join(format!("frame_{i:03}.png"))).unwrap();
         assert_eq!((img.width(), img.height()), (320, 240));
     }
+}
+
+#[test]
+fn the_embedded_default_groups_held_out_foreground_pixels_by_object() {
+    // The figure the README reports (FG-ARI 0.972 over 20 frames), on the first 3 held-out
+    // frames: a regression check of the shipped weights and their readout, not a benchmark.
+    let dir = tempfile::tempdir().unwrap();
+    let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["weights"]["embedded_default"].is_object(), "{}", v["weights"]);
+    assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("chromaticity")));
+    let fg_ari = v["fg_ari"].as_f64().unwrap();
+    assert!(fg_ari >= 0.5, "FG-ARI {fg_ari}");
 }
 
 /// Narrow random-weight baseline files in the official formats (scripts/make_baseline_fixtures.py).

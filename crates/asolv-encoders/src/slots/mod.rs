@@ -36,6 +36,9 @@ pub struct SlotConfig {
     /// Where the model's segmentation into slots is read (SOLV: the decoder's alpha masks).
     #[serde(default)]
     pub segmentation: Segmentation,
+    /// How each pixel's slot is read from the segmentation's per-token masks.
+    #[serde(default)]
+    pub pixels: PixelReadout,
 }
 
 /// Which masks segment a frame into its (merged) slots.
@@ -49,6 +52,35 @@ pub enum Segmentation {
     /// slots): for models whose binder is trained to cluster tokens
     /// ([`crate::training::TrainConfig::cluster_weight`]).
     Binder,
+}
+
+/// How each pixel's slot is read from per-token masks over the K slots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PixelReadout {
+    /// The masks upsampled bilinearly, each pixel to the largest (SOLV's evaluation).
+    #[default]
+    Upsampled,
+    /// Each pixel to the slot of largest posterior in a mixture of chromaticities (colour over
+    /// brightness) whose prior is the upsampled masks: the E-step, at pixel resolution, of the
+    /// clustering that [`crate::training::TrainConfig::cluster_weight`] trains the binder to do
+    /// on tokens (see [`crate::masks::assign_pixels`]). Token masks cannot follow an edge that
+    /// crosses a token; the pixels' own colour can.
+    Chromaticity,
+}
+
+impl std::str::FromStr for Segmentation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown segmentation {s:?} (decoder or binder)"))
+    }
+}
+
+impl std::str::FromStr for PixelReadout {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown pixel readout {s:?} (upsampled or chromaticity)"))
+    }
 }
 
 impl SlotConfig {
@@ -65,6 +97,7 @@ impl SlotConfig {
             target_dim: 768,
             background_layer: false,
             segmentation: Segmentation::Decoder,
+            pixels: PixelReadout::Upsampled,
         }
     }
 
@@ -118,6 +151,7 @@ impl SlotConfig {
             target_dim: input_dim,
             background_layer: false,
             segmentation: Segmentation::Decoder,
+            pixels: PixelReadout::Upsampled,
         })
     }
 }
@@ -151,7 +185,7 @@ impl SlotConfig {
             return Err(format!("grid {grid:?} does not hold abs_grid's {grid_rows} positions"));
         }
         let [_, num_slots, slot_dim] = slots[..] else { return Err(format!("s_bind.slots has shape {slots:?}")) };
-        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim, background_layer: dict.get("dec.background_logit").is_some(), segmentation: Segmentation::Decoder })
+        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim, background_layer: dict.get("dec.background_logit").is_some(), segmentation: Segmentation::Decoder, pixels: PixelReadout::Upsampled })
     }
 }
 

@@ -252,7 +252,7 @@ mod tests {
     #[test]
     fn a_centred_start_places_every_slot_at_the_grid_centre_with_its_spread_untrained() {
         let device = burn::tensor::Device::flex();
-        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default() };
+        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default() };
         let binder = SpatialBinder::load(&mut ParamLoader::random(1, &device), &c).with_centred_start();
         let s_p: Vec<f32> = binder.s_p.val().try_into_vec_as::<f32>().unwrap();
         let s_s: Vec<f32> = binder.s_s.val().try_into_vec_as::<f32>().unwrap();

@@ -42,7 +42,7 @@ use serde::{Deserialize, Serialize};
 use crate::EncoderError;
 use crate::dinov2::{DinoV2, DinoV2Config, patchify};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, normalised};
-use crate::slots::SlotConfig;
+use crate::slots::{PixelReadout, Segmentation, SlotConfig};
 use crate::slots::solv::{MergeMode, Solv, reconstruction_loss};
 use crate::weights::{ParamLoader, ParamRecord, export_state_dict};
 use schedule::{clip_global_norm, learning_rate, merge_skip_probability};
@@ -177,7 +177,8 @@ impl TrainConfig {
             decoder_hidden: 128,
             target_dim: 3 * 8 * 8,
             background_layer: false,
-            segmentation: Default::default(),
+            segmentation: Segmentation::Binder,
+            pixels: PixelReadout::Chromaticity,
         };
         TrainConfig {
             backbone,
@@ -188,6 +189,7 @@ impl TrainConfig {
             batch_size: 16,
             epochs: 12,
             checkpoint_every: 100,
+            cluster_weight: 1.0,
             ..Self::solv(100)
         }
     }

@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::{assign_pixels, overlay};
 use asolv_encoders::Encoder;
+use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
 use asolv_eval::seg::{fg_ari, matched_miou};
 use asolv_sim::expert::Expert;
@@ -32,6 +33,12 @@ pub struct EvalSegArgs {
     /// Mask overlays are written here.
     #[arg(long, default_value = "out/eval-seg")]
     pub out: PathBuf,
+    /// Segment by these masks instead of the model's own (decoder or binder).
+    #[arg(long)]
+    pub segmentation: Option<Segmentation>,
+    /// Read each pixel's slot this way instead of the model's own (upsampled or chromaticity).
+    #[arg(long)]
+    pub pixels: Option<PixelReadout>,
     #[arg(long)]
     pub json: bool,
 }
@@ -51,6 +58,9 @@ struct SegReport {
     frames: usize,
     encoder: String,
     weights: serde_json::Value,
+    /// Which masks segmented the frames and how pixels were read from them.
+    segmentation: Segmentation,
+    pixels: PixelReadout,
     per_frame: Vec<FrameScore>,
 }
 
@@ -60,7 +70,7 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
 }
 
 pub fn run(args: &EvalSegArgs) -> Result<()> {
-    let encoder = args.encoder.build(&Device::flex())?;
+    let encoder = args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels);
     let config = *encoder.config();
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut renderer = Renderer::task_camera(&env)?;
@@ -85,8 +95,9 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             .collect();
         let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
         let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let pred: Vec<u32> = assign_pixels(&masks, config.head.k, config.slots.grid, frame.width(), frame.height()).into_iter().map(u32::from).collect();
-        overlay(&frame, &masks, config.head.k, config.slots.grid).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
+        let labels = assign_pixels(&masks, config.head.k, config.slots.grid, &frame, config.slots.pixels);
+        overlay(&frame, &labels, config.head.k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
+        let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
         scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou: matched_miou(&truth, &pred, background) });
     }
     let report = SegReport {
@@ -95,6 +106,8 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         frames: scores.len(),
         encoder: encoder.name(),
         weights: encoder.identity()["weights"].clone(),
+        segmentation: config.slots.segmentation,
+        pixels: config.slots.pixels,
         per_frame: scores,
     };
     let text = serde_json::to_string_pretty(&report)?;
