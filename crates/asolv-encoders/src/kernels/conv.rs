@@ -1,8 +1,8 @@
 //! 2-D convolution for inference, as the ResNet baselines run it: per image, an im2col matrix
-//! (the 1x1 stride-1 case reads the input as it is) and one gemm with the weight, straight
-//! from burn's (C_out, C_in, k, k) layout, into an output that starts as the bias rows;
-//! optionally ReLU while the image's output is still in cache. Images go to the two cores in
-//! parallel. burn-flex's conv2d converts to NHWC, im2cols in tiles, allocates each tile's
+//! a few output rows at a time (the 1x1 stride-1 case reads the input as it is) and a gemm with
+//! the weight, straight from burn's (C_out, C_in, k, k) layout, into an output that starts as
+//! the bias rows; optionally ReLU while those outputs are still in cache. Images go to the two
+//! cores in parallel, or a single image's output channels in halves. burn-flex's conv2d converts to NHWC, im2cols in tiles, allocates each tile's
 //! product and copies it out: under perf half of a ResNet-50 forward was outside its matmul.
 
 use burn::tensor::module::conv2d as burn_conv2d;
@@ -56,26 +56,54 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     let plane = ho * wo;
     let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
     let mut out: Vec<f32> = Vec::with_capacity(b * c_out * plane);
-    // One image per job; a single image gets both cores inside its gemm instead. Each job's
-    // matmul writes all of its image's values (the bias first), so nothing is zeroed.
+    // One image per job; a single image's output channels are split between the cores instead.
+    // Each job's matmuls write all of its image's values (the bias first), so nothing is zeroed.
     out.spare_capacity_mut()[..b * c_out * plane].par_chunks_mut(c_out * plane).enumerate().for_each(|(i, out)| {
         let image = &xs[i * c_in * h * w..(i + 1) * c_in * h * w];
-        let cols;
-        let rhs = if direct {
-            image
-        } else {
-            cols = im2col(image, [c_in, h, w], g, [ho, wo], b == 1);
-            &cols
+        let out: *mut f32 = out.as_mut_ptr().cast();
+        // Output columns [first, first + n) of every channel from the (k, n) patch matrix rhs.
+        let product = |first: usize, n: usize, rhs: &[f32]| {
+            let cols_view = Strided { ptr: rhs.as_ptr(), row_stride: n as isize, col_stride: 1 };
+            // Output channels [c0, c1), one single-threaded gemm. A single image's channels go
+            // to the two cores in halves: the gemm's own threading synchronises too often on
+            // a ResNet's small late-stage products (batch 1 took 0.072 s that way, 0.057 so).
+            let out_addr = out as usize;
+            let channels = |c0: usize, c1: usize| {
+                let out = out_addr as *mut f32;
+                // SAFETY: out is this image's (c_out, plane), row-major, and first + n <= plane;
+                // ws is (c_out, k) and rhs (k, n), both row-major and of exactly those lengths;
+                // c0 <= c1 <= c_out.
+                let w_view = Strided { ptr: unsafe { ws.as_ptr().add(c0 * k) }, row_stride: k as isize, col_stride: 1 };
+                unsafe { matmul(c1 - c0, n, k, out.add(c0 * plane + first), plane, Bias::Rows(&bs[c0..c1]), w_view, cols_view, false) };
+            };
+            if b == 1 {
+                // Halves on a multiple of 16 rows, the microkernel's height.
+                let half = (c_out.div_ceil(32) * 16).min(c_out);
+                rayon::join(|| channels(0, half), || channels(half, c_out));
+            } else {
+                channels(0, c_out);
+            }
+            if relu {
+                for ch in 0..c_out {
+                    // SAFETY: the matmul has just written these n values of channel ch.
+                    let row = unsafe { std::slice::from_raw_parts_mut(out.add(ch * plane + first), n) };
+                    row.iter_mut().for_each(|v| *v = v.max(0.0));
+                }
+            }
         };
-        // SAFETY: out (c_out, plane), ws (c_out, k) and rhs (k, plane), all row-major and of
-        // exactly those lengths.
-        let w_view = Strided { ptr: ws.as_ptr(), row_stride: k as isize, col_stride: 1 };
-        let cols_view = Strided { ptr: rhs.as_ptr(), row_stride: plane as isize, col_stride: 1 };
-        unsafe { matmul(c_out, plane, k, out.as_mut_ptr().cast(), plane, Bias::Rows(bs), w_view, cols_view, b == 1) };
-        if relu {
-            // SAFETY: the matmul has written every value of this image.
-            let out = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<f32>(), out.len()) };
-            out.iter_mut().for_each(|v| *v = v.max(0.0));
+        if direct {
+            product(0, plane, image);
+        } else {
+            // The patch matrix a few output rows at a time, so that it is still in cache when
+            // the gemm reads it (a whole ResNet stage-1 image's is 7 MB).
+            let rows = block_rows(k, ho, wo);
+            let mut cols = vec![0.0f32; k * rows * wo];
+            for first_row in (0..ho).step_by(rows) {
+                let n = rows.min(ho - first_row) * wo;
+                let block = &mut cols[..k * n];
+                im2col(image, [c_in, h, w], g, wo, first_row..first_row + n / wo, block, b == 1);
+                product(first_row * wo, n, block);
+            }
         }
     });
     // SAFETY: every image's values were written above.
@@ -83,35 +111,49 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     to_tensor(out, [b, c_out, ho, wo], autodiff)
 }
 
-/// One image (C, H, W) -> its (C k k, H' W') patch matrix, rows ordered (channel, ky, kx) as
-/// the weight's columns are; zeros where a patch overlaps the padding. Rows are filled in
-/// parallel when `parallel` (a batch of one image; otherwise the images are the parallel jobs).
-fn im2col(image: &[f32], dims: [usize; 3], g: ConvGeometry, out: [usize; 2], parallel: bool) -> Vec<f32> {
-    let [c, _, _] = dims;
-    let k = g.kernel;
-    let mut cols = vec![0.0f32; c * k * k * out[0] * out[1]];
-    let fill = |(r, row): (usize, &mut [f32])| im2col_row(image, dims, g, out, r, row);
-    if parallel {
-        cols.par_chunks_mut(out[0] * out[1]).enumerate().for_each(fill);
-    } else {
-        cols.chunks_mut(out[0] * out[1]).enumerate().for_each(fill);
-    }
-    cols
+/// Patch-matrix floats per block: about a core's L2 share, while a block keeps at least
+/// `MIN_BLOCK_COLUMNS` columns (the gemm packs the weights once per block; fewer columns than
+/// that would spend more time packing than multiplying).
+const BLOCK_FLOATS: usize = 1 << 17;
+const MIN_BLOCK_COLUMNS: usize = 256;
+
+/// Output rows per patch-matrix block for K = C k k patch rows and `wo` output columns.
+fn block_rows(k: usize, ho: usize, wo: usize) -> usize {
+    (BLOCK_FLOATS / (k * wo)).max(MIN_BLOCK_COLUMNS.div_ceil(wo)).clamp(1, ho)
 }
 
-/// Row `r` = (channel, ky, kx) of the patch matrix: for each output position, the input value
-/// under kernel tap (ky, kx), or 0 in the padding (`row` starts zeroed).
-fn im2col_row(image: &[f32], [_, h, w]: [usize; 3], g: ConvGeometry, [ho, wo]: [usize; 2], r: usize, row: &mut [f32]) {
+/// One image (C, H, W) -> its patch matrix for the output rows `rows` (each `wo` wide), rows of
+/// the matrix ordered (channel, ky, kx) as the weight's columns are; zeros where a patch
+/// overlaps the padding. Every value of `cols` is written. Rows are filled in parallel when
+/// `parallel` (a batch of one image; otherwise the images are the parallel jobs).
+fn im2col(image: &[f32], dims: [usize; 3], g: ConvGeometry, wo: usize, rows: std::ops::Range<usize>, cols: &mut [f32], parallel: bool) {
+    let n = rows.len() * wo;
+    let fill = |(r, row): (usize, &mut [f32])| im2col_row(image, dims, g, wo, rows.clone(), r, row);
+    if parallel {
+        cols.par_chunks_mut(n).enumerate().for_each(fill);
+    } else {
+        cols.chunks_mut(n).enumerate().for_each(fill);
+    }
+}
+
+/// Row `r` = (channel, ky, kx) of the patch matrix: for each output position in output rows
+/// `rows`, the input value under kernel tap (ky, kx), or 0 in the padding.
+fn im2col_row(image: &[f32], [_, h, w]: [usize; 3], g: ConvGeometry, wo: usize, rows: std::ops::Range<usize>, r: usize, row: &mut [f32]) {
     let (k, s, p) = (g.kernel, g.stride, g.padding);
     let (ch, ky, kx) = (r / (k * k), r / k % k, r % k);
     let plane = &image[ch * h * w..(ch + 1) * h * w];
     // Output columns whose input column ox s + kx - p lies inside the image.
     let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
     let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
-    for (oy, dst) in row.chunks_exact_mut(wo).enumerate().take(ho) {
-        let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else { continue };
+    for (oy, dst) in rows.zip(row.chunks_exact_mut(wo)) {
+        let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
+            dst.fill(0.0);
+            continue;
+        };
         let src = &plane[iy * w..(iy + 1) * w];
         let first = lo * s + kx - p;
+        dst[..lo].fill(0.0);
+        dst[hi..].fill(0.0);
         let dst = &mut dst[lo..hi];
         if s == 1 {
             dst.copy_from_slice(&src[first..first + dst.len()]);
@@ -191,10 +233,23 @@ mod tests {
     #[test]
     fn matches_burns_conv2d_for_every_resnet_shape() {
         // Stem (7x7 / 2), 3x3 at stride 1 and 2, 1x1 direct and strided (downsample), one
-        // image and several, odd sizes so that padding meets both edges unevenly.
-        for (i, (b, c_in, c_out, size, kernel, stride)) in
-            [(2, 3, 8, 23, 7, 2), (3, 5, 6, 9, 3, 1), (1, 4, 7, 11, 3, 2), (2, 6, 5, 8, 1, 1), (1, 6, 4, 9, 1, 2)].into_iter().enumerate()
-        {
+        // image and several, odd sizes so that padding meets both edges unevenly; the last two
+        // are wide enough for the patch matrix to come in blocks of output rows, the last
+        // block shorter; single images with more than 16 output channels split them unevenly
+        // between the cores (32 + 8, 32 + 21).
+        let cases = [
+            (2, 3, 8, 23, 7, 2),
+            (3, 5, 6, 9, 3, 1),
+            (1, 4, 7, 11, 3, 2),
+            (2, 6, 5, 8, 1, 1),
+            (1, 6, 4, 9, 1, 2),
+            (2, 64, 4, 30, 3, 1),
+            (1, 64, 5, 61, 3, 2),
+            (1, 8, 40, 9, 3, 1),
+            (1, 8, 53, 10, 1, 1),
+        ];
+        assert_eq!((block_rows(576, 30, 32), block_rows(576, 31, 32)), (8, 8), "several blocks in the last two cases");
+        for (i, (b, c_in, c_out, size, kernel, stride)) in cases.into_iter().enumerate() {
             let g = ConvGeometry { kernel, stride, padding: kernel / 2 };
             let x = random([b, c_in, size, size + 2], i as u64);
             let w = random([c_out, c_in, kernel, kernel], 10 + i as u64);
@@ -209,7 +264,9 @@ mod tests {
                 assert_eq!(ours.dims(), theirs.dims());
                 let (a, e) = (ours.into_data().try_into_vec::<f32>().unwrap(), theirs.into_data().try_into_vec::<f32>().unwrap());
                 let err = a.iter().zip(&e).map(|(a, e)| (a - e).abs()).fold(0.0f32, f32::max);
-                assert!(err < 1e-5, "case {i} relu {relu}: max error {err}");
+                // Relative to the outputs' scale: sums of 576 products round differently.
+                let scale = e.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                assert!(err < 1e-6 * scale, "case {i} relu {relu}: max error {err} at scale {scale}");
             }
         }
     }
