@@ -81,6 +81,12 @@ impl AsolvConfig {
         (self.slots.grid.0 * p, self.slots.grid.1 * p)
     }
 
+    /// Slot index per pixel of `frame` (K for background) from one frame's segmentation masks
+    /// (K, N), read as the slot configuration says ([`crate::masks::assign_pixels`]).
+    pub fn pixel_labels(&self, masks: &[f32], frame: &RgbImage) -> Vec<u8> {
+        crate::masks::assign_pixels(masks, self.head.k, self.slots.grid, frame, self.slots.pixels)
+    }
+
     pub fn dim(&self) -> usize {
         self.head.dim(self.slots.slot_dim)
     }
@@ -255,12 +261,7 @@ impl Encoder for AsolvEncoder {
         let (out, segments) = self.segment(frames)?;
         let masks = read_floats(segments)?;
         let per = masks.len() / frames.len();
-        let (k, grid, readout) = (self.config.head.k, self.config.slots.grid, self.config.slots.pixels);
-        let overlays = frames
-            .iter()
-            .enumerate()
-            .map(|(i, f)| crate::masks::overlay(f, &crate::masks::assign_pixels(&masks[i * per..(i + 1) * per], k, grid, f, readout), k))
-            .collect();
+        let overlays = frames.iter().enumerate().map(|(i, f)| crate::masks::overlay(f, &self.config.pixel_labels(&masks[i * per..(i + 1) * per], f), self.config.head.k)).collect();
         Ok((read_floats(out.representation)?, Some(overlays)))
     }
 }

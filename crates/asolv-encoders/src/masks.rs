@@ -73,11 +73,14 @@ fn argmax(values: impl Iterator<Item = f32>) -> usize {
     values.enumerate().fold((0, f32::NEG_INFINITY), |(best, top), (i, v)| if v > top { (i, v) } else { (best, top) }).0
 }
 
-/// A pixel's colour over its brightness, grey = (1, 1, 1), as the clustering loss computes it
-/// (the small floor keeps black pixels from dividing by zero).
+/// Added to the channels' sum (in [0, 3]) before dividing by it: keeps black pixels, which have
+/// no colour to speak of, from dividing by zero. The clustering loss uses the same.
+pub(crate) const CHROMATICITY_FLOOR: f32 = 1e-2;
+
+/// A pixel's colour over its brightness, grey = (1, 1, 1), as the clustering loss computes it.
 fn chromaticity(rgb: [u8; 3]) -> [f32; 3] {
     let c = rgb.map(|v| v as f32 / 255.0);
-    let sum = c.iter().sum::<f32>() + 1e-2;
+    let sum = c.iter().sum::<f32>() + CHROMATICITY_FLOOR;
     c.map(|v| 3.0 * v / sum)
 }
 

@@ -69,17 +69,22 @@ pub enum PixelReadout {
     Chromaticity,
 }
 
+/// A variant by its configuration name (command-line options take the names the JSON has).
+fn by_name<T: serde::de::DeserializeOwned>(s: &str, what: &str, names: &str) -> Result<T, String> {
+    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown {what} {s:?} ({names})"))
+}
+
 impl std::str::FromStr for Segmentation {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown segmentation {s:?} (decoder or binder)"))
+        by_name(s, "segmentation", "decoder or binder")
     }
 }
 
 impl std::str::FromStr for PixelReadout {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown pixel readout {s:?} (upsampled or chromaticity)"))
+        by_name(s, "pixel readout", "upsampled or chromaticity")
     }
 }
 

@@ -164,7 +164,8 @@ impl TrainConfig {
     /// pixel patches of simulator videos, sized to train in under half an hour on 2 cores:
     /// single-frame windows, a 128-wide decoder, and neither the backbone's nor the decoder's
     /// absolute position codes (both zero and untrained), without which slots partition the
-    /// static scene by position rather than by content.
+    /// static scene by position rather than by content; and the chromaticity clustering loss
+    /// (weight 1), which makes the segments follow colour.
     pub fn sim_default() -> Self {
         let backbone = DinoV2Config { embed_dim: 128, depth: 2, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() };
         let slots = SlotConfig {
@@ -177,10 +178,10 @@ impl TrainConfig {
             decoder_hidden: 128,
             target_dim: 3 * 8 * 8,
             background_layer: false,
-            segmentation: Segmentation::Binder,
-            pixels: PixelReadout::Chromaticity,
+            segmentation: Default::default(),
+            pixels: Default::default(),
         };
-        TrainConfig {
+        let mut config = TrainConfig {
             backbone,
             slots,
             target: Target::PixelPatches,
@@ -189,9 +190,20 @@ impl TrainConfig {
             batch_size: 16,
             epochs: 12,
             checkpoint_every: 100,
-            cluster_weight: 1.0,
             ..Self::solv(100)
-        }
+        };
+        config.set_cluster_weight(1.0);
+        config
+    }
+
+    /// Sets the clustering loss's weight and with it where the trained model's segmentation is
+    /// read: a binder trained to cluster segments by its assignment, each pixel read by the same
+    /// clustering; otherwise SOLV's decoder masks, upsampled.
+    pub fn set_cluster_weight(&mut self, weight: f64) {
+        self.cluster_weight = weight;
+        let clustered = weight > 0.0;
+        self.slots.segmentation = if clustered { Segmentation::Binder } else { Segmentation::Decoder };
+        self.slots.pixels = if clustered { PixelReadout::Chromaticity } else { PixelReadout::Upsampled };
     }
 
     /// Whether training needs the videos' background (their median frame).
@@ -462,8 +474,7 @@ fn chromaticity_patches(frames: Tensor<4>, p: usize) -> Tensor<3> {
     let device = frames.device();
     let channel = |v: [f32; 3]| Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), &device);
     let rgb = frames * channel(IMAGENET_STD) + channel(IMAGENET_MEAN);
-    // The small floor keeps black pixels (no colour to speak of) from dividing by zero.
-    let chroma = rgb.clone() * 3.0 / (rgb.sum_dim(1) + 1e-2);
+    let chroma = rgb.clone() * 3.0 / (rgb.sum_dim(1) + crate::masks::CHROMATICITY_FLOOR);
     patchify(chroma, p).detach()
 }
 

@@ -2,7 +2,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::{Device, Tensor};
-use asolv_encoders::masks::{assign_pixels, overlay};
+use asolv_encoders::masks::overlay;
 use asolv_encoders::preprocess::{collect_image_paths, load_image};
 use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Encoder, WeightSource};
 use image::RgbImage;
@@ -165,7 +165,7 @@ fn save_masks(config: &AsolvConfig, segments: Tensor<3>, frames: &[RgbImage], pa
     let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let per = config.head.k * config.slots.tokens();
     for (i, (frame, path)) in frames.iter().zip(paths).enumerate() {
-        let labels = assign_pixels(&masks[i * per..(i + 1) * per], config.head.k, config.slots.grid, frame, config.slots.pixels);
+        let labels = config.pixel_labels(&masks[i * per..(i + 1) * per], frame);
         let img = overlay(frame, &labels, config.head.k);
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let target = dir.join(format!("{name}_masks.png"));

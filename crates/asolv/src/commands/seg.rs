@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
-use asolv_encoders::masks::{assign_pixels, overlay};
+use asolv_encoders::masks::overlay;
 use asolv_encoders::Encoder;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
@@ -95,7 +95,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             .collect();
         let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
         let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let labels = assign_pixels(&masks, config.head.k, config.slots.grid, &frame, config.slots.pixels);
+        let labels = config.pixel_labels(&masks, &frame);
         overlay(&frame, &labels, config.head.k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
         scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou: matched_miou(&truth, &pred, background) });

@@ -9,7 +9,6 @@ use asolv_data::{DatasetIndex, Episode};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::from_hf_names;
 use asolv_encoders::preprocess::resize_plane;
-use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
 use asolv_encoders::training::{ModelInit, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
@@ -150,12 +149,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.warmup_fraction = args.warmup_fraction.unwrap_or(config.warmup_fraction);
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
     config.motion_mask_weight = args.motion_mask_weight.unwrap_or(config.motion_mask_weight);
-    config.cluster_weight = args.cluster_weight.unwrap_or(config.cluster_weight);
-    // A binder trained to cluster segments by its assignment, read per pixel by the same
-    // clustering; otherwise SOLV's decoder masks, upsampled.
-    let clustered = config.cluster_weight > 0.0;
-    config.slots.segmentation = if clustered { Segmentation::Binder } else { Segmentation::Decoder };
-    config.slots.pixels = if clustered { PixelReadout::Chromaticity } else { PixelReadout::Upsampled };
+    config.set_cluster_weight(args.cluster_weight.unwrap_or(config.cluster_weight));
 
     let mut init = ModelInit::default();
     if let Some(path) = &args.backbone_weights {
