@@ -11,7 +11,7 @@ use burn::tensor::{Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::attention::fused_qkv_attention;
-use crate::kernels::{gelu, linear};
+use crate::kernels::{linear, linear_gelu, linear_residual};
 use crate::resample::bicubic_matrix;
 use crate::weights::{Init, ParamLoader};
 
@@ -133,14 +133,10 @@ impl Block {
 
     /// x: (B, T, D) -> (B, T, D)
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self.attn(self.norm1.forward(x.clone()));
-        let x = x + h * self.ls1.val().unsqueeze::<3>();
-        let h = linear(&self.fc2, gelu(linear(&self.fc1, self.norm2.forward(x.clone()))));
-        x + h * self.ls2.val().unsqueeze::<3>()
-    }
-
-    fn attn(&self, x: Tensor<3>) -> Tensor<3> {
-        linear(&self.proj, fused_qkv_attention(linear(&self.qkv, x), self.num_heads, None))
+        let heads = fused_qkv_attention(linear(&self.qkv, self.norm1.forward(x.clone())), self.num_heads, None);
+        let x = linear_residual(&self.proj, heads, x, Some(self.ls1.val()));
+        let hidden = linear_gelu(&self.fc1, self.norm2.forward(x.clone()));
+        linear_residual(&self.fc2, hidden, x, Some(self.ls2.val()))
     }
 }
 

@@ -110,6 +110,45 @@ fn quick_gelu_slice(v: &mut [f32]) {
     }
 }
 
+/// gelu(x + b) on whole rows of `bias.len()` values.
+#[inline(always)]
+fn bias_gelu_rows(rows: &mut [f32], bias: &[f32]) {
+    for row in rows.chunks_exact_mut(bias.len()) {
+        for (x, b) in row.iter_mut().zip(bias) {
+            *x = gelu_scalar(*x + b);
+        }
+    }
+}
+
+#[inline(always)]
+fn bias_quick_gelu_rows(rows: &mut [f32], bias: &[f32]) {
+    for row in rows.chunks_exact_mut(bias.len()) {
+        for (x, b) in row.iter_mut().zip(bias) {
+            let y = *x + b;
+            *x = y / (1.0 + exp(-1.702 * y));
+        }
+    }
+}
+
+#[inline(always)]
+fn add_bias_rows(rows: &mut [f32], bias: &[f32]) {
+    for row in rows.chunks_exact_mut(bias.len()) {
+        row.iter_mut().zip(bias).for_each(|(x, b)| *x += b);
+    }
+}
+
+/// residual + (x + b) * scale on whole rows (scale 1 where there is none).
+#[inline(always)]
+fn bias_residual_rows(rows: &mut [f32], bias: &[f32], residual: &[f32], scale: Option<&[f32]>) {
+    let n = bias.len();
+    for (row, res) in rows.chunks_exact_mut(n).zip(residual.chunks_exact(n)) {
+        match scale {
+            Some(s) => row.iter_mut().zip(bias).zip(res).zip(s).for_each(|(((x, b), r), s)| *x = (*x + b).mul_add(*s, *r)),
+            None => row.iter_mut().zip(bias).zip(res).for_each(|((x, b), r)| *x = *x + b + r),
+        }
+    }
+}
+
 /// Softmax of `scale * row`, in place; returns nothing to normalise later: the row sums to 1.
 #[inline(always)]
 fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
@@ -303,31 +342,124 @@ unsafe fn fma_matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: us
 /// x (..., in) -> x W + b (..., out) for a burn `Linear` (weight stored (in, out)): one
 /// [`matmul`] into a fresh f32 buffer, never zeroed.
 pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    match product(layer, x, true) {
+        Ok(p) => p.with_bias(),
+        Err(x) => layer.forward(x),
+    }
+}
+
+/// gelu(x W + b): the bias is added in GELU's pass over the output, so the product writes
+/// its output once instead of starting from a copy of the bias.
+pub fn linear_gelu<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    match product(layer, x, false) {
+        Ok(p) => p.map_rows(|row, bias| dispatch_simd!(bias_gelu_rows(row, bias))),
+        Err(x) => gelu(layer.forward(x)),
+    }
+}
+
+/// quick_gelu(x W + b), as [`linear_gelu`].
+pub fn linear_quick_gelu<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    match product(layer, x, false) {
+        Ok(p) => p.map_rows(|row, bias| dispatch_simd!(bias_quick_gelu_rows(row, bias))),
+        Err(x) => quick_gelu(layer.forward(x)),
+    }
+}
+
+/// residual + (x W + b) * scale, a residual branch's output projection (`scale` per output
+/// column: DINOv2's LayerScale; none for CLIP's plain sum), in one pass over the product.
+pub fn linear_residual<const D: usize>(layer: &Linear, x: Tensor<D>, residual: Tensor<D>, scale: Option<Tensor<1>>) -> Tensor<D> {
+    let unfused = |h: Tensor<D>, residual: Tensor<D>, scale: Option<Tensor<1>>| match scale {
+        Some(s) => residual + h * s.unsqueeze::<D>(),
+        None => residual + h,
+    };
+    let p = match product(layer, x, false) {
+        Ok(p) => p,
+        Err(x) => return unfused(layer.forward(x), residual, scale),
+    };
+    let n = p.values.len();
+    let plain = |t: Tensor<1>| untracked_flex(t).ok().map(|(f, _)| f);
+    let scale_flex = scale.clone().map(plain);
+    let res = untracked_flex(residual.clone()).ok().map(|(f, _)| f);
+    let r = res.as_ref().and_then(|r| contiguous_f32(r, n)).filter(|_| residual.dims()[..] == p.shape[..]);
+    let s = scale_flex.as_ref().map(|s| s.as_ref().and_then(|s| contiguous_f32(s, p.cols)));
+    let (Some(r), None | Some(Some(_))) = (r, s) else {
+        return unfused(p.with_bias(), residual, scale);
+    };
+    let s = s.flatten();
+    let cols = p.cols;
+    p.map_rows_at(|row, first, bias| {
+        let r = &r[first * cols..first * cols + row.len()];
+        dispatch_simd!(bias_residual_rows(row, bias, r, s))
+    })
+}
+
+/// x W (+ b) of a [`product`], before its bias where that was left out.
+struct Product {
+    values: Vec<f32>,
+    shape: Vec<usize>,
+    cols: usize,
+    autodiff: bool,
+    /// The layer's bias where the product left it out.
+    bias: Option<FlexTensor>,
+}
+
+impl Product {
+    fn into_tensor<const D: usize>(self) -> Tensor<D> {
+        let shape: [usize; D] = self.shape.try_into().expect("the input's rank");
+        to_tensor(self.values, shape, self.autodiff)
+    }
+
+    /// `f(rows, first row, bias)` on blocks of whole rows in parallel (the bias is zeros where
+    /// the layer has none or the product added it), then the result as a tensor.
+    fn map_rows_at<const D: usize>(self, f: impl Fn(&mut [f32], usize, &[f32]) + Sync) -> Tensor<D> {
+        let Product { mut values, shape, cols, autodiff, bias } = self;
+        let zeros = vec![0.0; if bias.is_some() { 0 } else { cols }];
+        let b = bias.as_ref().and_then(|b| contiguous_f32(b, cols)).unwrap_or(&zeros);
+        let rows_per_job = (MAP_CHUNK / cols).max(1);
+        values.par_chunks_mut(rows_per_job * cols).enumerate().for_each(|(i, block)| f(block, i * rows_per_job, b));
+        Product { values, shape, cols, autodiff, bias: None }.into_tensor()
+    }
+
+    fn map_rows<const D: usize>(self, f: impl Fn(&mut [f32], &[f32]) + Sync) -> Tensor<D> {
+        self.map_rows_at(|rows, _, bias| f(rows, bias))
+    }
+
+    /// x W + b as a tensor, the bias added now where the product left it out.
+    fn with_bias<const D: usize>(self) -> Tensor<D> {
+        if self.bias.is_none() {
+            return self.into_tensor();
+        }
+        self.map_rows(|rows, bias| dispatch_simd!(add_bias_rows(rows, bias)))
+    }
+}
+
+/// x W (+ b with `with_bias`) on the kernels, or x back when burn's ops must run it (tracked
+/// tensors, other dtypes).
+fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Result<Product, Tensor<D>> {
     let mut shape = x.dims();
     let [d_in, d_out] = layer.weight.dims();
-    let (x_flex, autodiff) = match untracked_flex(x) {
-        Ok(f) => f,
-        Err(x) => return layer.forward(x),
-    };
+    let (x_flex, autodiff) = untracked_flex(x)?;
     // The weight, and the bias where there is one, must be plain f32 values too.
     let weight = untracked_flex(layer.weight.val()).ok().map(|(w, _)| w);
     let bias = layer.bias.as_ref().map(|b| untracked_flex(b.val()).ok().map(|(b, _)| b));
     let w = weight.as_ref().and_then(|w| w.as_slice::<f32>());
-    let b = bias.as_ref().map(|b| b.as_ref().and_then(|b| b.as_slice::<f32>()));
-    let (Some(xs), Some(w), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), w, b) else {
-        return layer.forward(x_from(x_flex, autodiff));
+    let (Some(xs), Some(w), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), w, bias.as_ref().map(|b| b.as_ref().and_then(|b| contiguous_f32(b, d_out)))) else {
+        return Err(x_from(x_flex, autodiff));
     };
-    let bias = b.flatten().map_or(Bias::None, Bias::Columns);
+    let bias = bias.flatten();
+    let in_product = match (&bias, with_bias) {
+        (Some(b), true) => Bias::Columns(contiguous_f32(b, d_out).expect("checked above")),
+        _ => Bias::None,
+    };
     let rows = xs.len() / d_in;
     let x_view = Strided { ptr: xs.as_ptr(), row_stride: d_in as isize, col_stride: 1 };
     let w_view = Strided { ptr: w.as_ptr(), row_stride: d_out as isize, col_stride: 1 };
     // SAFETY: (rows, d_in) and (d_in, d_out) row-major slices of exactly those lengths, into a
     // (rows, d_out) buffer that matmul writes in full.
-    let out = unsafe { written_by(rows * d_out, |dst| matmul(rows, d_out, d_in, dst, d_out, bias, x_view, w_view, true)) };
+    let values = unsafe { written_by(rows * d_out, |dst| matmul(rows, d_out, d_in, dst, d_out, in_product, x_view, w_view, true)) };
     shape[D - 1] = d_out;
-    to_tensor(out, shape, autodiff)
+    Ok(Product { values, shape: shape.to_vec(), cols: d_out, autodiff, bias: if with_bias { None } else { bias } })
 }
-
 /// A raw pointer shared by the attention jobs, each writing its own rows and columns.
 #[derive(Clone, Copy)]
 struct OutPtr(*mut f32);
@@ -479,6 +611,31 @@ mod tests {
     }
 
     #[test]
+    fn fused_epilogues_match_burns_ops() {
+        let device = Device::flex();
+        // 700 rows of 24: several parallel row blocks, the last one short.
+        let x = random([2, 350, 40], 1.0, 5);
+        let residual = random([2, 350, 24], 1.0, 6);
+        let scale = Tensor::<1>::from_data(TensorData::new((0..24).map(|i| 0.1 * i as f32 - 1.0).collect::<Vec<f32>>(), [24]), &device);
+        for bias in [true, false] {
+            let layer = burn::nn::LinearConfig::new(40, 24).with_bias(bias).init(&device);
+            let h = layer.forward(x.clone());
+            assert!(max_abs_diff(linear_gelu(&layer, x.clone()), activation::gelu(h.clone())) < 1e-5, "gelu, bias {bias}");
+            let quick = h.clone() * activation::sigmoid(h.clone() * 1.702);
+            assert!(max_abs_diff(linear_quick_gelu(&layer, x.clone()), quick) < 1e-5, "quick gelu, bias {bias}");
+            let scaled = residual.clone() + h.clone() * scale.clone().unsqueeze::<3>();
+            assert!(max_abs_diff(linear_residual(&layer, x.clone(), residual.clone(), Some(scale.clone())), scaled) < 1e-5, "scaled residual, bias {bias}");
+            assert!(max_abs_diff(linear_residual(&layer, x.clone(), residual.clone(), None), residual.clone() + h) < 1e-5, "residual, bias {bias}");
+        }
+        // A residual that is a strided view (not its buffer's values in order) takes burn's ops.
+        let layer = burn::nn::LinearConfig::new(40, 24).init(&device);
+        let wide = random([2, 350, 48], 1.0, 7);
+        let view = wide.narrow(2, 8, 24);
+        let expected = view.clone() + layer.forward(x.clone());
+        assert!(max_abs_diff(linear_residual(&layer, x, view, None), expected) < 1e-5);
+    }
+
+    #[test]
     fn tracked_tensors_keep_burns_ops() {
         let x = random([1, 4, 6], 1.0, 3);
         let tracked = Tensor::from_data(x.to_data(), &Device::flex().autodiff()).require_grad();
@@ -486,7 +643,11 @@ mod tests {
         let y = gelu(tracked.clone());
         assert!(y.is_tracked(), "gelu must stay in the graph for training");
         let layer = burn::nn::LinearConfig::new(6, 5).init(&Device::flex().autodiff());
-        assert!(linear(&layer, Tensor::<3>::from_data(x.to_data(), &Device::flex().autodiff())).is_tracked());
+        let on_autodiff = Tensor::<3>::from_data(x.to_data(), &Device::flex().autodiff());
+        assert!(linear(&layer, on_autodiff.clone()).is_tracked());
+        assert!(linear_gelu(&layer, on_autodiff.clone()).is_tracked());
+        let residual = Tensor::<3>::zeros([1, 4, 5], &Device::flex().autodiff());
+        assert!(linear_residual(&layer, on_autodiff, residual, None).is_tracked());
         // Untracked on an autodiff device: the fast path, and the result stays on that device.
         let frozen = gelu(Tensor::<3>::from_data(x.to_data(), &Device::flex().autodiff()));
         assert!(frozen.is_autodiff() && !frozen.is_tracked());

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::attention::fused_qkv_attention;
 use crate::dinov2::patchify;
-use crate::kernels::{linear, quick_gelu};
+use crate::kernels::{linear, linear_quick_gelu, linear_residual};
 use crate::weights::{Init, ParamLoader};
 
 /// CLIP's `LayerNorm` (PyTorch's default eps).
@@ -86,10 +86,10 @@ impl ResidualBlock {
 
     /// (B, T, W) -> (B, T, W)
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = linear(&self.out_proj, fused_qkv_attention(linear(&self.in_proj, self.ln_1.forward(x.clone())), self.heads, None));
-        let x = x + h;
-        let h = linear(&self.c_proj, quick_gelu(linear(&self.c_fc, self.ln_2.forward(x.clone()))));
-        x + h
+        let heads = fused_qkv_attention(linear(&self.in_proj, self.ln_1.forward(x.clone())), self.heads, None);
+        let x = linear_residual(&self.out_proj, heads, x, None);
+        let hidden = linear_quick_gelu(&self.c_fc, self.ln_2.forward(x.clone()));
+        linear_residual(&self.c_proj, hidden, x, None)
     }
 }
 
