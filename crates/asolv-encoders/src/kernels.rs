@@ -329,14 +329,34 @@ pub(crate) unsafe fn written_by(len: usize, fill: impl FnOnce(*mut f32)) -> Vec<
     out
 }
 
-/// dst = lhs rhs (+= with `accumulate`) on the gemm crate.
+/// Multiply-adds below which a parallel product stays on one core (the slot model's small
+/// products: splitting them costs more in synchronisation than it saves).
+const SPLIT_MIN_WORK: usize = 1 << 20;
+
+/// dst = lhs rhs (+= with `accumulate`) on the gemm crate. A parallel product's output
+/// columns are split between the rayon threads, each part one single-threaded gemm on a
+/// multiple of 16 columns (the microkernel's width): the gemm's own threading synchronises
+/// within the product, which measured slower on the ViTs' (865, 768) x (768, 768..3072).
 #[allow(clippy::too_many_arguments)]
 unsafe fn fma_matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, accumulate: bool, lhs: Strided, rhs: Strided, parallel: bool) {
-    let threads = if parallel { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
-    // SAFETY: the caller's contract.
-    unsafe {
-        gemm::gemm(m, n, k, dst, 1, dst_stride as isize, accumulate, lhs.ptr, lhs.col_stride, lhs.row_stride, rhs.ptr, rhs.col_stride, rhs.row_stride, if accumulate { 1.0 } else { 0.0 }, 1.0, false, false, false, threads);
+    let threads = if parallel && m * n * k >= SPLIT_MIN_WORK { rayon::current_num_threads() } else { 1 };
+    let width = n.div_ceil(threads).div_ceil(16) * 16;
+    let dst = OutPtr(dst);
+    let part = |c0: usize| {
+        // Whole views, not their raw fields, are what the threads share.
+        let (lhs, rhs) = (lhs, rhs);
+        let cols = width.min(n - c0);
+        let rhs_part = Strided { ptr: rhs.ptr.wrapping_offset(c0 as isize * rhs.col_stride), ..rhs };
+        // SAFETY: the caller's contract; columns [c0, c0 + cols) of dst and rhs, which no other
+        // part touches.
+        unsafe {
+            gemm::gemm(m, cols, k, dst.at(c0), 1, dst_stride as isize, accumulate, lhs.ptr, lhs.col_stride, lhs.row_stride, rhs_part.ptr, rhs_part.col_stride, rhs_part.row_stride, if accumulate { 1.0 } else { 0.0 }, 1.0, false, false, false, gemm::Parallelism::None);
+        }
+    };
+    if width >= n {
+        return part(0);
     }
+    (0..n).step_by(width).collect::<Vec<_>>().into_par_iter().for_each(part);
 }
 
 /// x (..., in) -> x W + b (..., out) for a burn `Linear` (weight stored (in, out)): one
@@ -460,10 +480,11 @@ fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Res
     shape[D - 1] = d_out;
     Ok(Product { values, shape: shape.to_vec(), cols: d_out, autodiff, bias: if with_bias { None } else { bias } })
 }
-/// A raw pointer shared by the attention jobs, each writing its own rows and columns.
+/// A raw pointer shared by parallel jobs, each writing its own rows and columns.
 #[derive(Clone, Copy)]
 struct OutPtr(*mut f32);
-// SAFETY: jobs write disjoint (query block, head) regions of the output.
+// SAFETY: jobs write disjoint regions of the output: (query block, head) in attention, column
+// ranges in a split product.
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
@@ -607,6 +628,13 @@ mod tests {
             let fast = linear(&layer, x.clone());
             assert_eq!(fast.dims(), [3, 17, 24]);
             assert!(max_abs_diff(fast, layer.forward(x.clone())) < 1e-5, "bias {bias}");
+        }
+        // Large enough to be split between the threads, on uneven column parts (64 + 36 on two).
+        assert!(300 * 128 * 100 >= SPLIT_MIN_WORK);
+        let x = random([1, 300, 128], 1.0, 8);
+        for bias in [true, false] {
+            let layer = burn::nn::LinearConfig::new(128, 100).with_bias(bias).init(&device);
+            assert!(max_abs_diff(linear(&layer, x.clone()), layer.forward(x.clone())) < 1e-4, "bias {bias}");
         }
     }
 
