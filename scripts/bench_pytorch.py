@@ -2,14 +2,16 @@
 """PyTorch side of `asolv bench`: the same models, sizes and batch as asolv's configurations,
 random weights, f32 on CPU, timed the same way (warm-up, median of runs).
 
-Called by `asolv bench` with `--configs JSON`; prints a JSON list of median seconds, one per
-configuration (null where a model's library, e.g. torchvision, is not installed). Never needed
-by tests or CI.
+`asolv bench` runs it as a server, one JSON request per line on stdin and one JSON reply per
+line on stdout, so that its runs alternate with asolv's:
+  {"config": {...}}  builds that configuration's model: {"ready": true}, or false where the
+                     model's library (torchvision) is not installed;
+  {"run": true}      times one run of the current model: {"seconds": s}.
+Never needed by tests or CI.
 """
-import argparse
 import json
 import math
-import statistics
+import sys
 import time
 
 import torch
@@ -286,32 +288,24 @@ def model_for(c):
 
 
 def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--configs", required=True)
-    p.add_argument("--runs", type=int, default=5)
-    p.add_argument("--warmup", type=int, default=1)
-    args = p.parse_args()
     torch.manual_seed(0)
-    results = []
-    for c in json.loads(args.configs):
-        f = model_for(c)
-        if f is None:
-            results.append(None)
-            continue
-        x = torch.randn(c["batch"], 3, c["height"], c["width"])
-        # asolv's bf16 matmuls are compared with PyTorch's bf16 autocast (oneDNN, AMX where the
-        # CPU has it); everything else runs in f32.
-        bf16 = c.get("precision") == "bf16"
-        with torch.inference_mode(c["model"] != "train-step"), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            for _ in range(args.warmup):
-                f(x)
-            times = []
-            for _ in range(args.runs):
+    f = x = c = None
+    for line in sys.stdin:
+        request = json.loads(line)
+        if "config" in request:
+            c = request["config"]
+            f = model_for(c)
+            x = torch.randn(c["batch"], 3, c["height"], c["width"])
+            reply = {"ready": f is not None}
+        else:
+            # asolv's bf16 matmuls are compared with PyTorch's bf16 autocast (oneDNN, AMX where
+            # the CPU has it); everything else runs in f32.
+            bf16 = c.get("precision") == "bf16"
+            with torch.inference_mode(c["model"] != "train-step"), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 t = time.perf_counter()
                 f(x)
-                times.append(time.perf_counter() - t)
-        results.append(statistics.median(times))
-    print(json.dumps(results))
+                reply = {"seconds": time.perf_counter() - t}
+        print(json.dumps(reply), flush=True)
 
 
 if __name__ == "__main__":

@@ -231,6 +231,48 @@ fn every_subcommand_has_help() {
     }
 }
 
+/// `bench` alternates its runs with a PyTorch side that speaks the script's protocol; here a
+/// stand-in for python that answers every run with 0.25 s, so the ratio is known exactly.
+#[test]
+fn bench_alternates_with_the_pytorch_side_and_prints_json() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let python = dir.path().join("python");
+    let script = dir.path().join("server.py");
+    std::fs::write(&script, "").unwrap();
+    // `-c "import torch"` is the availability check; otherwise serve one reply per request.
+    let serve = r#"#!/bin/sh
+[ "$1" = "-c" ] && exit 0
+while read -r line; do
+  case "$line" in
+    *config*) echo '{"ready": true}' ;;
+    *) echo "$line" >> "$0.runs"; echo '{"seconds": 0.25}' ;;
+  esac
+done
+"#;
+    std::fs::write(&python, serve).unwrap();
+    std::fs::set_permissions(&python, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let o = asolv(&[
+        "bench", "--only", "baseline byol", "--runs", "3", "--warmup", "1", "--json",
+        "--python", python.to_str().unwrap(), "--pytorch-script", script.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&o.stdout).expect("--json prints JSON");
+    let row = &rows.as_array().expect("a list of rows")[..];
+    assert_eq!(row.len(), 1);
+    assert_eq!(row[0]["name"], "baseline byol 224x224 batch 8");
+    assert_eq!(row[0]["pytorch_seconds"], 0.25);
+    let seconds = row[0]["asolv_seconds"].as_f64().unwrap();
+    assert!(seconds > 0.0);
+    assert!((row[0]["speed_ratio"].as_f64().unwrap() - 0.25 / seconds).abs() < 1e-9);
+    // One warm-up and three timed runs on the PyTorch side too.
+    assert_eq!(std::fs::read_to_string(dir.path().join("python.runs")).unwrap().lines().count(), 4);
+    // Without the script: a clear error, not a broken pipe.
+    let o = asolv(&["bench", "--only", "baseline byol", "--python", python.to_str().unwrap(), "--pytorch-script", "/nonexistent/bench.py"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no PyTorch script at /nonexistent/bench.py"));
+}
+
 #[test]
 fn sim_check_passes_on_asolvs_scene_and_prints_json() {
     let o = asolv(&["sim-check", "--json"]);

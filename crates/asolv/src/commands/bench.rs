@@ -3,8 +3,9 @@
 //! (scripts/bench_pytorch.py) run in the same invocation where PyTorch is importable.
 //! A benchmark, not a test: it asserts nothing.
 
+use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
-use std::process::Command;
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -124,14 +125,16 @@ fn random_images(c: &BenchConfig, device: &Device) -> Tensor<4> {
     Tensor::from_data(TensorData::new(v, [c.batch, 3, c.height, c.width]), device)
 }
 
-/// asolv's time, and with `--matmul bf16` the output's error against f32: the norm of the
-/// difference over the f32 output's norm, from one more run in f32.
-fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<(f64, Option<f64>)> {
+/// One configuration's workload on asolv, run once per call: its output (empty for a
+/// training step), to compare precisions.
+type Runner = Box<dyn FnMut() -> Result<Vec<f32>>>;
+
+fn asolv_runner(c: &BenchConfig, device: &Device) -> Result<Runner> {
     if c.model == "train-step" {
-        return Ok((time_train_step(c, args, device)?, None));
+        return train_step(c, device);
     }
     let images = random_images(c, device);
-    let mut run: Box<dyn FnMut() -> Result<Vec<f32>>> = if c.model == "baseline" {
+    Ok(if c.model == "baseline" {
         let encoder = BaselineEncoder::random(Baseline::parse(c.backbone).context("unknown baseline")?, 0, device);
         Box::new(move || floats(encoder.forward(images.clone())?))
     } else {
@@ -148,11 +151,15 @@ fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<(f64
                 Box::new(move || floats(enc.forward(images.clone())?.representation))
             }
         }
-    };
-    let (seconds, out) = time_runs(args, &mut run)?;
+    })
+}
+
+/// With `--matmul bf16`, the output's error against f32: the norm of the difference over the
+/// f32 output's norm, from one more run in f32.
+fn error_vs_f32(run: &mut Runner, out: &[f32]) -> Result<Option<f64>> {
     let mode = asolv_encoders::matmul_mode();
     if mode == Matmul::F32 {
-        return Ok((seconds, None));
+        return Ok(None);
     }
     asolv_encoders::set_matmul(Matmul::F32);
     let exact = run();
@@ -160,7 +167,7 @@ fn time_asolv(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<(f64
     let exact = exact?;
     let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>().sqrt();
     let diff = norm(&mut out.iter().zip(&exact).map(|(a, b)| (a - b) as f64));
-    Ok((seconds, Some(diff / norm(&mut exact.iter().map(|&x| x as f64)).max(f64::MIN_POSITIVE))))
+    Ok(Some(diff / norm(&mut exact.iter().map(|&x| x as f64)).max(f64::MIN_POSITIVE)))
 }
 
 fn floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
@@ -171,7 +178,7 @@ fn floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
 /// of 5 frames with half of each frame's tokens kept, spatial and temporal binders, the merger
 /// (never skipped), the decoder over all tokens, MSE to the middle frame's features, backward,
 /// gradient clipping at 1 and Adam. The features are random: the backbone is not timed.
-fn time_train_step(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result<f64> {
+fn train_step(c: &BenchConfig, device: &Device) -> Result<Runner> {
     let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
     let ad = device.clone().autodiff();
     let slots = SlotConfig::for_backbone(backbone.embed_dim, (c.height / backbone.patch_size, c.width / backbone.patch_size));
@@ -192,60 +199,85 @@ fn time_train_step(c: &BenchConfig, args: &BenchArgs, device: &Device) -> Result
     let mode = MergeMode::Threshold { distance: 0.12, skip: vec![false; b] };
     let mut model = Some(Solv::load(&mut ParamLoader::random(0, &ad), &slots));
     let mut optim: ModuleOptimizer = adam();
-    let (seconds, ()) = time_runs(args, || {
+    Ok(Box::new(move || {
         let solv = model.take().context("the model is returned by every step")?;
         let out = solv.forward(features.clone(), indices.clone(), present.clone(), &mode, None);
         let loss = reconstruction_loss(out.reconstruction, target.clone());
         let mut grads = GradientsParams::from_grads(loss.backward(), &solv);
         clip_global_norm(&solv, &mut grads, 1.0);
         model = Some(optim.step(4e-4, solv, grads));
-        Ok(())
-    })?;
-    Ok(seconds)
+        Ok(Vec::new())
+    }))
 }
 
-/// Median seconds of `args.runs` calls after `args.warmup` untimed ones, and the last call's
-/// output.
-fn time_runs<T>(args: &BenchArgs, mut run: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
-    for _ in 0..args.warmup {
-        run()?;
-    }
-    let mut times = Vec::with_capacity(args.runs);
-    let mut last = None;
-    for _ in 0..args.runs {
-        let t = Instant::now();
-        last = Some(run()?);
-        times.push(t.elapsed().as_secs_f64());
-    }
-    Ok((median(times), last.context("at least one run")?))
+/// The PyTorch script (scripts/bench_pytorch.py) as a server: it builds one configuration's
+/// model at a time and times one run per request, so that asolv's and PyTorch's runs can
+/// alternate and both see the same load on a shared machine.
+struct PyTorch {
+    child: Child,
+    input: ChildStdin,
+    output: BufReader<ChildStdout>,
 }
 
-/// Runs the PyTorch script on the same configurations; None when PyTorch is not importable.
-fn time_pytorch(configs: &[BenchConfig], args: &BenchArgs) -> Result<Option<Vec<Option<f64>>>> {
-    let has_torch = Command::new(&args.python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
-    if !has_torch {
-        tracing::warn!("PyTorch is not importable by {}: no ratios", args.python);
-        return Ok(None);
+impl PyTorch {
+    /// The server, or None (with a warning) where PyTorch is not importable.
+    fn start(args: &BenchArgs) -> Result<Option<Self>> {
+        let has_torch = Command::new(&args.python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
+        if !has_torch {
+            tracing::warn!("PyTorch is not importable by {}: no ratios", args.python);
+            return Ok(None);
+        }
+        let script = args
+            .pytorch_script
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scripts/bench_pytorch.py")));
+        if !script.is_file() {
+            bail!("no PyTorch script at {} (--pytorch-script)", script.display());
+        }
+        let mut child = Command::new(&args.python)
+            .arg(&script)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting {}", script.display()))?;
+        let (input, output) = (child.stdin.take().context("the script's stdin")?, child.stdout.take().context("the script's stdout")?);
+        Ok(Some(PyTorch { child, input, output: BufReader::new(output) }))
     }
-    let script = args
-        .pytorch_script
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scripts/bench_pytorch.py")));
-    let out = Command::new(&args.python)
-        .arg(&script)
-        .args(["--runs", &args.runs.to_string(), "--warmup", &args.warmup.to_string()])
-        .arg("--configs")
-        .arg(serde_json::to_string(configs)?)
-        .output()
-        .with_context(|| format!("running {}", script.display()))?;
-    if !out.status.success() {
-        bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+
+    fn ask(&mut self, request: serde_json::Value) -> Result<serde_json::Value> {
+        writeln!(self.input, "{request}").and_then(|()| self.input.flush()).context("writing to the PyTorch script")?;
+        let mut line = String::new();
+        if self.output.read_line(&mut line).context("reading the PyTorch script")? == 0 {
+            bail!("the PyTorch script exited (its error is above)");
+        }
+        serde_json::from_str(&line).with_context(|| format!("the PyTorch script's reply {line:?}"))
     }
-    let times: Vec<Option<f64>> = serde_json::from_slice(&out.stdout).context("reading the PyTorch script's JSON")?;
-    if times.len() != configs.len() {
-        bail!("the PyTorch script timed {} configurations, expected {}", times.len(), configs.len());
+
+    /// Builds the configuration's model; false where its library (torchvision) is missing.
+    fn load(&mut self, c: &BenchConfig) -> Result<bool> {
+        let reply = self.ask(serde_json::json!({ "config": c }))?;
+        reply["ready"].as_bool().context("the PyTorch script's reply to a configuration")
     }
-    Ok(Some(times))
+
+    /// Seconds of one run of the loaded model.
+    fn run(&mut self) -> Result<f64> {
+        self.ask(serde_json::json!({ "run": true }))?["seconds"].as_f64().context("the PyTorch script's reply to a run")
+    }
+}
+
+impl Drop for PyTorch {
+    fn drop(&mut self) {
+        // The script would otherwise wait for requests that never come.
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Seconds of one call of `f`, and its result.
+fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(f64, T)> {
+    let t = Instant::now();
+    let out = f()?;
+    Ok((t.elapsed().as_secs_f64(), out))
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
@@ -257,17 +289,33 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .into_iter()
         .filter(|c| args.only.as_ref().is_none_or(|o| c.name.contains(o.as_str())))
         .collect();
-    // Each configuration's PyTorch run follows its asolv run, so that both see the same load on
-    // a shared machine (timings there drift by tens of percent over minutes).
+    // asolv's and PyTorch's runs alternate, and each side's median is taken, so that both see
+    // the same load on a shared machine (timings there drift by tens of percent over minutes).
+    let mut pytorch = if args.no_pytorch { None } else { PyTorch::start(args)? };
     let mut asolv = Vec::new();
     let mut torch = Vec::new();
-    let mut has_torch = !args.no_pytorch;
     for c in &configs {
-        tracing::info!(config = %c.name, "timing asolv");
-        asolv.push(time_asolv(c, args, &device)?);
-        let pt = if has_torch { time_pytorch(std::slice::from_ref(c), args)? } else { None };
-        has_torch &= pt.is_some();
-        torch.push(pt.and_then(|t| t[0]));
+        tracing::info!(config = %c.name, "timing asolv and PyTorch, alternating");
+        let mut run = asolv_runner(c, &device)?;
+        let mut side = match pytorch.as_mut() {
+            Some(p) => p.load(c)?.then_some(p),
+            None => None,
+        };
+        for _ in 0..args.warmup {
+            run()?;
+            side.as_mut().map(|p| p.run()).transpose()?;
+        }
+        let (mut mine, mut theirs, mut out) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..args.runs {
+            let (seconds, o) = timed(&mut run)?;
+            mine.push(seconds);
+            out = o;
+            if let Some(p) = side.as_mut() {
+                theirs.push(p.run()?);
+            }
+        }
+        asolv.push((median(mine), error_vs_f32(&mut run, &out)?));
+        torch.push((!theirs.is_empty()).then(|| median(theirs)));
     }
     let rows: Vec<BenchRow> = configs
         .iter()
