@@ -10,8 +10,7 @@ use burn::nn::{LayerNorm, Linear};
 use burn::tensor::{Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use crate::attention::fused_qkv_attention;
-use crate::kernels::{linear, linear_gelu, linear_residual};
+use crate::kernels::{linear, linear_gelu, linear_residual, qkv_attention};
 use crate::resample::bicubic_matrix;
 use crate::weights::{Init, ParamLoader};
 
@@ -133,7 +132,7 @@ impl Block {
 
     /// x: (B, T, D) -> (B, T, D)
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let heads = fused_qkv_attention(linear(&self.qkv, self.norm1.forward(x.clone())), self.num_heads, None);
+        let heads = qkv_attention(&self.qkv, self.norm1.forward(x.clone()), self.num_heads);
         let x = linear_residual(&self.proj, heads, x, Some(self.ls1.val()));
         let hidden = linear_gelu(&self.fc1, self.norm2.forward(x.clone()));
         linear_residual(&self.fc2, hidden, x, Some(self.ls2.val()))

@@ -149,9 +149,9 @@ fn bias_residual_rows(rows: &mut [f32], bias: &[f32], residual: &[f32], scale: O
     }
 }
 
-/// Softmax of `scale * row`, in place; returns nothing to normalise later: the row sums to 1.
+/// Softmax of each row, in place; returns nothing to normalise later: the row sums to 1.
 #[inline(always)]
-fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
+fn softmax_rows(rows: &mut [f32], len: usize) {
     const LANES: usize = 16;
     for row in rows.chunks_exact_mut(len) {
         // Lane-wise partial maxima and sums so that the reductions vectorise.
@@ -167,13 +167,13 @@ fn softmax_rows(rows: &mut [f32], len: usize, scale: f32) {
         let mut chunks = row.chunks_exact_mut(LANES);
         for c in &mut chunks {
             for i in 0..LANES {
-                c[i] = exp((c[i] - max) * scale);
+                c[i] = exp(c[i] - max);
                 sums[i] += c[i];
             }
         }
         let mut sum: f32 = sums.iter().sum();
         for x in chunks.into_remainder() {
-            *x = exp((*x - max) * scale);
+            *x = exp(*x - max);
             sum += *x;
         }
         let inv = 1.0 / sum;
@@ -509,9 +509,30 @@ fn query_block(t: usize) -> usize {
 pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize) -> Result<Tensor<3>, Tensor<3>> {
     let [b, t, d3] = qkv.dims();
     let (flex, autodiff) = untracked_flex(qkv)?;
-    let Some(values) = flex.as_slice::<f32>() else {
+    let Some(values) = contiguous_f32(&flex, b * t * d3) else {
         return Err(x_from(flex, autodiff));
     };
+    Ok(to_tensor(attention_heads(values, [b, t, d3], heads, None), [b, t, d3 / 3], autodiff))
+}
+
+/// [`fused_qkv_attention`] of `qkv`'s projection of x (B, T, D), without ever adding the
+/// projection's bias to its (B, T, 3D) output: k's bias adds q·b_k to all of a query's scores,
+/// which softmax cancels, so it is dropped; v's comes out unchanged, the weights summing to 1,
+/// and is added to the heads' outputs; q's goes into each job's copy of its queries.
+pub fn qkv_attention(qkv: &Linear, x: Tensor<3>, heads: usize) -> Tensor<3> {
+    let [b, t, _] = x.dims();
+    let p = match product(qkv, x, false) {
+        Ok(p) => p,
+        Err(x) => return crate::attention::fused_qkv_attention(qkv.forward(x), heads, None),
+    };
+    let d3 = p.cols;
+    let bias = p.bias.as_ref().and_then(|b| contiguous_f32(b, d3));
+    to_tensor(attention_heads(&p.values, [b, t, d3], heads, bias), [b, t, d3 / 3], p.autodiff)
+}
+
+/// The attention of every head on contiguous q|k|v values (B, T, 3D), their projection's bias
+/// (3D) where it has not been added: (B, T, D).
+fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: Option<&[f32]>) -> Vec<f32> {
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
     let mut out = vec![0.0f32; b * t * d];
     let out_ptr = OutPtr(out.as_mut_ptr());
@@ -519,29 +540,44 @@ pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize) -> Result<Tensor<3>, Te
     let block_rows = query_block(t);
     let blocks = t.div_ceil(block_rows);
     (0..b * heads * blocks).into_par_iter().for_each_init(
-        || vec![0.0f32; block_rows * t],
-        |scores, job| {
+        || (vec![0.0f32; block_rows * t], vec![0.0f32; block_rows * hd]),
+        |(scores, queries), job| {
             let (bh, block) = (job / blocks, job % blocks);
             let (bi, h) = (bh / heads, bh % heads);
             let q0 = block * block_rows;
             let rows = block_rows.min(t - q0);
             let base = bi * t * d3 + h * hd;
-            let (q, k, v) = (&values[base + q0 * d3..], &values[base + d..], &values[base + 2 * d..]);
+            let (k, v) = (&values[base + d..], &values[base + 2 * d..]);
+            // The block's queries with their bias, scaled, contiguous: (rows, hd).
+            let (q_bias, v_bias) = match bias {
+                Some(bias) => (&bias[h * hd..(h + 1) * hd], Some(&bias[2 * d + h * hd..2 * d + (h + 1) * hd])),
+                None => (&[][..], None),
+            };
+            let queries = &mut queries[..rows * hd];
+            for (r, q) in queries.chunks_exact_mut(hd).enumerate() {
+                let src = &values[base + (q0 + r) * d3..][..hd];
+                match q_bias {
+                    [] => q.iter_mut().zip(src).for_each(|(q, x)| *q = x * scale),
+                    qb => q.iter_mut().zip(src).zip(qb).for_each(|((q, x), c)| *q = (x + c) * scale),
+                }
+            }
             let scores = &mut scores[..rows * t];
-            // SAFETY (both blocks): every pointer and stride stays inside `values`, `scores` or
-            // this job's (rows, head) block of `out`, which no other job touches.
-            // scores (rows, T) = q (rows, hd) · kᵀ (hd, T)
-            let q_view = Strided { ptr: q.as_ptr(), row_stride: d3 as isize, col_stride: 1 };
+            // SAFETY (both products): every pointer and stride stays inside `values`, `scores`,
+            // `queries` or this job's (rows, head) block of `out`, which no other job touches.
+            // scores (rows, T) = queries (rows, hd) · kᵀ (hd, T)
+            let q_view = Strided { ptr: queries.as_ptr(), row_stride: hd as isize, col_stride: 1 };
             let kt_view = Strided { ptr: k.as_ptr(), row_stride: 1, col_stride: d3 as isize };
             unsafe { matmul(rows, t, hd, scores.as_mut_ptr(), t, Bias::None, q_view, kt_view, false) };
-            dispatch_simd!(softmax_rows(scores, t, scale));
-            // out (rows, hd) = scores (rows, T) · v (T, hd)
+            dispatch_simd!(softmax_rows(scores, t));
+            // out (rows, hd) = scores (rows, T) · v (T, hd) + v's bias
             let s_view = Strided { ptr: scores.as_ptr(), row_stride: t as isize, col_stride: 1 };
             let v_view = Strided { ptr: v.as_ptr(), row_stride: d3 as isize, col_stride: 1 };
-            unsafe { matmul(rows, hd, t, out_ptr.at(bi * t * d + q0 * d + h * hd), d, Bias::None, s_view, v_view, false) };
+            let block_out = out_ptr.at(bi * t * d + q0 * d + h * hd);
+            let v_bias = v_bias.map_or(Bias::None, Bias::Columns);
+            unsafe { matmul(rows, hd, t, block_out, d, v_bias, s_view, v_view, false) };
         },
     );
-    Ok(to_tensor(out, [b, t, d], autodiff))
+    out
 }
 
 #[cfg(test)]
@@ -617,6 +653,21 @@ mod tests {
         let fast = fused_qkv_attention(qkv.clone(), 3).ok().expect("untracked f32 takes the fast path");
         let reference = crate::attention::fused_qkv_attention_burn(qkv, 3, None);
         assert!(max_abs_diff(fast, reference) < 1e-5);
+    }
+
+    #[test]
+    fn attention_on_the_projection_leaves_its_bias_out_exactly() {
+        // A large bias, so that dropping k's and moving v's would show if they were wrong.
+        let device = Device::flex();
+        let layer = burn::nn::LinearConfig::new(40, 144).init(&device);
+        let bias = Tensor::<1>::from_data(TensorData::new((0..144).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), [144]), &device);
+        let layer = burn::nn::Linear { bias: Some(burn::module::Param::from_tensor(bias)), ..layer };
+        let x = random([2, 301, 40], 1.0, 9);
+        let reference = crate::attention::fused_qkv_attention_burn(layer.forward(x.clone()), 3, None);
+        assert!(max_abs_diff(qkv_attention(&layer, x.clone(), 3), reference) < 1e-4);
+        let no_bias = burn::nn::Linear { bias: None, ..layer };
+        let reference = crate::attention::fused_qkv_attention_burn(no_bias.forward(x.clone()), 3, None);
+        assert!(max_abs_diff(qkv_attention(&no_bias, x, 3), reference) < 1e-5);
     }
 
     #[test]

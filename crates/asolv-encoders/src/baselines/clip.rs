@@ -8,9 +8,8 @@ use burn::nn::{LayerNorm, Linear};
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
-use crate::attention::fused_qkv_attention;
 use crate::dinov2::patchify;
-use crate::kernels::{linear, linear_quick_gelu, linear_residual};
+use crate::kernels::{linear, linear_quick_gelu, linear_residual, qkv_attention};
 use crate::weights::{Init, ParamLoader};
 
 /// CLIP's `LayerNorm` (PyTorch's default eps).
@@ -86,7 +85,7 @@ impl ResidualBlock {
 
     /// (B, T, W) -> (B, T, W)
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let heads = fused_qkv_attention(linear(&self.in_proj, self.ln_1.forward(x.clone())), self.heads, None);
+        let heads = qkv_attention(&self.in_proj, self.ln_1.forward(x.clone()), self.heads);
         let x = linear_residual(&self.out_proj, heads, x, None);
         let hidden = linear_quick_gelu(&self.c_fc, self.ln_2.forward(x.clone()));
         linear_residual(&self.c_proj, hidden, x, None)
