@@ -20,6 +20,7 @@ use std::path::PathBuf;
 pub use burn;
 pub use baselines::{Baseline, BaselineEncoder};
 pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, WeightSource, WeightsInfo};
+pub use kernels::amx::available as amx_available;
 pub use kernels::{Matmul, matmul_description, matmul_mode, set_matmul};
 
 /// Errors of building and running encoders, each saying what was expected and what was found.
