@@ -329,8 +329,9 @@ pub(crate) unsafe fn written_by(len: usize, fill: impl FnOnce(*mut f32)) -> Vec<
     out
 }
 
-/// Multiply-adds below which a parallel product stays on one core (the slot model's small
-/// products: splitting them costs more in synchronisation than it saves).
+/// Multiply-adds below which a parallel product stays on one core: a split pays only where
+/// each part is large (the slot model's products are far below; the ViTs' far above). A
+/// round figure, not a measured break-even.
 const SPLIT_MIN_WORK: usize = 1 << 20;
 
 /// dst = lhs rhs (+= with `accumulate`) on the gemm crate. A parallel product's output
