@@ -103,10 +103,16 @@ fn gelu_slice(v: &mut [f32]) {
     }
 }
 
+/// CLIP's QuickGELU, x * sigmoid(1.702 x).
+#[inline(always)]
+fn quick_gelu_scalar(x: f32) -> f32 {
+    x / (1.0 + exp(-1.702 * x))
+}
+
 #[inline(always)]
 fn quick_gelu_slice(v: &mut [f32]) {
     for x in v {
-        *x /= 1.0 + exp(-1.702 * *x);
+        *x = quick_gelu_scalar(*x);
     }
 }
 
@@ -124,8 +130,7 @@ fn bias_gelu_rows(rows: &mut [f32], bias: &[f32]) {
 fn bias_quick_gelu_rows(rows: &mut [f32], bias: &[f32]) {
     for row in rows.chunks_exact_mut(bias.len()) {
         for (x, b) in row.iter_mut().zip(bias) {
-            let y = *x + b;
-            *x = y / (1.0 + exp(-1.702 * y));
+            *x = quick_gelu_scalar(*x + b);
         }
     }
 }
