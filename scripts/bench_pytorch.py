@@ -274,17 +274,26 @@ def model_for(c):
         return train_step_for(c)
     if c["model"] == "baseline":
         return baseline_for(c["backbone"])
-    vit = ViT(c["backbone"]).eval()
-    if c["model"] == "backbone":
-        return lambda x: vit.norm(vit(x))
     grid = (c["height"] // 14, c["width"] // 14)
     binder = SpatialBinder(BACKBONES[c["backbone"]][0], grid).eval()
 
-    def encoder(x):
-        slots, attn = binder(vit(x)[:, 1:])
+    def slot_model(features):
+        slots, attn = binder(features)
         return what_where(slots, attn, grid)
 
-    return encoder
+    if c["model"] == "slots":
+        return slot_model
+    vit = ViT(c["backbone"]).eval()
+    if c["model"] == "backbone":
+        return lambda x: vit.norm(vit(x))
+    return lambda x: slot_model(vit(x)[:, 1:])
+
+
+def input_for(c):
+    """Frames, or for the slot model alone its backbone features (B, N, D)."""
+    if c["model"] == "slots":
+        return torch.randn(c["batch"], (c["height"] // 14) * (c["width"] // 14), BACKBONES[c["backbone"]][0])
+    return torch.randn(c["batch"], 3, c["height"], c["width"])
 
 
 def main():
@@ -295,7 +304,7 @@ def main():
         if "config" in request:
             c = request["config"]
             f = model_for(c)
-            x = torch.randn(c["batch"], 3, c["height"], c["width"])
+            x = input_for(c)
             reply = {"ready": f is not None}
         else:
             # asolv's bf16 matmuls are compared with PyTorch's bf16 autocast (oneDNN, AMX where

@@ -212,6 +212,25 @@ impl AsolvEncoder {
         let tokens = self.backbone.tokens(images, None);
         let t = tokens.dims()[1];
         let features = tokens.narrow(1, 1, t - 1); // CLS dropped, pre-norm: SOLV's features
+        self.slots_on(features, segment)
+    }
+
+    /// The slot model alone, after the backbone: its features (B, N, D), the pre-norm patch
+    /// tokens without the CLS token, N the token grid's size and D the backbone's width ->
+    /// representation and masks, as [`Self::forward`] on the frames they came from.
+    pub fn forward_features(&self, features: Tensor<3>) -> Result<AsolvOutput, EncoderError> {
+        let [_, n, d] = features.dims();
+        let (grid, width) = (self.config.slots.grid, self.config.backbone.embed_dim);
+        if (n, d) != (grid.0 * grid.1, width) {
+            return Err(EncoderError::Config(format!("features of {n} tokens x {d}, but this encoder's slot model takes {} tokens ({}x{}) x {width}", grid.0 * grid.1, grid.0, grid.1)));
+        }
+        if !features.clone().is_finite().all().into_scalar::<bool>() {
+            return Err(EncoderError::NonFinite("input features".into()));
+        }
+        self.slots_on(features, false).map(|(out, _)| out)
+    }
+
+    fn slots_on(&self, features: Tensor<3>, segment: bool) -> Result<(AsolvOutput, Option<Tensor<3>>), EncoderError> {
         let s = self.solv.s_bind.forward(features, None);
         let out = what_where(s.slots.clone(), s.attn.clone(), self.config.slots.grid, &self.config.head, &self.device);
         if !out.representation.clone().is_finite().all().into_scalar::<bool>() {
@@ -289,6 +308,7 @@ impl AsolvConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::tensor::TensorData;
 
     #[test]
     fn a_binder_segmentation_is_the_binders_assignment_merged_and_leaves_the_encoding_alone() {
@@ -309,5 +329,27 @@ mod tests {
         assert!(off < 1e-5, "{off}");
         let diff = (seg_b - seg_d).abs().max().into_scalar::<f32>();
         assert!(diff > 1e-3, "the two segmentations are different masks");
+    }
+
+    #[test]
+    fn the_slot_model_alone_on_the_backbones_features_gives_the_encoders_output_and_checks_its_input() {
+        let device = Device::flex();
+        let backbone = DinoV2Config { embed_dim: 32, depth: 1, num_heads: 2, patch_size: 8, pos_grid: 4, ..DinoV2Config::vit_s14() };
+        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Decoder, pixels: Default::default() };
+        let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig { k: 3, ..Default::default() } }, 2, &device).unwrap();
+        let n = 2 * 3 * 24 * 32;
+        let images = Tensor::<4>::from_data(TensorData::new((0..n).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect::<Vec<f32>>(), [2, 3, 24, 32]), &device);
+        let tokens = enc.backbone.tokens(images.clone(), None);
+        let whole = enc.forward(images).unwrap();
+        let alone = enc.forward_features(tokens.clone().narrow(1, 1, 12)).unwrap();
+        assert_eq!(read_floats(alone.representation).unwrap(), read_floats(whole.representation).unwrap());
+        assert_eq!(read_floats(alone.masks).unwrap(), read_floats(whole.masks).unwrap());
+        // With the CLS token left in: one token too many, named in the error.
+        let err = enc.forward_features(tokens.clone()).err().unwrap().to_string();
+        assert!(err.contains("13 tokens x 32") && err.contains("12 tokens (3x4) x 32"), "{err}");
+        let mut v = read_floats(tokens.narrow(1, 1, 12)).unwrap();
+        v[5] = f32::NAN;
+        let nan = Tensor::<3>::from_data(TensorData::new(v, [2, 12, 32]), &device);
+        assert!(matches!(enc.forward_features(nan), Err(EncoderError::NonFinite(_))));
     }
 }

@@ -91,19 +91,19 @@ fn configs() -> Vec<BenchConfig> {
         // A training step runs burn's autodiff ops, in f32 whatever `--matmul` says.
         precision: if asolv_encoders::matmul_mode() == Matmul::Bf16 && model != "train-step" { "bf16" } else { "f32" },
     };
-    vec![
-        c("backbone", "vits14", 224, 224, 8),
-        c("backbone", "vitb14", 336, 504, 1),
-        c("encoder", "vits14", 224, 224, 8),
-        c("encoder", "vitb14", 336, 504, 1),
-        c("encoder", "vitb14", 336, 504, 8),
+    // The backbone alone, the slot model alone (on random backbone features) and the whole
+    // encoder, for each of the three backbone inputs.
+    let vits = [("vits14", 224, 224, 8), ("vitb14", 336, 504, 1), ("vitb14", 336, 504, 8)];
+    let vit_rows = vits.into_iter().flat_map(|(backbone, h, w, b)| ["backbone", "slots", "encoder"].map(|model| c(model, backbone, h, w, b)));
+    vit_rows.chain([
         c("baseline", "resnet50", 224, 224, 8),
         c("baseline", "byol", 224, 224, 8),
         c("baseline", "clip", 224, 224, 8),
         c("baseline", "dinov2", 224, 224, 8),
         c("baseline", "resnet50", 224, 224, 1),
         c("train-step", "vitb14", 336, 504, 16),
-    ]
+    ])
+    .collect()
 }
 
 impl BenchConfig {
@@ -118,11 +118,11 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn random_images(c: &BenchConfig, device: &Device) -> Tensor<4> {
+/// Values uniform in [-2, 2), the same for a shape every run.
+fn random_tensor<const D: usize>(shape: [usize; D], device: &Device) -> Tensor<D> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let n = c.batch * 3 * c.height * c.width;
-    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
-    Tensor::from_data(TensorData::new(v, [c.batch, 3, c.height, c.width]), device)
+    let v: Vec<f32> = (0..shape.iter().product()).map(|_| rng.random_range(-2.0..2.0)).collect();
+    Tensor::from_data(TensorData::new(v, shape), device)
 }
 
 /// One configuration's workload on asolv, run once per call: its output (empty for a
@@ -133,7 +133,7 @@ fn asolv_runner(c: &BenchConfig, device: &Device) -> Result<Runner> {
     if c.model == "train-step" {
         return train_step(c, device);
     }
-    let images = random_images(c, device);
+    let images = random_tensor([c.batch, 3, c.height, c.width], device);
     Ok(if c.model == "baseline" {
         let encoder = BaselineEncoder::random(Baseline::parse(c.backbone).context("unknown baseline")?, 0, device);
         Box::new(move || floats(encoder.forward(images.clone())?))
@@ -144,11 +144,16 @@ fn asolv_runner(c: &BenchConfig, device: &Device) -> Result<Runner> {
                 let model = DinoV2::load(&mut ParamLoader::random(0, device), &backbone);
                 Box::new(move || floats(model.forward(images.clone()).patch_prenorm))
             }
-            _ => {
+            model => {
                 let grid = (c.height / backbone.patch_size, c.width / backbone.patch_size);
                 let slots = SlotConfig::for_backbone(backbone.embed_dim, grid);
                 let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig::default() }, 0, device)?;
-                Box::new(move || floats(enc.forward(images.clone())?.representation))
+                if model == "slots" {
+                    let features = random_tensor([c.batch, grid.0 * grid.1, backbone.embed_dim], device);
+                    Box::new(move || floats(enc.forward_features(features.clone())?.representation))
+                } else {
+                    Box::new(move || floats(enc.forward(images.clone())?.representation))
+                }
             }
         }
     })
