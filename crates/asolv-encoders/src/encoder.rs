@@ -8,7 +8,7 @@ use burn::tensor::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::EncoderError;
+use crate::{EncoderError, ensure_finite};
 use crate::dinov2::{DinoV2, DinoV2Config, from_hf_names};
 use crate::head::{HeadConfig, what_where};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, to_tensor};
@@ -206,9 +206,7 @@ impl AsolvEncoder {
         if c != 3 || (h, w) != expected {
             return Err(EncoderError::InputShape { expected: [3, expected.0, expected.1], found: [c, h, w] });
         }
-        if !images.clone().is_finite().all().into_scalar::<bool>() {
-            return Err(EncoderError::NonFinite("input images".into()));
-        }
+        ensure_finite(&images, || "input images".into())?;
         let tokens = self.backbone.tokens(images, None);
         let t = tokens.dims()[1];
         let features = tokens.narrow(1, 1, t - 1); // CLS dropped, pre-norm: SOLV's features
@@ -224,18 +222,14 @@ impl AsolvEncoder {
         if (n, d) != (grid.0 * grid.1, width) {
             return Err(EncoderError::Config(format!("features of {n} tokens x {d}, but this encoder's slot model takes {} tokens ({}x{}) x {width}", grid.0 * grid.1, grid.0, grid.1)));
         }
-        if !features.clone().is_finite().all().into_scalar::<bool>() {
-            return Err(EncoderError::NonFinite("input features".into()));
-        }
+        ensure_finite(&features, || "input features".into())?;
         self.slots_on(features, false).map(|(out, _)| out)
     }
 
     fn slots_on(&self, features: Tensor<3>, segment: bool) -> Result<(AsolvOutput, Option<Tensor<3>>), EncoderError> {
         let s = self.solv.s_bind.forward(features, None);
         let out = what_where(s.slots.clone(), s.attn.clone(), self.config.slots.grid, &self.config.head, &self.device);
-        if !out.representation.clone().is_finite().all().into_scalar::<bool>() {
-            return Err(EncoderError::NonFinite("the representation".into()));
-        }
+        ensure_finite(&out.representation, || "the representation".into())?;
         let k = out.masks.dims()[1];
         let segments = segment.then(|| match self.config.slots.segmentation {
             Segmentation::Decoder => self.solv.segment_frames(s.slots, s.attn, &out.labels, k),

@@ -43,3 +43,8 @@ pub enum EncoderError {
     #[error("training diverged at step {step}: loss {loss} (lower the learning rate, or check the data)")]
     Diverged { step: usize, loss: f32 },
 }
+
+/// Err([`EncoderError::NonFinite`]) naming `what` where `t` holds a NaN or an infinity.
+pub(crate) fn ensure_finite<const D: usize>(t: &burn::tensor::Tensor<D>, what: impl FnOnce() -> String) -> Result<(), EncoderError> {
+    if t.clone().is_finite().all().into_scalar::<bool>() { Ok(()) } else { Err(EncoderError::NonFinite(what())) }
+}

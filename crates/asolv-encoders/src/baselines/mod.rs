@@ -234,9 +234,7 @@ impl BaselineEncoder {
             Model::Clip(m) => m.forward(images),
             Model::Dino(m) => m.forward(images).cls_postnorm,
         };
-        if !out.clone().is_finite().all().into_scalar::<bool>() {
-            return Err(EncoderError::NonFinite(format!("the {} embedding", self.kind.name())));
-        }
+        crate::ensure_finite(&out, || format!("the {} embedding", self.kind.name()))?;
         Ok(out)
     }
 }
