@@ -2,12 +2,16 @@
 environment semantics (toto_benchmark/sim/dm_pour.py, DMWaterPouringEnv: _reset_with_states,
 step, reward) written out directly on MuJoCo's Python bindings, on the same model asolv's
 `toto:DIR` scene loads (the expanded XML with the mug's 2.3.7 inertial pinned, as
-../shared/toto-sim/README.md describes).
+../shared/toto-sim/README.md describes), or with `--as-loaded` the model that the
+`toto-as-loaded:DIR` scene loads (the XML exactly as this MuJoCo reads it).
 
     asolv collect --scene toto:../shared/toto-sim --successes 2 --failures 1 --seed 7 --out /tmp/toto-ds
     python scripts/make_replay_reference.py --toto ../shared/toto-sim --from-dataset /tmp/toto-ds \
         --input crates/asolv-sim/tests/fixtures/replay/input.json \
         --output crates/asolv-sim/tests/fixtures/replay/reference.json
+    python scripts/make_replay_reference.py --toto ../shared/toto-sim --as-loaded \
+        --input crates/asolv-sim/tests/fixtures/replay/input.json \
+        --output crates/asolv-sim/tests/fixtures/replay/reference_as_loaded.json
 
 Input: {"episodes": [{"tank_pos": [3], "init_joints": [7], "init_qvel": [7] (optional),
 "actions": [[7] x T]}]}. Output: {"mujoco", "episodes": [{"joints": [[7] x T], "rewards": [T],
@@ -32,8 +36,10 @@ MUG_INERTIAL_QUAT = [0.03085, 0.69227, -0.02681, 0.72048]
 MUG_DIAG_INERTIA = [1.0379e-3, 9.642e-4, 8.797e-4]
 
 
-def load_model(toto_dir):
+def load_model(toto_dir, as_loaded):
     model = mujoco.MjModel.from_xml_path(str(Path(toto_dir) / "franka_panda_pouring_expanded.xml"))
+    if as_loaded:
+        return model
     mug = model.body("mug_0").id
     model.body_mass[mug] = MUG_MASS
     model.body_ipos[mug] = MUG_INERTIAL_POS
@@ -108,11 +114,12 @@ def main():
     p.add_argument("--output", required=True)
     p.add_argument("--from-dataset", help="first write --input from this `asolv collect` folder")
     p.add_argument("--max-steps", type=int, default=600)
+    p.add_argument("--as-loaded", action="store_true", help="keep the mug's inertial as this MuJoCo computes it")
     args = p.parse_args()
     if args.from_dataset:
         Path(args.input).write_text(json.dumps(input_from_dataset(args.from_dataset, args.max_steps)))
     episodes = json.loads(Path(args.input).read_text())["episodes"]
-    model = load_model(args.toto)
+    model = load_model(args.toto, args.as_loaded)
     out = {"mujoco": mujoco.__version__, "episodes": [replay(model, e) for e in episodes]}
     Path(args.output).write_text(json.dumps(out))
     for i, e in enumerate(out["episodes"]):

@@ -26,7 +26,7 @@ const OLDEST_READABLE: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CollectConfig {
-    /// `asolv` or `toto:DIR`.
+    /// `asolv`, `toto:DIR` or `toto-as-loaded:DIR` (see `asolv_sim::Scene`).
     pub scene: String,
     pub seed: u64,
     pub successes: usize,

@@ -22,17 +22,23 @@ pub enum Scene {
     /// asolv's own scene: TOTO's kinematics and dynamics, its own geometry (see `mjcf`).
     #[default]
     Asolv,
-    /// TOTO's original files from a folder holding `franka_panda_pouring_expanded.xml`.
+    /// TOTO's original files from a folder holding `franka_panda_pouring_expanded.xml`, with
+    /// the mug's MuJoCo-2.3.7 inertial pinned as TOTO's 2023 runs had it.
     Toto(PathBuf),
+    /// TOTO's original files exactly as this MuJoCo reads them: the mug's inertial computed from
+    /// its meshes (1.007 kg instead of 0.781), which changes how the arm sags (up to 2e-2 rad
+    /// over 400 replayed steps).
+    TotoAsLoaded(PathBuf),
 }
 
 impl Scene {
-    /// `asolv` or `toto:DIR`.
+    /// `asolv`, `toto:DIR` or `toto-as-loaded:DIR`.
     pub fn parse(spec: &str) -> Result<Self, SimError> {
         match spec.split_once(':') {
             None if spec == "asolv" => Ok(Scene::Asolv),
             Some(("toto", dir)) if !dir.is_empty() => Ok(Scene::Toto(PathBuf::from(dir))),
-            _ => Err(SimError::Invalid(format!("unknown scene {spec:?}: expected asolv or toto:DIR"))),
+            Some(("toto-as-loaded", dir)) if !dir.is_empty() => Ok(Scene::TotoAsLoaded(PathBuf::from(dir))),
+            _ => Err(SimError::Invalid(format!("unknown scene {spec:?}: expected asolv, toto:DIR or toto-as-loaded:DIR"))),
         }
     }
 
@@ -55,7 +61,7 @@ impl Scene {
                     .map_err(|e| SimError::Load { what: path.display().to_string(), reason: e.to_string() })?;
                 Ok(path)
             }
-            Scene::Toto(dir) => Ok(dir.join(TOTO_XML)),
+            Scene::Toto(dir) | Scene::TotoAsLoaded(dir) => Ok(dir.join(TOTO_XML)),
         }
     }
 
@@ -63,7 +69,12 @@ impl Scene {
         match self {
             Scene::Asolv => MjModel::from_xml_string(&crate::mjcf::pouring_scene())
                 .map_err(|e| SimError::Load { what: "asolv's pouring scene".into(), reason: e.to_string() }),
-            Scene::Toto(dir) => load_toto(dir),
+            Scene::Toto(dir) => {
+                let mut model = load_toto(dir)?;
+                pin_mug_inertial(&mut model)?;
+                Ok(model)
+            }
+            Scene::TotoAsLoaded(dir) => load_toto(dir),
         }
     }
 }
@@ -73,14 +84,16 @@ fn load_toto(dir: &Path) -> Result<MjModel, SimError> {
     if !xml.is_file() {
         return Err(SimError::Load { what: xml.display().to_string(), reason: "no such file".into() });
     }
-    let mut model = MjModel::from_xml(&xml)
-        .map_err(|e| SimError::Load { what: xml.display().to_string(), reason: e.to_string() })?;
+    MjModel::from_xml(&xml).map_err(|e| SimError::Load { what: xml.display().to_string(), reason: e.to_string() })
+}
+
+fn pin_mug_inertial(model: &mut MjModel) -> Result<(), SimError> {
     let mug = model.body("mug_0").ok_or_else(|| SimError::Missing("body mug_0".into()))?.id;
     model.body_mass_mut()[mug] = MUG_MASS;
     model.body_ipos_mut()[mug] = MUG_INERTIAL_POS;
     model.body_iquat_mut()[mug] = normalised(MUG_INERTIAL_QUAT);
     model.body_inertia_mut()[mug] = MUG_DIAG_INERTIA;
-    Ok(model)
+    Ok(())
 }
 
 fn normalised(q: [f64; 4]) -> [f64; 4] {
