@@ -339,17 +339,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         })
         .collect();
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        outln!("{}", serde_json::to_string_pretty(&rows)?)?;
         return Ok(());
     }
     if asolv_encoders::matmul_mode() == Matmul::Bf16 {
-        println!("asolv's matrix products in {} (the training step's slot model stays f32); PyTorch under bf16 autocast beside them", asolv_encoders::matmul_description());
+        outln!("asolv's matrix products in {} (the training step's slot model stays f32); PyTorch under bf16 autocast beside them", asolv_encoders::matmul_description())?;
     }
-    println!("| configuration | precision | asolv s | frames/s | PyTorch s | PyTorch / asolv | error vs f32 |");
-    println!("|---|---|---|---|---|---|---|");
+    outln!("| configuration | precision | asolv s | frames/s | PyTorch s | PyTorch / asolv | error vs f32 |")?;
+    outln!("|---|---|---|---|---|---|---|")?;
     let opt = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
     for (r, c) in rows.iter().zip(&configs) {
-        println!(
+        outln!(
             "| {} | {} | {:.3} | {:.2} | {} | {} | {} |",
             r.name,
             c.precision,
@@ -358,8 +358,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             opt(r.pytorch_seconds, 3),
             opt(r.speed_ratio, 2),
             r.relative_error_vs_f32.map_or("-".to_string(), |e| format!("{e:.1e}"))
-        );
+        )?;
     }
-    println!("median of {} runs after {} warm-up; {} threads", args.runs, args.warmup, std::thread::available_parallelism().map_or(1, |n| n.get()));
+    outln!("median of {} runs after {} warm-up; {} threads", args.runs, args.warmup, std::thread::available_parallelism().map_or(1, |n| n.get()))?;
     Ok(())
 }

@@ -104,23 +104,23 @@ pub fn run(args: &BenchSimArgs) -> Result<()> {
         python,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
         return Ok(());
     }
     let opt = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.2}"));
-    println!("| {} (MuJoCo {}) | asolv | Python bindings | asolv / Python |", report.scene, report.mujoco);
-    println!("|---|---|---|---|");
-    println!(
+    outln!("| {} (MuJoCo {}) | asolv | Python bindings | asolv / Python |", report.scene, report.mujoco)?;
+    outln!("|---|---|---|---|")?;
+    outln!(
         "| env steps/s | {:.0} | {} | {} |",
         report.asolv.env_steps_per_second,
         report.python.as_ref().map_or("-".into(), |p| format!("{:.0}", p.env_steps_per_second)),
         opt(report.step_ratio)
-    );
-    println!(
+    )?;
+    outln!(
         "| ms per frame (320x240) | {:.1} | {} | {} |",
         report.asolv.ms_per_frame,
         report.python.as_ref().map_or("-".into(), |p| format!("{:.1}", p.ms_per_frame)),
         opt(report.frame_ratio)
-    );
+    )?;
     Ok(())
 }

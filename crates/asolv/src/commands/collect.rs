@@ -70,7 +70,7 @@ pub fn run_export(args: &ExportArgs) -> Result<()> {
         bar.set_position(done as u64);
     })?;
     bar.finish_and_clear();
-    println!("{}: {n} trajectories in TOTO's format{}", args.out.display(), if args.images { ", with images" } else { "" });
+    outln!("{}: {n} trajectories in TOTO's format{}", args.out.display(), if args.images { ", with images" } else { "" })?;
     Ok(())
 }
 
@@ -105,9 +105,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         mean_final_reward: index.episodes.iter().map(|e| e.final_reward).sum::<f64>() / n,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
+        outln!("{}", serde_json::to_string_pretty(&summary)?)?;
     } else {
-        println!(
+        outln!(
             "{}: {} episodes ({} successes, {} failures) from {} candidates; mean length {:.0} steps, mean final reward {:.1}",
             args.out.display(),
             summary.episodes,
@@ -116,7 +116,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
             summary.candidates,
             summary.mean_length,
             summary.mean_final_reward
-        );
+        )?;
     }
     Ok(())
 }
@@ -207,9 +207,9 @@ pub fn run_expert(args: &ExpertArgs) -> Result<()> {
         seeds: all.iter().map(|r| r.0).collect(),
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        println!(
+        outln!(
             "expert on {} (noise {}): success rate {:.2}, mean final reward {:.1}, mean length {:.0} steps over {} episodes (seeds {}..{})",
             report.scene,
             report.noise,
@@ -219,7 +219,7 @@ pub fn run_expert(args: &ExpertArgs) -> Result<()> {
             report.episodes,
             args.first_seed,
             args.first_seed + args.episodes
-        );
+        )?;
     }
     Ok(())
 }

@@ -89,10 +89,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     });
     table::write_reports(&args.out, &report)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        print!("{}", asolv_eval::table::markdown(&report.rows));
-        println!(
+        out!("{}", asolv_eval::table::markdown(&report.rows))?;
+        outln!(
             "\nweights: A-SOLV row = asolv's embedded default encoder (ViT/8 + SOLV slot model trained on simulator videos), not DINOv2 + SOLV.\n\
              counts: {} + {} demonstrations, {} agents x {} rollouts, {} epochs, observations every 10 steps (the paper: 82 + 21, 5 x 100, 80, every step).\n\
              report: {}/table.md, report.json, table.csv, success_rate.png, reward.png, rollout.gif, masks.png ({:.0} s)",
@@ -103,7 +103,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             args.epochs,
             args.out.display(),
             report.wall_seconds
-        );
+        )?;
     }
     Ok(())
 }

@@ -129,9 +129,9 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     let text = serde_json::to_string_pretty(&sidecar)?;
     asolv_formats::write_atomic(&sidecar_path(&args.out), text.as_bytes())?;
     if args.json {
-        println!("{text}");
+        outln!("{text}")?;
     } else {
-        println!("wrote {} ({} frames x {dim}) and {}", args.out.display(), sidecar.shape[0], sidecar_path(&args.out).display());
+        outln!("wrote {} ({} frames x {dim}) and {}", args.out.display(), sidecar.shape[0], sidecar_path(&args.out).display())?;
     }
     Ok(sidecar)
 }

@@ -41,11 +41,11 @@ pub fn list() -> Vec<EncoderEntry> {
 pub fn run(args: &EncodersArgs) -> Result<()> {
     let entries = list();
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&entries)?);
+        outln!("{}", serde_json::to_string_pretty(&entries)?)?;
     } else {
-        println!("| encoder | dim | weights |\n|---|---:|---|");
+        outln!("| encoder | dim | weights |\n|---|---:|---|")?;
         for e in &entries {
-            println!("| {} | {} | {} |", e.name, e.dim, e.weights);
+            outln!("| {} | {} | {} |", e.name, e.dim, e.weights)?;
         }
     }
     Ok(())

@@ -243,7 +243,7 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
             epochs.finish_and_clear();
             policy.save(out)?;
             let curve: Vec<f64> = done.losses.iter().map(|&l| l as f64).collect();
-            line_plot("BC TRAINING LOSS (MSE)", &curve, "EPOCHS").save(out.join("loss.png")).context("writing loss.png")?;
+            line_plot("BC training loss (MSE)", &curve, "epochs").save(out.join("loss.png")).context("writing loss.png and loss.svg")?;
             (samples.len(), done.epochs_done, serde_json::json!(done.losses.last()))
         }
         Algo::Iql(config) => {
@@ -259,7 +259,7 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
             steps.finish_and_clear();
             policy.save(out)?;
             let curve: Vec<f64> = done.losses.iter().map(|l| l[1] as f64).collect();
-            line_plot("IQL Q LOSS", &curve, "BLOCKS OF STEPS").save(out.join("loss.png")).context("writing loss.png")?;
+            line_plot("IQL Q loss", &curve, "blocks of steps").save(out.join("loss.png")).context("writing loss.png and loss.svg")?;
             (data.len(), done.steps_done, serde_json::json!(done.losses.last()))
         }
     };
@@ -281,9 +281,9 @@ fn train(common: &TrainCommon, algo: &Algo) -> Result<TrainReport> {
     let built = spec.build(&Device::flex())?;
     let report = train_policy(&common.dataset, &spec, &built, common.chunk.stride, algo, &common.out, &common.cache)?;
     if common.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        println!(
+        outln!(
             "{}: {} on joints + {} ({} floats), {} samples, {} {}, final loss {}, {:.0} s",
             report.policy.display(),
             report.algo,
@@ -294,7 +294,7 @@ fn train(common: &TrainCommon, algo: &Algo) -> Result<TrainReport> {
             if matches!(algo, Algo::Bc(_)) { "epochs" } else { "steps" },
             report.final_loss,
             report.wall_seconds
-        );
+        )?;
     }
     Ok(report)
 }
@@ -426,9 +426,9 @@ pub fn run_eval(args: &EvalArgs) -> Result<EvalReport> {
         asolv_formats::write_atomic(out, text.as_bytes())?;
     }
     if args.json {
-        println!("{text}");
+        outln!("{text}")?;
     } else {
-        println!(
+        outln!(
             "{} on joints + {}: success rate {:.2}, mean final reward {:.1} over {} rollouts ({:.0} s)",
             report.policy.display(),
             report.representation,
@@ -436,7 +436,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<EvalReport> {
             report.mean_reward,
             report.rollouts.len(),
             report.wall_seconds
-        );
+        )?;
     }
     Ok(report)
 }

@@ -10,7 +10,8 @@ use serde::Serialize;
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {
-    /// `asolv` (asolv's own scene) or `toto:DIR` (TOTO's original files in DIR).
+    /// `asolv` (asolv's own scene), `toto:DIR` (TOTO's original files in DIR, the mug's MuJoCo-2.3.7
+    /// inertial pinned) or `toto-as-loaded:DIR` (the same files exactly as this MuJoCo reads them).
     #[arg(long, default_value = "asolv")]
     pub scene: String,
     /// Episode seed: the initial state drawn from TOTO's reset distribution.
@@ -82,9 +83,9 @@ pub fn run(args: &RenderArgs) -> Result<()> {
         ids: args.ids.clone(),
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        outln!("{}", serde_json::to_string_pretty(&out)?)?;
     } else {
-        println!("wrote {} ({}x{}, camera {}, seed {}, MuJoCo {})", args.out.display(), w, h, args.camera, args.seed, out.mujoco);
+        outln!("wrote {} ({}x{}, camera {}, seed {}, MuJoCo {})", args.out.display(), w, h, args.camera, args.seed, out.mujoco)?;
     }
     Ok(())
 }
@@ -113,10 +114,10 @@ pub fn run_sim_check(args: &SimCheckArgs) -> Result<()> {
     let checks = asolv_sim::checks::run_all(&mut env)?;
     let report = SimCheckReport { ok: checks.iter().all(|c| c.ok), scene: args.scene.clone(), mujoco: asolv_sim::mujoco_version(), checks };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
         for c in &report.checks {
-            println!("{} {:<20} {} (expected {})", if c.ok { "ok  " } else { "FAIL" }, c.name, c.value, c.expected);
+            outln!("{} {:<20} {} (expected {})", if c.ok { "ok  " } else { "FAIL" }, c.name, c.value, c.expected)?;
         }
     }
     if !report.ok {

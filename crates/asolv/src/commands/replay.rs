@@ -12,7 +12,8 @@ use serde::Serialize;
 
 #[derive(Args, Debug, Clone)]
 pub struct ReplayArgs {
-    /// Scene: asolv, or toto:DIR (TOTO's original files) to compare with TOTO's environment.
+    /// Scene: asolv, toto:DIR (TOTO's original files, the mug's 2.3.7 inertial pinned) to compare with
+    /// TOTO's environment, or toto-as-loaded:DIR (the same files exactly as this MuJoCo reads them).
     #[arg(long, default_value = "asolv")]
     pub scene: String,
     /// The episodes: replay JSON ({"episodes": [{"tank_pos", "init_joints", "init_qvel",
@@ -64,12 +65,12 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
     bar.finish_and_clear();
     let report = ReplayReport { mujoco: asolv_sim::mujoco_version(), episodes: results };
     if args.json {
-        println!("{}", serde_json::to_string(&report)?);
+        outln!("{}", serde_json::to_string(&report)?)?;
     } else {
-        println!("| episode | steps | final reward | max reward |\n|---:|---:|---:|---:|");
+        outln!("| episode | steps | final reward | max reward |\n|---:|---:|---:|---:|")?;
         for (i, e) in report.episodes.iter().enumerate() {
             let max = e.rewards.iter().copied().fold(0.0, f64::max);
-            println!("| {i} | {} | {:.1} | {max:.1} |", e.rewards.len(), e.rewards.last().copied().unwrap_or(0.0));
+            outln!("| {i} | {} | {:.1} | {max:.1} |", e.rewards.len(), e.rewards.last().copied().unwrap_or(0.0))?;
         }
     }
     Ok(())

@@ -113,9 +113,9 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
     let text = serde_json::to_string_pretty(&report)?;
     asolv_formats::write_atomic(&args.out.join("eval-seg.json"), text.as_bytes())?;
     if args.json {
-        println!("{text}");
+        outln!("{text}")?;
     } else {
-        println!(
+        outln!(
             "{} (weights {}): FG-ARI {:.3}, mIoU {:.3} over {} held-out frames; overlays in {}",
             report.encoder,
             report.weights,
@@ -123,7 +123,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             report.miou,
             report.frames,
             args.out.display()
-        );
+        )?;
     }
     Ok(())
 }

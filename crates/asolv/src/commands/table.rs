@@ -116,10 +116,10 @@ pub struct TableReport {
 pub fn run(args: &BenchTableArgs) -> Result<()> {
     let report = run_quiet(args)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        print!("{}", markdown(&report.rows));
-        println!("reports in {} ({:.0} s)", args.out.display(), report.wall_seconds);
+        out!("{}", markdown(&report.rows))?;
+        outln!("reports in {} ({:.0} s)", args.out.display(), report.wall_seconds)?;
     }
     Ok(())
 }
@@ -248,11 +248,11 @@ pub fn write_reports(out: &Path, report: &TableReport) -> Result<()> {
     asolv_formats::write_atomic(&out.join("report.json"), serde_json::to_string_pretty(report)?.as_bytes())?;
     let labels: Vec<String> = rows.iter().map(|r| r.encoder.clone()).collect();
     let pct = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| 100.0 * f(r)).collect::<Vec<_>>();
-    bar_plot("SUCCESS RATE (%)", &labels, &pct(&|r| r.success_rate_mean), &pct(&|r| r.success_rate_std), 100.0, &PALETTE)
+    bar_plot("Success rate (%)", &labels, &pct(&|r| r.success_rate_mean), &pct(&|r| r.success_rate_std), 100.0, &PALETTE)
         .save(out.join("success_rate.png"))
-        .context("writing success_rate.png")?;
+        .context("writing success_rate.png and .svg")?;
     let rewards: Vec<f64> = rows.iter().map(|r| r.reward_mean).collect();
     let reward_std: Vec<f64> = rows.iter().map(|r| r.reward_std).collect();
-    bar_plot("FINAL REWARD", &labels, &rewards, &reward_std, 100.0, &PALETTE).save(out.join("reward.png")).context("writing reward.png")?;
+    bar_plot("Final reward", &labels, &rewards, &reward_std, 100.0, &PALETTE).save(out.join("reward.png")).context("writing reward.png and .svg")?;
     Ok(())
 }

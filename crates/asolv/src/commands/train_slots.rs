@@ -171,7 +171,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     bar.finish_and_clear();
 
     let curve: Vec<f64> = smoothed(&progress.losses, config.steps_per_epoch.clamp(1, 50));
-    line_plot("SLOT MODEL RECONSTRUCTION LOSS (MSE)", &curve, "STEPS").save(args.out.join("loss.png")).context("writing loss.png")?;
+    line_plot("Slot model training loss", &curve, "steps").save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
     let report = serde_json::json!({
         "out": args.out,
         "backbone": args.out.join("backbone.safetensors"),
@@ -188,9 +188,9 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     });
     asolv_formats::write_atomic(&args.out.join("train.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        println!(
+        outln!(
             "trained {} steps on {frames} frames of {} videos in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
             progress.steps_done,
             source.videos(),
@@ -198,7 +198,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
             progress.losses.first().copied().unwrap_or(f32::NAN),
             progress.losses.last().copied().unwrap_or(f32::NAN),
             args.out.display()
-        );
+        )?;
     }
     Ok(())
 }
