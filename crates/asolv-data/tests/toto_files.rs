@@ -1,23 +1,22 @@
-//! TOTO's `init_positions.pickle` (from `../shared/toto-sim` when present).
+//! TOTO's `init_positions.pickle`. TOTO's files are not in the repository: these tests are
+//! ignored unless asked for (see tests/support/reference_files.rs).
 
 use std::path::PathBuf;
 
 use asolv_data::toto::load_init_positions;
 use asolv_sim::env::{JOINT_HIGH, JOINT_LOW, TANK_HIGH, TANK_LOW};
 
-fn file() -> Option<PathBuf> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/toto-sim/init_positions.pickle"));
-    if p.is_file() {
-        Some(p)
-    } else {
-        eprintln!("SKIPPED: {} is not there", p.display());
-        None
-    }
+#[path = "../../../tests/support/reference_files.rs"]
+mod reference_files;
+
+fn file() -> PathBuf {
+    reference_files::toto_sim_dir().join("init_positions.pickle")
 }
 
 #[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
 fn totos_hundred_starts_load_and_lie_in_its_reset_ranges() {
-    let Some(p) = file() else { return };
+    let p = file();
     let starts = load_init_positions(&p).unwrap();
     assert_eq!(starts.len(), 100);
     for s in &starts {
@@ -32,8 +31,9 @@ fn totos_hundred_starts_load_and_lie_in_its_reset_ranges() {
 }
 
 #[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
 fn damaged_pickles_are_errors() {
-    let Some(p) = file() else { return };
+    let p = file();
     let bytes = std::fs::read(&p).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let q = dir.path().join("x.pickle");

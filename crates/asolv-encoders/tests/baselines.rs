@@ -11,6 +11,9 @@ use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
 use asolv_encoders::{Encoder, EncoderError};
 use asolv_formats::{HostTensor, StateDict, safetensors_io};
 
+#[path = "../../../tests/support/reference_files.rs"]
+mod reference_files;
+
 const TOLERANCE_REL: f64 = 1e-4;
 
 fn dir() -> PathBuf {
@@ -63,8 +66,7 @@ fn baselines_match_the_original_libraries() {
 
 #[test]
 fn dinov2_baseline_is_the_final_norm_cls_token() {
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures");
-    let shared = std::env::var_os("ASOLV_FIXTURES").map(PathBuf::from).unwrap_or(shared);
+    let shared = reference_files::fixtures_dir();
     let device = Device::flex();
     let fixture = safetensors_io::read(&shared.join("dinov2_tiny.safetensors")).unwrap();
     // The tiny ViT's 24-wide heads cannot be read off its tensors (official DINOv2s have 64-wide

@@ -1,77 +1,74 @@
-//! The environment on asolv's scene and on TOTO's original one (`../shared/toto-sim`, or
-//! `$ASOLV_TOTO_SIM`, when present), against the figures measured on the original (see that
-//! folder's README).
-
-use std::path::PathBuf;
+//! The environment on asolv's scene and on TOTO's original one, against the figures measured
+//! on the original (see toto-sim's README). TOTO's files are not in the repository: the tests on
+//! its scene are ignored unless asked for (see tests/support/reference_files.rs).
 
 use asolv_sim::checks::{self, Check};
 use asolv_sim::env::action_for_targets;
 use asolv_sim::{InitialState, PourEnv, Scene, SimError};
 
-fn toto_dir() -> Option<PathBuf> {
-    let dir = std::env::var_os("ASOLV_TOTO_SIM")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/toto-sim")));
-    if dir.join("franka_panda_pouring_expanded.xml").is_file() {
-        Some(dir)
-    } else {
-        eprintln!("SKIPPED: TOTO's files are not at {} (set ASOLV_TOTO_SIM)", dir.display());
-        None
-    }
+#[path = "../../../tests/support/reference_files.rs"]
+mod reference_files;
+
+fn asolv_scene() -> PourEnv {
+    PourEnv::new(&Scene::Asolv).unwrap_or_else(|e| panic!("asolv's scene: {e}"))
 }
 
-/// Every scene to check: asolv's always, TOTO's when its files are there.
-fn scenes() -> Vec<(&'static str, PourEnv)> {
-    let mut out = vec![("asolv", PourEnv::new(&Scene::Asolv).unwrap_or_else(|e| panic!("asolv's scene: {e}")))];
-    if let Some(d) = toto_dir() {
-        out.push(("toto", PourEnv::new(&Scene::Toto(d)).unwrap_or_else(|e| panic!("TOTO's scene: {e}"))));
-    }
-    out
+fn totos_scene() -> PourEnv {
+    PourEnv::new(&Scene::Toto(reference_files::toto_sim_dir())).unwrap_or_else(|e| panic!("TOTO's scene: {e}"))
+}
+
+/// Runs a library check on a scene and asserts it passed, printing what it measured.
+fn passes(name: &str, mut env: PourEnv, f: impl Fn(&mut PourEnv) -> Result<Check, SimError>) {
+    let c = f(&mut env).unwrap_or_else(|e| panic!("{name}: {e}"));
+    eprintln!("{name}: {} = {} (expected {})", c.name, c.value, c.expected);
+    assert!(c.ok, "{name}: {} = {}, expected {}", c.name, c.value, c.expected);
+}
+
+/// One test on asolv's scene and one, ignored unless asked for, on TOTO's, for each
+/// `fn(scene name, environment)`.
+macro_rules! on_both_scenes {
+    ($($name:ident: $test:expr;)*) => {
+        $(mod $name {
+            use super::*;
+
+            #[test]
+            fn asolv() {
+                ($test)("asolv", asolv_scene());
+            }
+
+            #[test]
+            #[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
+            fn toto() {
+                ($test)("toto", totos_scene());
+            }
+        })*
+    };
+}
+
+on_both_scenes! {
+    scenes_have_totos_sizes: has_totos_sizes;
+    spheres_dropped_into_the_container_settle_inside_for_full_reward: |n, e| passes(n, e, checks::drop_in);
+    reward_counts_exactly_the_spheres_inside: |n, e| passes(n, e, checks::reward_counting);
+    holding_the_reset_pose_keeps_most_spheres_in_the_cup: |n, e| passes(n, e, checks::hold);
+    servo_step_responses_match_the_original: |n, e| passes(n, e, checks::servo);
+    same_seed_same_trajectory_bit_for_bit_and_state_round_trips: |n, e| passes(n, e, checks::determinism);
+    an_exploding_simulation_is_an_error_not_a_crash: exploding_simulation_is_an_error;
+    rendered_frames_agree_with_ray_cast_object_ids: rendered_frames_agree_with_ray_cast_object_ids;
+    bodies_map_to_the_objects_of_the_scene: bodies_map_to_the_objects_of_the_scene;
+    control_mapping_is_the_models_ctrlrange_and_the_experts_constants: control_mapping_is_the_models_ctrlrange_and_the_experts_constants;
+}
+
+/// 7 arm joints, 2 fingers, 12 spheres x 3 slides; 7 servos.
+fn has_totos_sizes(name: &str, env: PourEnv) {
+    let m = env.model();
+    assert_eq!((m.nq(), m.nv(), m.nu()), (45, 45, 7), "{name}");
 }
 
 #[test]
-fn scenes_have_totos_sizes() {
-    for (name, env) in scenes() {
-        let m = env.model();
-        // 7 arm joints, 2 fingers, 12 spheres x 3 slides; 7 servos.
-        assert_eq!((m.nq(), m.nv(), m.nu()), (45, 45, 7), "{name}");
-    }
-}
-
-/// Runs a library check on every scene and asserts it passed, printing what it measured.
-fn on_every_scene(f: impl Fn(&mut PourEnv) -> Result<Check, SimError>) {
-    for (name, mut env) in scenes() {
-        let c = f(&mut env).unwrap_or_else(|e| panic!("{name}: {e}"));
-        eprintln!("{name}: {} = {} (expected {})", c.name, c.value, c.expected);
-        assert!(c.ok, "{name}: {} = {}, expected {}", c.name, c.value, c.expected);
-    }
-}
-
-#[test]
-fn spheres_dropped_into_the_container_settle_inside_for_full_reward() {
-    on_every_scene(checks::drop_in);
-}
-
-#[test]
-fn reward_counts_exactly_the_spheres_inside() {
-    on_every_scene(checks::reward_counting);
-}
-
-#[test]
-fn holding_the_reset_pose_keeps_most_spheres_in_the_cup() {
-    on_every_scene(checks::hold);
-}
-
-#[test]
-fn servo_step_responses_match_the_original() {
-    on_every_scene(checks::servo);
-}
-
-#[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
 fn asolv_scene_responds_like_totos() {
-    let mut all: Vec<_> = scenes().into_iter().map(|(n, mut e)| (n, checks::step_responses(&mut e).unwrap())).collect();
-    let Some((_, toto)) = all.pop().filter(|(n, _)| *n == "toto") else { return };
-    let (_, asolv) = &all[0];
+    let asolv = checks::step_responses(&mut asolv_scene()).unwrap();
+    let toto = checks::step_responses(&mut totos_scene()).unwrap();
     // Same MuJoCo, same dynamics: within 15% both directions (the spheres bursting out of
     // differently shaped cups load j6 differently).
     for j in 0..7 {
@@ -91,62 +88,54 @@ fn reset_samples_stay_in_totos_ranges() {
     assert_ne!(InitialState::from_seed(1), InitialState::from_seed(2));
 }
 
-#[test]
-fn same_seed_same_trajectory_bit_for_bit_and_state_round_trips() {
-    on_every_scene(checks::determinism);
-}
-
-#[test]
-fn an_exploding_simulation_is_an_error_not_a_crash() {
-    for (name, mut env) in scenes() {
-        let q = env.reset(3).unwrap();
-        let mut s = env.state();
-        let nq = env.model().nq() as usize;
-        // State layout: time, qpos (nq), qvel (nv), ...; a sphere moving at 1e12 m/s.
-        s.physics[1 + nq + 9] = 1e12;
-        env.set_state(&s).unwrap();
-        let err = (0..10).map(|_| env.step(&action_for_targets(&q))).find_map(Result::err).expect("instability is reported");
-        assert!(matches!(err, SimError::Unstable { .. }), "{name}: {err}");
-        assert!(env.step(&[f64::NAN; 7]).is_err(), "{name}");
-        let short = asolv_sim::env::SimState { physics: vec![0.0; 3], ..env.state() };
-        assert!(env.set_state(&short).is_err(), "{name}");
-    }
+fn exploding_simulation_is_an_error(name: &str, mut env: PourEnv) {
+    let q = env.reset(3).unwrap();
+    let mut s = env.state();
+    let nq = env.model().nq() as usize;
+    // State layout: time, qpos (nq), qvel (nv), ...; a sphere moving at 1e12 m/s.
+    s.physics[1 + nq + 9] = 1e12;
+    env.set_state(&s).unwrap();
+    let err = (0..10).map(|_| env.step(&action_for_targets(&q))).find_map(Result::err).expect("instability is reported");
+    assert!(matches!(err, SimError::Unstable { .. }), "{name}: {err}");
+    assert!(env.step(&[f64::NAN; 7]).is_err(), "{name}");
+    let short = asolv_sim::env::SimState { physics: vec![0.0; 3], ..env.state() };
+    assert!(env.set_state(&short).is_err(), "{name}");
 }
 
 #[test]
 fn scene_names_parse_or_fail_clearly() {
     assert_eq!(Scene::parse("asolv").unwrap(), Scene::Asolv);
     assert_eq!(Scene::parse("toto:/x").unwrap(), Scene::Toto("/x".into()));
+    assert_eq!(Scene::parse("toto-as-loaded:/x").unwrap(), Scene::TotoAsLoaded("/x".into()));
     assert!(Scene::parse("toto:").is_err());
+    let unknown = Scene::parse("totoo:/x").unwrap_err().to_string();
+    assert!(unknown.contains("toto-as-loaded:DIR"), "{unknown}");
     let missing = PourEnv::new(&Scene::Toto("/nonexistent".into())).err().unwrap().to_string();
     assert!(missing.contains("franka_panda_pouring_expanded.xml"), "{missing}");
 }
 
-#[test]
-fn rendered_frames_agree_with_ray_cast_object_ids() {
-    for (name, mut env) in scenes() {
-        env.reset(4).unwrap();
-        let mut r = asolv_sim::Renderer::task_camera(&env).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let frame = r.render(&mut env).unwrap();
-        assert_eq!((frame.width, frame.height, frame.rgb.len()), (320, 240, 320 * 240 * 3));
-        let ids = r.object_ids(&env).unwrap();
-        let body = |n: &str| env.model().body(n).unwrap().id;
-        let (tank, table) = (body("water_tank"), body("table"));
-        let mean = |want: usize| {
-            let px: Vec<usize> = ids.iter().enumerate().filter(|(_, b)| **b == Some(want)).map(|(i, _)| i).collect();
-            let m: Vec<f64> = (0..3).map(|c| px.iter().map(|&i| frame.rgb[3 * i + c] as f64).sum::<f64>() / px.len() as f64).collect();
-            (px.len(), m)
-        };
-        let (n_tank, tank_rgb) = mean(tank);
-        let (n_table, table_rgb) = mean(table);
-        eprintln!("{name}: {n_tank} container pixels, mean colour {tank_rgb:?}; {n_table} table pixels, {table_rgb:?}");
-        assert!(n_tank > 100 && n_table > 5000, "{name}: the camera sees the container and the table");
-        // Where the rays hit the container, the image shows something other than the table.
-        assert!((0..3).any(|c| (tank_rgb[c] - table_rgb[c]).abs() > 30.0), "{name}: {tank_rgb:?} vs {table_rgb:?}");
-        if name == "asolv" {
-            // asolv's container is yellow (TOTO's grey collision boxes are drawn over its yellow).
-            assert!(tank_rgb[0] > tank_rgb[2] + 40.0 && tank_rgb[1] > tank_rgb[2] + 40.0, "{name}: {tank_rgb:?}");
-        }
+fn rendered_frames_agree_with_ray_cast_object_ids(name: &str, mut env: PourEnv) {
+    env.reset(4).unwrap();
+    let mut r = asolv_sim::Renderer::task_camera(&env).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let frame = r.render(&mut env).unwrap();
+    assert_eq!((frame.width, frame.height, frame.rgb.len()), (320, 240, 320 * 240 * 3));
+    let ids = r.object_ids(&env).unwrap();
+    let body = |n: &str| env.model().body(n).unwrap().id;
+    let (tank, table) = (body("water_tank"), body("table"));
+    let mean = |want: usize| {
+        let px: Vec<usize> = ids.iter().enumerate().filter(|(_, b)| **b == Some(want)).map(|(i, _)| i).collect();
+        let m: Vec<f64> = (0..3).map(|c| px.iter().map(|&i| frame.rgb[3 * i + c] as f64).sum::<f64>() / px.len() as f64).collect();
+        (px.len(), m)
+    };
+    let (n_tank, tank_rgb) = mean(tank);
+    let (n_table, table_rgb) = mean(table);
+    eprintln!("{name}: {n_tank} container pixels, mean colour {tank_rgb:?}; {n_table} table pixels, {table_rgb:?}");
+    assert!(n_tank > 100 && n_table > 5000, "{name}: the camera sees the container and the table");
+    // Where the rays hit the container, the image shows something other than the table.
+    assert!((0..3).any(|c| (tank_rgb[c] - table_rgb[c]).abs() > 30.0), "{name}: {tank_rgb:?} vs {table_rgb:?}");
+    if name == "asolv" {
+        // asolv's container is yellow (TOTO's grey collision boxes are drawn over its yellow).
+        assert!(tank_rgb[0] > tank_rgb[2] + 40.0 && tank_rgb[1] > tank_rgb[2] + 40.0, "{name}: {tank_rgb:?}");
     }
 }
 
@@ -174,42 +163,36 @@ fn the_depth_buffer_matches_ray_cast_depth() {
     assert!(near > 0.3 && far < 5.0 && far - near > 0.2, "table from {near:.2} to {far:.2} m");
 }
 
-#[test]
-fn bodies_map_to_the_objects_of_the_scene() {
+fn bodies_map_to_the_objects_of_the_scene(name: &str, mut env: PourEnv) {
     use asolv_sim::SceneObject;
-    for (name, mut env) in scenes() {
-        env.reset(4).unwrap();
-        let body = |n: &str| env.model().body(n).unwrap().id;
-        assert_eq!(env.object_of_body(body("water_tank")), SceneObject::Container, "{name}");
-        assert_eq!(env.object_of_body(body("mug_0")), SceneObject::Cup, "{name}");
-        assert_eq!(env.object_of_body(body("panda0_link3")), SceneObject::Robot, "{name}");
-        assert_eq!(env.object_of_body(body("table")), SceneObject::Background, "{name}");
-        assert_eq!(env.object_of_body(0), SceneObject::Background, "{name}");
-        let spheres = (0..env.model().nbody() as usize).filter(|&b| env.object_of_body(b) == SceneObject::Spheres).count();
-        assert_eq!(spheres, 12, "{name}");
-        // Halfway through an expert episode, the camera sees the robot, the cup, the container
-        // and the table.
-        let mut expert = asolv_sim::expert::Expert::plan(&env, &Default::default(), 4).unwrap();
-        for _ in 0..700 {
-            env.step(&expert.act()).unwrap();
-        }
-        let mut r = asolv_sim::Renderer::task_camera(&env).unwrap();
-        let seen: std::collections::HashSet<SceneObject> = r.object_ids(&env).unwrap().into_iter().flatten().map(|b| env.object_of_body(b)).collect();
-        for o in [SceneObject::Background, SceneObject::Robot, SceneObject::Cup, SceneObject::Container] {
-            assert!(seen.contains(&o), "{name}: {o:?} not seen");
-        }
+    env.reset(4).unwrap();
+    let body = |n: &str| env.model().body(n).unwrap().id;
+    assert_eq!(env.object_of_body(body("water_tank")), SceneObject::Container, "{name}");
+    assert_eq!(env.object_of_body(body("mug_0")), SceneObject::Cup, "{name}");
+    assert_eq!(env.object_of_body(body("panda0_link3")), SceneObject::Robot, "{name}");
+    assert_eq!(env.object_of_body(body("table")), SceneObject::Background, "{name}");
+    assert_eq!(env.object_of_body(0), SceneObject::Background, "{name}");
+    let spheres = (0..env.model().nbody() as usize).filter(|&b| env.object_of_body(b) == SceneObject::Spheres).count();
+    assert_eq!(spheres, 12, "{name}");
+    // Halfway through an expert episode, the camera sees the robot, the cup, the container
+    // and the table.
+    let mut expert = asolv_sim::expert::Expert::plan(&env, &Default::default(), 4).unwrap();
+    for _ in 0..700 {
+        env.step(&expert.act()).unwrap();
+    }
+    let mut r = asolv_sim::Renderer::task_camera(&env).unwrap();
+    let seen: std::collections::HashSet<SceneObject> = r.object_ids(&env).unwrap().into_iter().flatten().map(|b| env.object_of_body(b)).collect();
+    for o in [SceneObject::Background, SceneObject::Robot, SceneObject::Cup, SceneObject::Container] {
+        assert!(seen.contains(&o), "{name}: {o:?} not seen");
     }
 }
 
-#[test]
-fn control_mapping_is_the_models_ctrlrange_and_the_experts_constants() {
+fn control_mapping_is_the_models_ctrlrange_and_the_experts_constants(name: &str, env: PourEnv) {
     use asolv_sim::env::{ACTION_MID, ACTION_RANGE};
-    for (name, env) in scenes() {
-        let (mid, range) = env.control_map();
-        for i in 0..7 {
-            let [lo, hi] = env.model().actuator_ctrlrange()[i];
-            assert_eq!((mid[i], range[i]), ((lo + hi) / 2.0, 0.5 * (hi - lo)), "{name} actuator {i}");
-            assert!((mid[i] - ACTION_MID[i]).abs() < 1e-12 && (range[i] - ACTION_RANGE[i]).abs() < 1e-12, "{name} actuator {i}: {mid:?} {range:?}");
-        }
+    let (mid, range) = env.control_map();
+    for i in 0..7 {
+        let [lo, hi] = env.model().actuator_ctrlrange()[i];
+        assert_eq!((mid[i], range[i]), ((lo + hi) / 2.0, 0.5 * (hi - lo)), "{name} actuator {i}");
+        assert!((mid[i] - ACTION_MID[i]).abs() < 1e-12 && (range[i] - ACTION_RANGE[i]).abs() < 1e-12, "{name} actuator {i}: {mid:?} {range:?}");
     }
 }

@@ -1,20 +1,19 @@
 //! Replay on TOTO's original scene against TOTO's environment semantics run by MuJoCo's Python
 //! bindings (`scripts/make_replay_reference.py`, committed output in tests/fixtures/replay/):
-//! the same library and model, so every step must agree.
+//! the same library and model, so every step must agree. Both of asolv's readings of TOTO's
+//! files are checked: `toto:DIR` (the mug's 2.3.7 inertial pinned) and `toto-as-loaded:DIR`.
+//! TOTO's files are not in the repository: these tests are ignored unless asked for (see
+//! tests/support/reference_files.rs).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use asolv_sim::replay::{ReplayEpisode, ReplayResult, replay};
 use asolv_sim::{PourEnv, Scene};
 use serde::Deserialize;
 
-fn toto_dir() -> PathBuf {
-    let dir = std::env::var_os("ASOLV_TOTO_SIM")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/toto-sim")));
-    assert!(dir.join("franka_panda_pouring_expanded.xml").is_file(), "TOTO's files are not at {} (set ASOLV_TOTO_SIM)", dir.display());
-    dir
-}
+#[path = "../../../tests/support/reference_files.rs"]
+mod reference_files;
+use reference_files::toto_sim_dir as toto_dir;
 
 #[derive(Deserialize)]
 struct Input {
@@ -33,12 +32,27 @@ fn fixture<T: serde::de::DeserializeOwned>(name: &str) -> T {
 }
 
 #[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
 fn replay_matches_totos_environment_step_for_step() {
+    replay_matches(&Scene::Toto(toto_dir()), "reference.json");
+}
+
+#[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
+fn replay_on_totos_files_as_loaded_matches_mujocos_own_reading_step_for_step() {
+    replay_matches(&Scene::TotoAsLoaded(toto_dir()), "reference_as_loaded.json");
+    // The pin matters: the two readings' references part (the second episode ends with 12 of
+    // 12 spheres in the container pinned, 11 as loaded).
+    let (pinned, loaded): (Reference, Reference) = (fixture("reference.json"), fixture("reference_as_loaded.json"));
+    assert_ne!(pinned.episodes[1].rewards.last(), loaded.episodes[1].rewards.last());
+}
+
+fn replay_matches(scene: &Scene, reference: &str) {
     let input: Input = fixture("input.json");
-    let reference: Reference = fixture("reference.json");
+    let reference: Reference = fixture(reference);
     assert_eq!(reference.mujoco, asolv_sim::mujoco_version(), "the reference was made with another MuJoCo");
     assert!(input.episodes.len() >= 3);
-    let mut env = PourEnv::new(&Scene::Toto(toto_dir())).unwrap();
+    let mut env = PourEnv::new(scene).unwrap();
     let mut landed = false;
     for (i, (episode, want)) in input.episodes.iter().zip(&reference.episodes).enumerate() {
         let got = replay(&mut env, episode, |_, _| Ok(())).unwrap();
@@ -60,6 +74,7 @@ fn replay_matches_totos_environment_step_for_step() {
 }
 
 #[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
 fn replay_does_not_depend_on_what_ran_before() {
     // Episodes replayed in another order, and after a normal reset, give the same results: a
     // TOTO-style reset moves the sphere bodies, and the normal reset must put them back.

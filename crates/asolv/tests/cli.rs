@@ -3,6 +3,9 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+#[path = "../../../tests/support/reference_files.rs"]
+mod reference_files;
+
 fn asolv(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_asolv")).args(args).output().expect("run asolv")
 }
@@ -464,8 +467,7 @@ fn encode_with_a_baseline_loads_its_file_or_says_it_is_random() {
 /// The shared tiny DINOv2 with its configuration as metadata (its 24-wide heads cannot be read
 /// off the tensors), in `dir`.
 fn tiny_dinov2(dir: &Path) -> String {
-    let shared = std::env::var_os("ASOLV_FIXTURES").map(std::path::PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"));
-    let weights = asolv_formats::StateDict::load(&shared.join("dinov2_tiny.pth")).unwrap();
+    let weights = asolv_formats::StateDict::load(&reference_files::fixtures_dir().join("dinov2_tiny.pth")).unwrap();
     let config = r#"{"embed_dim":96,"depth":2,"num_heads":4,"mlp_ratio":4,"patch_size":14,"pos_grid":37,"interpolate_offset":0.1,"layernorm_eps":1e-6}"#;
     let path = dir.join("dinov2_tiny.safetensors");
     asolv_formats::safetensors_io::write(&path, &weights, [("backbone_config".to_string(), config.to_string())].into()).unwrap();
@@ -524,8 +526,9 @@ fn bench_table_runs_every_baseline_and_labels_random_ones() {
 }
 
 #[test]
+#[ignore = "needs TOTO's original files: set ASOLV_TOTO_SIM (default ../shared/toto-sim) and run with --include-ignored"]
 fn replay_prints_totos_steps_and_writes_frames_without_changing_them() {
-    let toto = std::env::var("ASOLV_TOTO_SIM").unwrap_or_else(|_| format!("{}/../../../shared/toto-sim", env!("CARGO_MANIFEST_DIR")));
+    let toto = reference_files::toto_sim_dir().display().to_string();
     let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../asolv-sim/tests/fixtures/replay");
     // The first episode of the committed input, cut to 40 steps.
     let input: serde_json::Value = serde_json::from_slice(&std::fs::read(fixtures.join("input.json")).unwrap()).unwrap();
@@ -557,4 +560,51 @@ fn replay_prints_totos_steps_and_writes_frames_without_changing_them() {
     assert_eq!(pngs, 40);
     let img = image::open(frames.join("episode_000/step_00039.png")).unwrap();
     assert_eq!((img.width(), img.height()), (320, 240));
+    // TOTO's files as this MuJoCo reads them (no pinned mug inertial): MuJoCo's own replay of
+    // that model, step for step, and not the pinned one's.
+    let scene = format!("toto-as-loaded:{toto}");
+    let o = asolv(&["replay", "--scene", &scene, "--input", path.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let loaded: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let reference: serde_json::Value = serde_json::from_slice(&std::fs::read(fixtures.join("reference_as_loaded.json")).unwrap()).unwrap();
+    let e = &loaded["episodes"][0];
+    assert_eq!(e["joints"].as_array().unwrap()[..], reference["episodes"][0]["joints"].as_array().unwrap()[..40]);
+    assert_eq!(e["rewards"].as_array().unwrap()[..], reference["episodes"][0]["rewards"].as_array().unwrap()[..40]);
+    assert_ne!(e["joints"], plain["episodes"][0]["joints"]);
+}
+
+/// `asolv ... | head`: the reader closes the pipe before asolv writes. The command ends quietly
+/// with status 0, even with RUST_BACKTRACE set (as it is on many machines): no panic, no trace.
+#[test]
+fn a_closed_stdout_ends_the_command_quietly() {
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = dir.path().join("in");
+    frames(&inputs, 2);
+    let out = dir.path().join("r.npy");
+    let encode = ["encode", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--random-init", "1", "--backbone", "demo", "--json"];
+    for args in [&["encoders", "--json"][..], &["encoders"][..], &encode[..]] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let o = Command::new(env!("CARGO_BIN_EXE_asolv")).args(args).env("RUST_BACKTRACE", "1").stdout(writer).output().unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{args:?}: {:?} {stderr}", o.status);
+        assert!(!stderr.contains("panicked") && !stderr.contains("Broken pipe") && !stderr.contains("backtrace"), "{args:?}: {stderr}");
+    }
+    // The work was done: only its report had nowhere to go.
+    assert_eq!(asolv_formats::npy::read_f32(&out).unwrap().shape, vec![2, 912]);
+}
+
+/// An error is one line of what went wrong, with no backtrace unless RUST_BACKTRACE asks for one.
+#[test]
+fn errors_carry_no_backtrace_unless_asked() {
+    let o = Command::new(env!("CARGO_BIN_EXE_asolv"))
+        .args(["encode", "/nonexistent/frames", "--out", "/nonexistent/r.npy", "--random-init", "1"])
+        .env_remove("RUST_BACKTRACE")
+        .env_remove("RUST_LIB_BACKTRACE")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("error: ") && stderr.contains("/nonexistent/frames"), "{stderr}");
+    assert!(!stderr.contains("backtrace") && !stderr.contains("panicked"), "{stderr}");
 }
