@@ -67,8 +67,17 @@ impl DinoV2Config {
         let depth = (0..).take_while(|i| dict.get(&format!("blocks.{i}.norm1.weight")).is_some()).count();
         let grid = ((pos.get(1).copied().unwrap_or(1).saturating_sub(1)) as f64).sqrt() as usize;
         let hidden = dict.get("blocks.0.mlp.fc1.weight").map(|t| t.shape[0]).unwrap_or(4 * embed_dim);
-        if depth == 0 || embed_dim % 64 != 0 || hidden % embed_dim != 0 {
-            return Err(format!("cannot read a DINOv2 ViT from it (width {embed_dim}, {depth} blocks)"));
+        if depth == 0 {
+            return Err("no blocks.0.norm1.weight: a DINOv2 ViT has at least one block".into());
+        }
+        if embed_dim % 64 != 0 {
+            return Err(format!(
+                "width {embed_dim} is not a multiple of 64: every DINOv2 release has 64-wide attention heads, so the heads are \
+                 read off the width; a ViT with other heads needs its sizes as `backbone_config` metadata, as asolv's own files carry"
+            ));
+        }
+        if hidden % embed_dim != 0 {
+            return Err(format!("MLP width {hidden} (blocks.0.mlp.fc1.weight) is not a multiple of the width {embed_dim}"));
         }
         Ok(DinoV2Config {
             embed_dim,

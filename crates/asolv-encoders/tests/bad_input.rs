@@ -152,3 +152,36 @@ fn impossible_slot_count_is_an_error() {
         .to_string();
     assert!(err.contains("cannot merge 8 slots into 9"), "{err}");
 }
+
+#[test]
+fn a_dinov2_file_whose_sizes_break_a_rule_names_the_rule() {
+    let config = DinoV2Config { embed_dim: 96, depth: 2, num_heads: 4, ..DinoV2Config::vit_s14() };
+    let mut weights = dict_for(|l| {
+        DinoV2::load(l, &config);
+    });
+    // 96 wide: official DINOv2 files carry no head count, and all have 64-wide heads.
+    let e = DinoV2Config::infer(&weights).unwrap_err();
+    assert!(e.contains("width 96 is not a multiple of 64") && e.contains("backbone_config"), "{e}");
+    // With that metadata the same tensors are read.
+    weights.info.insert("backbone_config".into(), serde_json::to_value(&config).unwrap());
+    assert_eq!(DinoV2Config::of(&weights).unwrap(), config);
+    // No blocks, or an MLP that is not a whole multiple of the width.
+    let mut no_blocks = StateDict::default();
+    let mut odd_mlp = StateDict::default();
+    let wide = DinoV2Config { embed_dim: 128, depth: 1, num_heads: 2, ..DinoV2Config::vit_s14() };
+    for (name, t) in dict_for(|l| {
+        DinoV2::load(l, &wide);
+    })
+    .tensors
+    {
+        if !name.starts_with("blocks.") {
+            no_blocks.insert(name.clone(), t.clone());
+        }
+        let t = if name == "blocks.0.mlp.fc1.weight" { HostTensor::f32(vec![200, 128], vec![0.01; 200 * 128]) } else { t };
+        odd_mlp.insert(name, t);
+    }
+    let e = DinoV2Config::infer(&no_blocks).unwrap_err();
+    assert!(e.contains("at least one block"), "{e}");
+    let e = DinoV2Config::infer(&odd_mlp).unwrap_err();
+    assert!(e.contains("MLP width 200") && e.contains("multiple of the width 128"), "{e}");
+}
