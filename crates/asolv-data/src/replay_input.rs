@@ -57,13 +57,13 @@ fn from_pickle(root: &Value) -> Result<Vec<ReplayEpisode>, String> {
         Some(v) => v,
         None => root.clone(),
     };
-    let items = list.items().ok_or("expected a list of episode dicts (or a dict with an 'episodes' list)")?;
+    let items = list.items().ok_or_else(|| list.unexpected("expected a list of episode dicts (or a dict with an 'episodes' list)"))?;
     items.iter().enumerate().map(|(i, v)| episode(v).map_err(|e| format!("episode {i}: {e}"))).collect()
 }
 
 fn episode(v: &Value) -> Result<ReplayEpisode, String> {
     if !matches!(v, Value::Dict(_)) {
-        return Err("not a dict".into());
+        return Err(v.unexpected("not a dict"));
     }
     let rows = |name: &str| -> Result<Option<(Vec<usize>, Vec<f64>)>, String> { v.get(name).map(|x| floats(&x).map_err(|e| format!("'{name}': {e}"))).transpose() };
     let fixed = |name: &str, n: usize, values: Vec<f64>| -> Result<Vec<f64>, String> {
@@ -101,7 +101,7 @@ fn floats(v: &Value) -> Result<(Vec<usize>, Vec<f64>), String> {
         Value::Int(i) => Some(*i as f64),
         _ => None,
     };
-    let items = v.items().ok_or("neither an array nor a list")?;
+    let items = v.items().ok_or_else(|| v.unexpected("neither an array nor a list"))?;
     if let Some(flat) = items.iter().map(number).collect::<Option<Vec<f64>>>() {
         return Ok((vec![flat.len()], flat));
     }

@@ -111,7 +111,7 @@ fn trajectory(i: usize, value: &Value) -> Result<Trajectory, String> {
     };
     let required = |name: &str| array(name)?.ok_or_else(|| format!("no '{name}'"));
     if !matches!(value, Value::Dict(_)) {
-        return Err("not a dict".into());
+        return Err(value.unexpected("not a dict"));
     }
     let observations = rows7(&required("observations")?, "observations")?;
     let actions = rows7(&required("actions")?, "actions")?;
@@ -147,7 +147,7 @@ pub fn load_dataset(path: &Path) -> Result<Vec<Trajectory>, DataError> {
     let root = pickle::parse(&bytes)?;
     let items = match &root {
         Value::List(_) | Value::Tuple(_) => root.items().unwrap_or_default(),
-        _ => return Err(bad("not a list of trajectories".into())),
+        _ => return Err(bad(root.unexpected("not a list of trajectories"))),
     };
     items.iter().enumerate().map(|(i, v)| trajectory(i, v).map_err(|r| bad(format!("trajectory {i}: {r}")))).collect()
 }

@@ -79,4 +79,12 @@ fn malformed_inputs_are_errors_that_say_what_is_wrong() {
         ("actions".into(), array(vec![1, 7], vec![0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0])),
     ])]);
     check(&to_bytes(&nan), "episode 0: non-finite values");
+    // Python's `pickle.dumps(..., protocol=2)` of [{'tank_pos': [0.4, 0.1, 0.55], 'init_joints':
+    // [0.0] * 7, 'actions': X}], X an object whose __reduce__ is (posix.system, ('touch PWNED',)):
+    // refused, and the error names the callable.
+    let hostile = b"\x80\x02]q\x00}q\x01(X\x08\x00\x00\x00tank_posq\x02]q\x03(G?\xd9\x99\x99\x99\x99\x99\x9aG?\xb9\x99\x99\x99\x99\x99\x9aG?\xe1\x99\x99\x99\x99\x99\x9aeX\x0b\x00\x00\x00init_jointsq\x04]q\x05(G\x00\x00\x00\x00\x00\x00\x00\x00G\x00\x00\x00\x00\x00\x00\x00\x00G\x00\x00\x00\x00\x00\x00\x00\x00G\x00\x00\x00\x00\x00\x00\x00\x00G\x00\x00\x00\x00\x00\x00\x00\x00G\x00\x00\x00\x00\x00\x00\x00\x00G\x00\x00\x00\x00\x00\x00\x00\x00eX\x07\x00\x00\x00actionsq\x06cposix\nsystem\nq\x07X\x0b\x00\x00\x00touch PWNEDq\x08\x85q\tRq\nua.";
+    check(hostile, "episode 0: 'actions': not an ndarray: the file asks to call posix.system, which asolv refuses");
+    // The same call in place of the whole list (protocol 4).
+    let hostile = b"\x80\x04\x95)\x00\x00\x00\x00\x00\x00\x00\x8c\x05posix\x94\x8c\x06system\x94\x93\x94\x8c\x0btouch PWNED\x94\x85\x94R\x94.";
+    check(hostile, "asks to call posix.system");
 }

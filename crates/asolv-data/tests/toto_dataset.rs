@@ -76,10 +76,11 @@ fn damaged_and_hostile_pickles_are_errors() {
     // A file that asks Python to run `os.system('echo pwned')`: recorded, never called, refused.
     std::fs::write(&q, b"\x80\x02cos\nsystem\nq\x00X\x0a\x00\x00\x00echo pwnedq\x01\x85q\x02Rq\x03.").unwrap();
     let e = load_dataset(&q).unwrap_err().to_string();
-    assert!(e.contains("not a list"), "{e}");
+    assert!(e.contains("not a list") && e.contains("asks to call os.system"), "{e}");
     // A list whose trajectory is the hostile call.
     std::fs::write(&q, b"\x80\x02]q\x00cos\nsystem\nX\x02\x00\x00\x00lsq\x01\x85Ra.").unwrap();
-    assert!(load_dataset(&q).unwrap_err().to_string().contains("trajectory 0"));
+    let e = load_dataset(&q).unwrap_err().to_string();
+    assert!(e.contains("trajectory 0") && e.contains("asks to call os.system"), "{e}");
     // Mismatched lengths.
     let mut bad = sample();
     bad[0].rewards.pop();

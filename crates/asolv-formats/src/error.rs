@@ -14,6 +14,10 @@ pub enum FormatError {
     UnknownFormat { path: PathBuf, magic: Vec<u8> },
     #[error("malformed pickle at byte {offset}: {reason}")]
     Pickle { offset: usize, reason: String },
+    /// A pickle that holds a call, or another value, where an array was expected (see
+    /// `pickle::Value::unexpected`).
+    #[error("{0}")]
+    Unexpected(String),
     #[error("malformed PyTorch archive: {0}")]
     Torch(String),
     #[error("malformed safetensors file: {0}")]

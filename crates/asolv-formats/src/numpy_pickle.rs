@@ -34,11 +34,16 @@ fn err<T>(msg: impl Into<String>) -> Result<T, FormatError> {
     Err(FormatError::Pickle { offset: 0, reason: msg.into() })
 }
 
-/// The array a pickled value describes; `Ok(None)` when it is not an ndarray.
+/// The array a pickled value describes; `Ok(None)` when it is plain data other than an ndarray
+/// (a list, a number), an error naming the callable when it is a call to anything else.
 pub fn ndarray(value: &Value) -> Result<Option<NdArray>, FormatError> {
+    let refused = || Err(FormatError::Unexpected(value.unexpected("not an ndarray")));
+    if matches!(value, Value::Global { .. }) {
+        return refused();
+    }
     let Some((module, name)) = value.class() else { return Ok(None) };
     if !matches!(module.as_str(), "numpy.core.multiarray" | "numpy._core.multiarray") || name != "_reconstruct" {
-        return Ok(None);
+        return refused();
     }
     let Value::Object(obj) = value else { return Ok(None) };
     let obj = obj.borrow();
@@ -128,7 +133,7 @@ pub fn stacked(value: &Value) -> Result<NdArray, FormatError> {
     if let Some(a) = ndarray(value)? {
         return Ok(a);
     }
-    let Some(items) = value.items() else { return err("neither an ndarray nor a list of them") };
+    let Some(items) = value.items() else { return Err(FormatError::Unexpected(value.unexpected("neither an ndarray nor a list of them"))) };
     let arrays: Vec<NdArray> = items
         .iter()
         .map(|v| ndarray(v)?.ok_or_else(|| FormatError::Pickle { offset: 0, reason: "list item is not an ndarray".into() }))

@@ -95,6 +95,28 @@ impl Value {
         }
     }
 
+    /// What a value that should have been plain data is instead: the callable the file asks
+    /// for (a call recorded, or a bare global), as `module.name`.
+    pub fn callable(&self) -> Option<String> {
+        match self {
+            Value::Global { module, name } => Some(format!("{module}.{name}")),
+            Value::Object(o) => {
+                let o = o.borrow();
+                Some(format!("{}.{}", o.module, o.name))
+            }
+            _ => None,
+        }
+    }
+
+    /// `what` (a reason such as "not a list of trajectories"), followed, when the file asked
+    /// for a call there, by the callable that was refused.
+    pub fn unexpected(&self, what: &str) -> String {
+        match self.callable() {
+            Some(c) => format!("{what}: the file asks to call {c}, which asolv refuses (pickles are read without running anything)"),
+            None => what.to_string(),
+        }
+    }
+
     /// Plain data as JSON, for metadata such as an `argparse.Namespace` of training arguments.
     /// Objects become `{"__class__": "module.name", "state": ...}`; depth is bounded so that
     /// a self-referencing (hostile) pickle cannot recurse forever.
