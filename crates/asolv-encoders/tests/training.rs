@@ -137,22 +137,32 @@ fn every_trainable_gradient_matches_finite_differences() {
             HostData::I64(_) => unreachable!(),
         };
         let rms = (values.iter().map(|x| x * x).sum::<f32>() / values.len() as f32).sqrt();
-        // (3e-3 rather than 1e-2: the clustering and mask terms curve sharply in the spreads.)
-        let eps = 3e-3 * rms.clamp(0.1, 1.0);
-        let resolution = 1e-7 / eps as f64;
+        // Richardson's extrapolation of central differences at eps and 2 eps cancels their
+        // curvature error to third order, so eps can be large enough that the f32 loss's
+        // rounding (about one ulp of a loss near 1.1, in an order that depends on the CPU's
+        // kernels) stays small against the slopes; a single difference at a small eps was too
+        // noisy on an AMD Zen 3 and too curved at a large one (the clustering and mask terms
+        // curve sharply in the spreads).
+        let eps = 1e-2 * rms.clamp(0.1, 1.0);
         // Along the gradient itself (the slope there is |g|) and along the largest entry alone.
         let norm = g.iter().map(|x| x * x).sum::<f32>().sqrt();
         let largest = (0..g.len()).max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs())).unwrap();
         let unit: Vec<f32> = g.iter().map(|x| x / norm.max(1e-12)).collect();
         let one_hot: Vec<f32> = (0..g.len()).map(|k| f32::from(k == largest)).collect();
         for (what, direction, slope) in [("gradient direction", unit, norm), ("largest entry", one_hot, g[largest])] {
-            let (plus, minus) = (perturbed(dict, &r.name, &direction, eps), perturbed(dict, &r.name, &direction, -eps));
-            let (lp, lm) = if is_backbone {
-                (loss_of(&config, &plus, &slots, &batch), loss_of(&config, &minus, &slots, &batch))
-            } else {
-                (loss_of(&config, &backbone, &plus, &batch), loss_of(&config, &backbone, &minus, &batch))
+            let central = |h: f32| {
+                let (plus, minus) = (perturbed(dict, &r.name, &direction, h), perturbed(dict, &r.name, &direction, -h));
+                let (lp, lm) = if is_backbone {
+                    (loss_of(&config, &plus, &slots, &batch), loss_of(&config, &minus, &slots, &batch))
+                } else {
+                    (loss_of(&config, &backbone, &plus, &batch), loss_of(&config, &backbone, &minus, &batch))
+                };
+                ((lp - lm) / (2.0 * h as f64), lp.abs().max(lm.abs()))
             };
-            let fd = (lp - lm) / (2.0 * eps as f64);
+            let ((near, loss), (far, _)) = (central(eps), central(2.0 * eps));
+            let fd = (4.0 * near - far) / 3.0;
+            // Two ulps of rounding in each loss, through the extrapolation's weights.
+            let resolution = 1.5 * 2.0 * f64::from(f32::EPSILON) * loss / eps as f64;
             let a = slope as f64;
             assert!((fd - a).abs() <= 0.05 * a.abs().max(fd.abs()) + resolution, "{} along its {what}: autodiff {a:.6}, finite differences {fd:.6}", r.name);
             checked += 1;
@@ -161,6 +171,7 @@ fn every_trainable_gradient_matches_finite_differences() {
     }
     assert!(checked > 150, "{checked} entries checked");
     // Most slopes of a freshly initialised model are tiny; these are the decisive ones.
+    eprintln!("{checked} slopes checked, {strong} of them large enough to be decisive");
     assert!(strong >= 30, "only {strong} of {checked} slopes large enough to compare");
 }
 
