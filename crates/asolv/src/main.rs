@@ -17,6 +17,8 @@ macro_rules! out {
 }
 
 mod commands;
+#[cfg(test)]
+mod doc_commands;
 
 use clap::{Parser, Subcommand};
 

@@ -392,7 +392,7 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
 
 #[test]
 fn the_embedded_default_groups_held_out_foreground_pixels_by_object() {
-    // The figure the README reports (FG-ARI 0.972 over 20 frames), on the first 3 held-out
+    // The figure docs/results.md reports (FG-ARI 0.972 over 20 frames), on the first 3 held-out
     // frames: a regression check of the shipped weights and their readout, not a benchmark.
     let dir = tempfile::tempdir().unwrap();
     let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);

@@ -95,7 +95,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         outln!(
             "\nweights: A-SOLV row = asolv's embedded default encoder (ViT/8 + SOLV slot model trained on simulator videos), not DINOv2 + SOLV.\n\
              counts: {} + {} demonstrations, {} agents x {} rollouts, {} epochs, observations every 10 steps (the paper: 82 + 21, 5 x 100, 80, every step).\n\
-             report: {}/table.md, report.json, table.csv, success_rate.png, reward.png, rollout.gif, masks.png ({:.0} s)",
+             report: {}/table.md, report.json, table.csv, success_rate.png/.svg, reward.png/.svg, rollout.gif, masks.png ({:.0} s)",
             args.successes,
             args.failures,
             args.agents,

@@ -2,8 +2,9 @@
 //! seeds s, s+1, ...) are trained on the same dataset and each is evaluated on the same M
 //! rollouts; the table gives success rate and reward as mean +- std over agents. Every agent's
 //! policy and evaluation are kept under `OUT/agents/ROW/seed_S/`, so a killed run resumes where
-//! it stopped. Reports: `table.md`, `table.csv`, `report.json`, `success_rate.png`,
-//! `reward.png`, and for the first slot-encoder row `rollout.gif` and `masks.png`.
+//! it stopped. Reports: `table.md`, `table.csv`, `report.json`, `success_rate.png` and
+//! `reward.png` (each with an SVG beside it), and for the first slot-encoder row `rollout.gif`
+//! and `masks.png`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -64,7 +64,7 @@ pub struct TrainSlotsArgs {
     /// backbone_features.
     #[arg(long)]
     pub target: Option<String>,
-    /// Start every slot at the frame's centre instead of at learned positions (see the README).
+    /// Start every slot at the frame's centre instead of at learned positions (see docs/training.md).
     #[arg(long)]
     pub centred_slot_starts: bool,
     /// Give the decoder a background layer behind the slots that paints the videos' median
@@ -77,7 +77,7 @@ pub struct TrainSlotsArgs {
     #[arg(long)]
     pub motion_mask_weight: Option<f64>,
     /// Weight of the chromaticity clustering loss on the spatial binder's assignment; the
-    /// trained model then segments by that assignment (see the README).
+    /// trained model then segments by that assignment (see docs/training.md).
     #[arg(long)]
     pub cluster_weight: Option<f64>,
     #[arg(long)]
