@@ -89,19 +89,31 @@ struct Sphere {
     origin: [f64; 3],
 }
 
-/// What a body belongs to, for ground-truth segmentation.
+/// What a body belongs to, for ground-truth segmentation. The discriminants are the ids that
+/// segmentation maps use (`as u8`), in the order of [`SceneObject::ALL`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum SceneObject {
     /// World, floor, table: scenery.
-    Background,
-    Robot,
-    Cup,
-    Container,
-    Spheres,
+    Background = 0,
+    Robot = 1,
+    Cup = 2,
+    Container = 3,
+    Spheres = 4,
 }
 
 impl SceneObject {
     pub const ALL: [SceneObject; 5] = [SceneObject::Background, SceneObject::Robot, SceneObject::Cup, SceneObject::Container, SceneObject::Spheres];
+
+    /// The lower-case name reports use ("robot", "cup", ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            SceneObject::Background => "background",
+            SceneObject::Robot => "robot",
+            SceneObject::Cup => "cup",
+            SceneObject::Container => "container",
+            SceneObject::Spheres => "spheres",
+        }
+    }
 }
 
 pub struct PourEnv {

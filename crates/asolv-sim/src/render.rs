@@ -4,7 +4,7 @@
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
-use crate::{PourEnv, SimError};
+use crate::{PourEnv, SceneObject, SimError};
 
 /// TOTO's observation camera and image size.
 pub const CAMERA: &str = "newerview";
@@ -79,6 +79,12 @@ impl Renderer {
     /// first), or None for the sky. Cast in the posed copy, like [`Self::render`].
     pub fn object_ids(&mut self, env: &PourEnv) -> Result<Vec<Option<usize>>, SimError> {
         Ok(self.cast_rays(env)?.into_iter().map(|hit| hit.map(|(body, _)| body)).collect())
+    }
+
+    /// Ground-truth objects per pixel (row-major, top row first): the ray cast's bodies grouped
+    /// by [`PourEnv::object_of_body`]; the sky is background. What `eval-seg` scores against.
+    pub fn object_map(&mut self, env: &PourEnv) -> Result<Vec<SceneObject>, SimError> {
+        Ok(self.object_ids(env)?.into_iter().map(|b| b.map_or(SceneObject::Background, |b| env.object_of_body(b))).collect())
     }
 
     /// Per pixel centre, the body its ray hits first and that hit's depth along the camera's
