@@ -41,10 +41,15 @@ pub fn fg_ari(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> bool) 
     (!t.is_empty()).then(|| adjusted_rand_index(&t, &p))
 }
 
-/// Mean IoU over the ground-truth segments (background included only if the caller keeps it),
-/// each matched to at most one predicted segment so that the total IoU is largest; a segment
-/// left without a match scores 0.
-pub fn matched_miou(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> bool) -> Option<f64> {
+/// mIoU: the mean of [`matched_ious`], None when no ground-truth segment is present.
+pub fn mean_iou(ious: &[(u32, f64)]) -> Option<f64> {
+    (!ious.is_empty()).then(|| ious.iter().map(|(_, iou)| iou).sum::<f64>() / ious.len() as f64)
+}
+
+/// Each ground-truth segment present (ascending id; those `is_background` accepts are left out)
+/// with its IoU with the predicted segment it is matched to, each predicted segment matched to
+/// at most one so that the total IoU is largest; a segment left without a match scores 0.
+pub fn matched_ious(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> bool) -> Vec<(u32, f64)> {
     let mut gt_ids: Vec<u32> = truth.iter().copied().filter(|&t| !is_background(t)).collect();
     gt_ids.sort_unstable();
     gt_ids.dedup();
@@ -52,7 +57,7 @@ pub fn matched_miou(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> 
     pred_ids.sort_unstable();
     pred_ids.dedup();
     if gt_ids.is_empty() {
-        return None;
+        return Vec::new();
     }
     let gi: HashMap<u32, usize> = gt_ids.iter().enumerate().map(|(i, &g)| (g, i)).collect();
     let pi: HashMap<u32, usize> = pred_ids.iter().enumerate().map(|(i, &p)| (p, i)).collect();
@@ -74,8 +79,7 @@ pub fn matched_miou(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> 
         })
         .collect();
     let assignment = hungarian_max(&iou, ng, np);
-    let total: f64 = assignment.iter().enumerate().filter_map(|(i, j)| j.map(|j| iou[i * np + j])).sum();
-    Some(total / ng as f64)
+    gt_ids.iter().zip(&assignment).enumerate().map(|(i, (&g, j))| (g, j.map_or(0.0, |j| iou[i * np + j]))).collect()
 }
 
 /// Maximum-weight assignment of rows to columns (each used at most once) for a row-major
@@ -173,11 +177,18 @@ mod tests {
         let truth = [1, 1, 1, 1, 2, 2, 2, 2];
         let pred = [0, 0, 0, 0, 0, 0, 1, 1];
         // IoU(1, A) = 4/6, IoU(2, A) = 2/8, IoU(2, B) = 2/4: best is 1-A, 2-B: (2/3 + 1/2) / 2.
-        let m = matched_miou(&truth, &pred, |_| false).unwrap();
+        let m = mean_iou(&matched_ious(&truth, &pred, |_| false)).unwrap();
         assert!((m - (2.0 / 3.0 + 0.5) / 2.0).abs() < 1e-12, "{m}");
         // More objects than segments: the unmatched object scores 0.
-        let m = matched_miou(&[1, 1, 2, 2, 3, 3], &[0, 0, 0, 0, 0, 0], |_| false).unwrap();
+        let m = mean_iou(&matched_ious(&[1, 1, 2, 2, 3, 3], &[0, 0, 0, 0, 0, 0], |_| false)).unwrap();
         assert!((m - (2.0 / 6.0) / 3.0).abs() < 1e-12, "{m}");
+        // Per object: the first case's objects get 2/3 and 1/2; background (0) is left out and
+        // its pixels still count in the predicted segments' areas.
+        assert_eq!(matched_ious(&truth, &pred, |_| false), vec![(1, 2.0 / 3.0), (2, 0.5)]);
+        let with_background = [0, 0, 1, 1, 2, 2];
+        assert_eq!(matched_ious(&with_background, &[5, 6, 5, 5, 6, 6], |t| t == 0), vec![(1, 2.0 / 3.0), (2, 2.0 / 3.0)]);
+        assert!(matched_ious(&[0, 0], &[1, 2], |t| t == 0).is_empty());
+        assert_eq!(mean_iou(&[]), None);
     }
 
     #[test]

@@ -384,6 +384,21 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
         assert!((-1.0..=1.0).contains(&x), "{key} {x}");
     }
     assert_eq!(v["weights"]["random_init"], 0);
+    // Each object's matched IoU, averaged over the frames it is in view in; mIoU is their mean
+    // frame by frame.
+    let objects = v["per_object"].as_object().unwrap();
+    assert_eq!(objects.keys().collect::<Vec<_>>(), ["container", "cup", "robot", "spheres"]);
+    assert_eq!(objects["robot"]["frames"], 2, "the robot is in every frame");
+    for (name, s) in objects {
+        if let Some(iou) = s["iou"].as_f64() {
+            assert!((0.0..=1.0).contains(&iou), "{name} {iou}");
+        }
+    }
+    for f in v["per_frame"].as_array().unwrap() {
+        let ious: Vec<f64> = f["per_object"].as_object().unwrap().values().map(|x| x.as_f64().unwrap()).collect();
+        let mean = ious.iter().sum::<f64>() / ious.len() as f64;
+        assert!((mean - f["miou"].as_f64().unwrap()).abs() < 1e-12);
+    }
     for i in 0..2 {
         let img = image::open(out.join(format!("frame_{i:03}.png"))).unwrap();
         assert_eq!((img.width(), img.height()), (320, 240));

@@ -1,7 +1,9 @@
 //! `asolv eval-seg`: how well the merged slot masks segment held-out simulator frames into the
 //! scene's objects (robot, cup, container, spheres; table and floor are background), by FG-ARI
-//! and Hungarian-matched mIoU against the ray-cast ground truth, with mask-overlay PNGs.
+//! and Hungarian-matched mIoU against the ray-cast ground truth, each object's IoU with the slot
+//! the matching gives it, and mask-overlay PNGs.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
@@ -10,7 +12,7 @@ use asolv_encoders::masks::overlay;
 use asolv_encoders::Encoder;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
-use asolv_eval::seg::{fg_ari, matched_miou};
+use asolv_eval::seg::{fg_ari, matched_ious, mean_iou};
 use asolv_sim::expert::Expert;
 use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 use clap::Args;
@@ -49,6 +51,15 @@ struct FrameScore {
     step: usize,
     fg_ari: Option<f64>,
     miou: Option<f64>,
+    /// The objects in view, each with its matched slot's IoU.
+    per_object: BTreeMap<&'static str, f64>,
+}
+
+/// An object's IoU with its matched slot, averaged over the frames it is in view in.
+#[derive(Serialize)]
+struct ObjectScore {
+    iou: Option<f64>,
+    frames: usize,
 }
 
 #[derive(Serialize)]
@@ -61,6 +72,8 @@ struct SegReport {
     /// Which masks segmented the frames and how pixels were read from them.
     segmentation: Segmentation,
     pixels: PixelReadout,
+    /// Robot, cup, container and spheres (background left out).
+    per_object: BTreeMap<&'static str, ObjectScore>,
     per_frame: Vec<FrameScore>,
 }
 
@@ -88,18 +101,24 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             }
         }
         let frame = render(&mut renderer, &mut env)?;
-        let truth: Vec<u32> = renderer
-            .object_ids(&env)?
-            .into_iter()
-            .map(|b| b.map_or(0, |b| SceneObject::ALL.iter().position(|&o| o == env.object_of_body(b)).unwrap_or(0) as u32))
-            .collect();
+        let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| o as u32).collect();
         let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
         let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let labels = config.pixel_labels(&masks, &frame);
         overlay(&frame, &labels, config.head.k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
-        scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou: matched_miou(&truth, &pred, background) });
+        let ious = matched_ious(&truth, &pred, background);
+        let miou = mean_iou(&ious);
+        let per_object = ious.into_iter().map(|(id, iou)| (SceneObject::ALL[id as usize].name(), iou)).collect();
+        scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object });
     }
+    let per_object = SceneObject::ALL[1..]
+        .iter()
+        .map(|o| {
+            let seen: Vec<f64> = scores.iter().filter_map(|s| s.per_object.get(o.name()).copied()).collect();
+            (o.name(), ObjectScore { iou: (!seen.is_empty()).then(|| seen.iter().sum::<f64>() / seen.len() as f64), frames: seen.len() })
+        })
+        .collect();
     let report = SegReport {
         fg_ari: mean(scores.iter().map(|s| s.fg_ari)),
         miou: mean(scores.iter().map(|s| s.miou)),
@@ -108,6 +127,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         weights: encoder.identity()["weights"].clone(),
         segmentation: config.slots.segmentation,
         pixels: config.slots.pixels,
+        per_object,
         per_frame: scores,
     };
     let text = serde_json::to_string_pretty(&report)?;
@@ -115,13 +135,19 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
     if args.json {
         outln!("{text}")?;
     } else {
+        let objects: Vec<String> = report
+            .per_object
+            .iter()
+            .map(|(name, s)| format!("{name} {} ({} frames)", s.iou.map_or("-".to_string(), |iou| format!("{iou:.3}")), s.frames))
+            .collect();
         outln!(
-            "{} (weights {}): FG-ARI {:.3}, mIoU {:.3} over {} held-out frames; overlays in {}",
+            "{} (weights {}): FG-ARI {:.3}, mIoU {:.3} over {} held-out frames; IoU {}; overlays in {}",
             report.encoder,
             report.weights,
             report.fg_ari,
             report.miou,
             report.frames,
+            objects.join(", "),
             args.out.display()
         )?;
     }
