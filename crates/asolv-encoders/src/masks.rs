@@ -79,7 +79,11 @@ pub(crate) const CHROMATICITY_FLOOR: f32 = 1e-2;
 
 /// A pixel's colour over its brightness, grey = (1, 1, 1), as the clustering loss computes it.
 fn chromaticity(rgb: [u8; 3]) -> [f32; 3] {
-    let c = rgb.map(|v| v as f32 / 255.0);
+    chromaticity_of(rgb.map(|v| v as f32 / 255.0))
+}
+
+/// Chromaticity of a colour in [0, 1].
+fn chromaticity_of(c: [f32; 3]) -> [f32; 3] {
     let sum = c.iter().sum::<f32>() + CHROMATICITY_FLOOR;
     c.map(|v| 3.0 * v / sum)
 }
@@ -106,6 +110,72 @@ fn mixture(priors: &[f32], chroma: &[[f32; 3]], k: usize) -> (Vec<[f32; 3]>, f32
     (centroids, (variance as f32).max(1e-6))
 }
 
+/// A non-learned reference segmentation: k-means (Lloyd's, k-means++ starts, the best of three
+/// runs by inertia, seeded) of the chromaticity of the frame's mean colour over the blocks of a
+/// `grid` = (rows, cols) (the frame itself when it has that size), each pixel labelled by its
+/// block's cluster. What colour alone separates, for comparison with learned slots.
+pub fn kmeans_labels(frame: &RgbImage, k: usize, grid: (usize, usize), seed: u64) -> Vec<u8> {
+    use rand::{Rng, SeedableRng};
+    let (w, h) = (frame.width() as usize, frame.height() as usize);
+    let (rows, cols) = (grid.0.clamp(1, h), grid.1.clamp(1, w));
+    // Block edges as the probe's area average: [i * H / rows, (i + 1) * H / rows).
+    let (ys, xs): (Vec<usize>, Vec<usize>) = ((0..=rows).map(|i| i * h / rows).collect(), (0..=cols).map(|j| j * w / cols).collect());
+    let blocks: Vec<[f32; 3]> = (0..rows * cols)
+        .map(|b| {
+            let (r, c) = (b / cols, b % cols);
+            let mut sum = [0.0f64; 3];
+            for y in ys[r]..ys[r + 1] {
+                for x in xs[c]..xs[c + 1] {
+                    (0..3).for_each(|j| sum[j] += frame.get_pixel(x as u32, y as u32).0[j] as f64);
+                }
+            }
+            let n = ((ys[r + 1] - ys[r]) * (xs[c + 1] - xs[c])).max(1) as f64;
+            chromaticity_of(sum.map(|v| (v / n / 255.0) as f32))
+        })
+        .collect();
+    let k = k.clamp(1, blocks.len());
+    let nearest = |p: &[f32; 3], centres: &[[f32; 3]]| {
+        (0..centres.len()).map(|c| (c, squared_distance(p, &centres[c]))).fold((0, f32::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut best: Option<(f64, Vec<usize>)> = None;
+    for _ in 0..3 {
+        // k-means++: each next start drawn with probability proportional to its squared
+        // distance from the starts so far.
+        let mut centres = vec![blocks[rng.random_range(0..blocks.len())]];
+        while centres.len() < k {
+            let d: Vec<f64> = blocks.iter().map(|p| nearest(p, &centres).1 as f64).collect();
+            let total: f64 = d.iter().sum();
+            let mut t = rng.random::<f64>() * total;
+            let pick = d.iter().position(|&x| {
+                t -= x;
+                t <= 0.0
+            });
+            centres.push(blocks[pick.unwrap_or(blocks.len() - 1)]);
+        }
+        let mut labels = vec![usize::MAX; blocks.len()];
+        for _ in 0..100 {
+            let next: Vec<usize> = blocks.iter().map(|p| nearest(p, &centres).0).collect();
+            if next == labels {
+                break;
+            }
+            labels = next;
+            for (c, centre) in centres.iter_mut().enumerate() {
+                let members: Vec<&[f32; 3]> = blocks.iter().zip(&labels).filter(|(_, l)| **l == c).map(|(p, _)| p).collect();
+                if !members.is_empty() {
+                    *centre = std::array::from_fn(|j| members.iter().map(|p| p[j]).sum::<f32>() / members.len() as f32);
+                }
+            }
+        }
+        let inertia: f64 = blocks.iter().zip(&labels).map(|(p, &l)| squared_distance(p, &centres[l]) as f64).sum();
+        if best.as_ref().is_none_or(|(b, _)| inertia < *b) {
+            best = Some((inertia, labels));
+        }
+    }
+    let labels = best.expect("three runs").1;
+    (0..h * w).map(|i| labels[(i / w * rows / h) * cols + (i % w) * cols / w] as u8).collect()
+}
+
 /// The frame with each slot's region tinted in its palette colour (alpha 0.5): `labels` from
 /// [`assign_pixels`], K for background (untinted).
 pub fn overlay(frame: &RgbImage, labels: &[u8], k: usize) -> RgbImage {
@@ -130,6 +200,28 @@ pub fn overlay(frame: &RgbImage, labels: &[u8], k: usize) -> RgbImage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kmeans_finds_colour_regions_whatever_their_brightness() {
+        // Left half red (a bright and a dark band), right half grey: K = 2 splits by colour, not
+        // brightness; on 2 x 2 blocks each pixel takes its block's cluster.
+        let frame = RgbImage::from_fn(8, 4, |x, y| match (x < 4, y < 2) {
+            (true, true) => Rgb([240, 20, 20]),
+            (true, false) => Rgb([120, 10, 10]),
+            (false, true) => Rgb([200, 200, 200]),
+            (false, false) => Rgb([60, 60, 60]),
+        });
+        for grid in [(4, 8), (2, 2)] {
+            let labels = kmeans_labels(&frame, 2, grid, 0);
+            let left = labels[0];
+            for (i, &l) in labels.iter().enumerate() {
+                assert_eq!(l == left, i % 8 < 4, "grid {grid:?} pixel {i}: {labels:?}");
+            }
+            assert_eq!(kmeans_labels(&frame, 2, grid, 0), labels, "the same seed gives the same labels");
+        }
+        // More clusters than blocks: one per block at most.
+        assert!(kmeans_labels(&frame, 9, (1, 2), 0).iter().all(|&l| l < 2));
+    }
 
     #[test]
     fn pixels_follow_the_strongest_mask() {

@@ -43,11 +43,12 @@ pub struct EncoderArgs {
     pub where_scale: Option<f32>,
 }
 
-fn parse_size(s: &str, patch: usize) -> Result<(usize, usize)> {
-    let (h, w) = s.split_once('x').with_context(|| format!("--image-size {s:?} is not HxW"))?;
-    let (h, w): (usize, usize) = (h.trim().parse()?, w.trim().parse()?);
+/// "HxW" given to `flag`, in cells of `patch` pixels.
+pub fn parse_size(flag: &str, s: &str, patch: usize) -> Result<(usize, usize)> {
+    let (h, w) = s.split_once('x').with_context(|| format!("{flag} {s:?} is not HxW"))?;
+    let (h, w): (usize, usize) = (h.trim().parse().with_context(|| format!("{flag} {s:?}"))?, w.trim().parse().with_context(|| format!("{flag} {s:?}"))?);
     if h == 0 || w == 0 || h % patch != 0 || w % patch != 0 {
-        bail!("--image-size {s}: both sides must be positive multiples of the patch size {patch}");
+        bail!("{flag} {s}: both sides must be positive multiples of {patch}");
     }
     Ok((h / patch, w / patch))
 }
@@ -60,7 +61,7 @@ impl EncoderArgs {
             (None, None, Some(seed)) => {
                 let backbone = DinoV2Config::named(&self.backbone)
                     .with_context(|| format!("unknown backbone {:?} (vits14, vitb14 or demo)", self.backbone))?;
-                let grid = parse_size(&self.image_size, backbone.patch_size)?;
+                let grid = parse_size("--image-size", &self.image_size, backbone.patch_size)?;
                 let slots = SlotConfig::for_backbone(backbone.embed_dim, grid);
                 let encoder = AsolvEncoder::random(AsolvConfig { backbone, slots, head }, seed, device)?;
                 tracing::warn!("encoder weights are RANDOM (seed {seed}): its features carry no learned meaning");

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
-use asolv_encoders::masks::overlay;
+use asolv_encoders::masks::{kmeans_labels, overlay};
 use asolv_encoders::Encoder;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
@@ -18,7 +18,7 @@ use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 use clap::Args;
 use serde::Serialize;
 
-use super::encoder_args::EncoderArgs;
+use super::encoder_args::{EncoderArgs, parse_size};
 
 #[derive(Args, Debug)]
 pub struct EvalSegArgs {
@@ -41,6 +41,14 @@ pub struct EvalSegArgs {
     /// Read each pixel's slot this way instead of the model's own (upsampled or chromaticity).
     #[arg(long)]
     pub pixels: Option<PixelReadout>,
+    /// Score a non-learned reference instead of the encoder: k-means of pixel chromaticity
+    /// with this many clusters (what colour alone separates).
+    #[arg(long, value_name = "K")]
+    pub kmeans: Option<usize>,
+    /// The k-means reference clusters the mean colours of this grid's blocks (HxW), each pixel
+    /// taking its block's cluster; the default is the frame's own pixels.
+    #[arg(long, default_value = "240x320", value_name = "HxW")]
+    pub kmeans_grid: String,
     #[arg(long)]
     pub json: bool,
 }
@@ -85,6 +93,7 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
 pub fn run(args: &EvalSegArgs) -> Result<()> {
     let encoder = args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels);
     let config = *encoder.config();
+    let kmeans = args.kmeans.map(|k| parse_size("--kmeans-grid", &args.kmeans_grid, 1).map(|grid| (k, grid))).transpose()?;
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut renderer = Renderer::task_camera(&env)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -102,10 +111,15 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         }
         let frame = render(&mut renderer, &mut env)?;
         let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| o as u32).collect();
-        let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
-        let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let labels = config.pixel_labels(&masks, &frame);
-        overlay(&frame, &labels, config.head.k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
+        let (labels, k) = match kmeans {
+            Some((k, grid)) => (kmeans_labels(&frame, k, grid, seed), k),
+            None => {
+                let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
+                let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                (config.pixel_labels(&masks, &frame), config.head.k)
+            }
+        };
+        overlay(&frame, &labels, k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
         let ious = matched_ious(&truth, &pred, background);
         let miou = mean_iou(&ious);
@@ -123,8 +137,11 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         fg_ari: mean(scores.iter().map(|s| s.fg_ari)),
         miou: mean(scores.iter().map(|s| s.miou)),
         frames: scores.len(),
-        encoder: encoder.name(),
-        weights: encoder.identity()["weights"].clone(),
+        encoder: match kmeans {
+            Some((k, (rows, cols))) => format!("kmeans-chromaticity (K = {k}, {rows}x{cols} blocks, not learned)"),
+            None => encoder.name(),
+        },
+        weights: if kmeans.is_some() { serde_json::Value::Null } else { encoder.identity()["weights"].clone() },
         segmentation: config.slots.segmentation,
         pixels: config.slots.pixels,
         per_object,
