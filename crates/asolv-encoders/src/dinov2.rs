@@ -70,13 +70,13 @@ impl DinoV2Config {
         if depth == 0 {
             return Err("no blocks.0.norm1.weight: a DINOv2 ViT has at least one block".into());
         }
-        if embed_dim % 64 != 0 {
+        if !embed_dim.is_multiple_of(64) {
             return Err(format!(
                 "width {embed_dim} is not a multiple of 64: every DINOv2 release has 64-wide attention heads, so the heads are \
                  read off the width; a ViT with other heads needs its sizes as `backbone_config` metadata, as asolv's own files carry"
             ));
         }
-        if hidden % embed_dim != 0 {
+        if !hidden.is_multiple_of(embed_dim) {
             return Err(format!("MLP width {hidden} (blocks.0.mlp.fc1.weight) is not a multiple of the width {embed_dim}"));
         }
         Ok(DinoV2Config {

@@ -163,7 +163,7 @@ fn a_dinov2_file_whose_sizes_break_a_rule_names_the_rule() {
     let e = DinoV2Config::infer(&weights).unwrap_err();
     assert!(e.contains("width 96 is not a multiple of 64") && e.contains("backbone_config"), "{e}");
     // With that metadata the same tensors are read.
-    weights.info.insert("backbone_config".into(), serde_json::to_value(&config).unwrap());
+    weights.info.insert("backbone_config".into(), serde_json::to_value(config).unwrap());
     assert_eq!(DinoV2Config::of(&weights).unwrap(), config);
     // No blocks, or an MLP that is not a whole multiple of the width.
     let mut no_blocks = StateDict::default();

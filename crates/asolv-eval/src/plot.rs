@@ -223,8 +223,8 @@ fn draw_text(img: &mut RgbImage, x: f32, baseline: f32, size: f32, bold: bool, a
                 }
                 let p = img.get_pixel_mut(px as u32, py as u32);
                 let a = coverage.clamp(0.0, 1.0);
-                for k in 0..3 {
-                    p.0[k] = (p.0[k] as f32 * (1.0 - a) + colour[k] as f32 * a).round() as u8;
+                for (channel, &c) in p.0.iter_mut().zip(&colour) {
+                    *channel = (*channel as f32 * (1.0 - a) + c as f32 * a).round() as u8;
                 }
             });
         }

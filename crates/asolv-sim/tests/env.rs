@@ -117,7 +117,7 @@ fn scene_names_parse_or_fail_clearly() {
 fn rendered_frames_agree_with_ray_cast_object_ids(name: &str, mut env: PourEnv) {
     env.reset(4).unwrap();
     let mut r = asolv_sim::Renderer::task_camera(&env).unwrap_or_else(|e| panic!("{name}: {e}"));
-    let frame = r.render(&mut env).unwrap();
+    let frame = r.render(&env).unwrap();
     assert_eq!((frame.width, frame.height, frame.rgb.len()), (320, 240, 320 * 240 * 3));
     let ids = r.object_ids(&env).unwrap();
     let body = |n: &str| env.model().body(n).unwrap().id;
@@ -144,7 +144,7 @@ fn the_depth_buffer_matches_ray_cast_depth() {
     let mut env = PourEnv::new(&Scene::Asolv).unwrap();
     env.reset(4).unwrap();
     let mut r = asolv_sim::Renderer::task_camera(&env).unwrap();
-    let plain = r.render(&mut env).unwrap();
+    let plain = r.render(&env).unwrap();
     let (frame, depth) = r.render_with_depth(&env).unwrap();
     assert_eq!(frame, plain, "the depth pass does not change the colours");
     let rays = r.cast_rays(&env).unwrap();
