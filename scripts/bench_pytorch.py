@@ -18,7 +18,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-BACKBONES = {"vits14": (384, 12, 6), "vitb14": (768, 12, 12)}
+# width, depth, heads, patch, position grid. "default": asolv's embedded default encoder's
+# backbone (random weights here; the timing does not depend on them).
+BACKBONES = {"vits14": (384, 12, 6, 14, 37), "vitb14": (768, 12, 12, 14, 37), "default": (128, 2, 2, 8, 16)}
+
+
+def token_grid(c):
+    patch = BACKBONES[c["backbone"]][3]
+    return c["height"] // patch, c["width"] // patch
 
 
 class Block(nn.Module):
@@ -43,27 +50,29 @@ class Block(nn.Module):
 
 
 class ViT(nn.Module):
-    """DINOv2's ViT/14 forward: patch conv, CLS, bicubic position embedding, LayerScale blocks."""
+    """DINOv2's ViT forward: patch conv, CLS, bicubic position embedding, LayerScale blocks."""
 
     def __init__(self, name):
         super().__init__()
-        d, depth, heads = BACKBONES[name]
-        self.patch = nn.Conv2d(3, d, 14, 14)
+        d, depth, heads, patch, pos = BACKBONES[name]
+        self.p, self.g = patch, pos
+        self.patch = nn.Conv2d(3, d, patch, patch)
         self.cls = nn.Parameter(torch.randn(1, 1, d) * 1e-6)
-        self.pos = nn.Parameter(torch.randn(1, 37 * 37 + 1, d) * 0.02)
+        self.pos = nn.Parameter(torch.randn(1, pos * pos + 1, d) * 0.02)
         self.blocks = nn.ModuleList(Block(d, heads) for _ in range(depth))
         self.norm = nn.LayerNorm(d, eps=1e-6)
 
     def pos_embed(self, h, w):
         d = self.pos.shape[-1]
-        grid = self.pos[:, 1:].reshape(1, 37, 37, d).permute(0, 3, 1, 2)
-        grid = F.interpolate(grid, scale_factor=((h + 0.1) / 37, (w + 0.1) / 37), mode="bicubic", antialias=False)
+        g = self.g
+        grid = self.pos[:, 1:].reshape(1, g, g, d).permute(0, 3, 1, 2)
+        grid = F.interpolate(grid, scale_factor=((h + 0.1) / g, (w + 0.1) / g), mode="bicubic", antialias=False)
         return torch.cat([self.pos[:, :1], grid.permute(0, 2, 3, 1).reshape(1, h * w, d)], 1)
 
     def forward(self, images):
         b, _, hh, ww = images.shape
         x = self.patch(images).flatten(2).transpose(1, 2)
-        x = torch.cat([self.cls.expand(b, -1, -1), x], 1) + self.pos_embed(hh // 14, ww // 14)
+        x = torch.cat([self.cls.expand(b, -1, -1), x], 1) + self.pos_embed(hh // self.p, ww // self.p)
         for blk in self.blocks:
             x = blk(x)
         return x
@@ -190,7 +199,7 @@ class SlotModel(nn.Module):
 def train_step_for(c):
     """One optimizer step of the slot model on random backbone features, as asolv's."""
     d = BACKBONES[c["backbone"]][0]
-    grid = (c["height"] // 14, c["width"] // 14)
+    grid = token_grid(c)
     n, b, f = grid[0] * grid[1], c["batch"], 5
     model = SlotModel(d, grid).train()
     optim = torch.optim.Adam(model.parameters(), lr=4e-4, eps=1e-8)
@@ -274,7 +283,7 @@ def model_for(c):
         return train_step_for(c)
     if c["model"] == "baseline":
         return baseline_for(c["backbone"])
-    grid = (c["height"] // 14, c["width"] // 14)
+    grid = token_grid(c)
     binder = SpatialBinder(BACKBONES[c["backbone"]][0], grid).eval()
 
     def slot_model(features):
@@ -292,7 +301,8 @@ def model_for(c):
 def input_for(c):
     """Frames, or for the slot model alone its backbone features (B, N, D)."""
     if c["model"] == "slots":
-        return torch.randn(c["batch"], (c["height"] // 14) * (c["width"] // 14), BACKBONES[c["backbone"]][0])
+        rows, cols = token_grid(c)
+        return torch.randn(c["batch"], rows * cols, BACKBONES[c["backbone"]][0])
     return torch.randn(c["batch"], 3, c["height"], c["width"])
 
 

@@ -53,7 +53,8 @@ pub struct BenchArgs {
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchConfig {
     pub name: String,
-    /// "backbone" (DINOv2 forward), "encoder" (DINOv2 -> slots -> merge -> what/where),
+    /// "backbone" (DINOv2 forward), "encoder" (DINOv2 -> slots -> merge -> what/where; backbone
+    /// "default": asolv's embedded default, its trained weights),
     /// "baseline" (a Table I encoder, named by `backbone`) or "train-step" (one optimizer step
     /// of SOLV's slot model on `backbone` features: `batch` windows of 5 frames).
     pub model: &'static str,
@@ -96,6 +97,9 @@ fn configs() -> Vec<BenchConfig> {
     let vits = [("vits14", 224, 224, 8), ("vitb14", 336, 504, 1), ("vitb14", 336, 504, 8)];
     let vit_rows = vits.into_iter().flat_map(|(backbone, h, w, b)| ["backbone", "slots", "encoder"].map(|model| c(model, backbone, h, w, b)));
     vit_rows.chain([
+        // The embedded default (a 2-block, 128-wide ViT/8 at 96x128 and the slot model on its
+        // 12x16 tokens), at the batch evaluation encodes: the cost of every A-SOLV row here.
+        c("encoder", "default", 96, 128, 32),
         c("baseline", "resnet50", 224, 224, 8),
         c("baseline", "byol", 224, 224, 8),
         c("baseline", "clip", 224, 224, 8),
@@ -137,6 +141,9 @@ fn asolv_runner(c: &BenchConfig, device: &Device) -> Result<Runner> {
     Ok(if c.model == "baseline" {
         let encoder = BaselineEncoder::random(Baseline::parse(c.backbone).context("unknown baseline")?, 0, device);
         Box::new(move || floats(encoder.forward(images.clone())?))
+    } else if c.backbone == "default" {
+        let encoder = AsolvEncoder::embedded_default(HeadConfig::default(), device)?;
+        Box::new(move || floats(encoder.forward(images.clone())?.representation))
     } else {
         let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
         match c.model {
