@@ -113,7 +113,8 @@ fn mixture(priors: &[f32], chroma: &[[f32; 3]], k: usize) -> (Vec<[f32; 3]>, f32
 /// A non-learned reference segmentation: k-means (Lloyd's, k-means++ starts, the best of three
 /// runs by inertia, seeded) of the chromaticity of the frame's mean colour over the blocks of a
 /// `grid` = (rows, cols) (the frame itself when it has that size), each pixel labelled by its
-/// block's cluster. What colour alone separates, for comparison with learned slots.
+/// block's cluster. What colour alone separates, for comparison with learned slots. At most
+/// 255 clusters (labels are bytes), and no more than there are blocks.
 pub fn kmeans_labels(frame: &RgbImage, k: usize, grid: (usize, usize), seed: u64) -> Vec<u8> {
     use rand::{Rng, SeedableRng};
     let (w, h) = (frame.width() as usize, frame.height() as usize);
@@ -133,7 +134,7 @@ pub fn kmeans_labels(frame: &RgbImage, k: usize, grid: (usize, usize), seed: u64
             chromaticity_of(sum.map(|v| (v / n / 255.0) as f32))
         })
         .collect();
-    let k = k.clamp(1, blocks.len());
+    let k = k.clamp(1, blocks.len().min(255));
     let nearest = |p: &[f32; 3], centres: &[[f32; 3]]| {
         (0..centres.len()).map(|c| (c, squared_distance(p, &centres[c]))).fold((0, f32::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
     };

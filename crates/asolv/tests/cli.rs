@@ -408,9 +408,12 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["encoder"], "kmeans-chromaticity (K = 4, 96x128 blocks, not learned)");
-    assert!(v["weights"].is_null());
+    assert!(v["weights"].is_null() && v["segmentation"].is_null() && v["pixels"].is_null(), "no encoder, no masks");
     // Colour alone finds the cup and the container (the probe's figure at 96x128: 0.71 and 0.70).
     assert!(v["per_object"]["container"]["iou"].as_f64().unwrap() > 0.3, "{}", v["per_object"]);
+    let o = asolv(&["eval-seg", "--kmeans", "0", "--frames", "1", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--kmeans 0: 1 to 255 clusters"), "{}", String::from_utf8_lossy(&o.stderr));
     let o = asolv(&["eval-seg", "--kmeans", "4", "--kmeans-grid", "96", "--frames", "1", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--kmeans-grid \"96\" is not HxW"), "{}", String::from_utf8_lossy(&o.stderr));

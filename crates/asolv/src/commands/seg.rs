@@ -9,13 +9,14 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::{kmeans_labels, overlay};
-use asolv_encoders::Encoder;
+use asolv_encoders::{AsolvEncoder, Encoder};
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
 use asolv_eval::seg::{fg_ari, matched_ious, mean_iou};
 use asolv_sim::expert::Expert;
 use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 use clap::Args;
+use image::RgbImage;
 use serde::Serialize;
 
 use super::encoder_args::{EncoderArgs, parse_size};
@@ -77,9 +78,10 @@ struct SegReport {
     frames: usize,
     encoder: String,
     weights: serde_json::Value,
-    /// Which masks segmented the frames and how pixels were read from them.
-    segmentation: Segmentation,
-    pixels: PixelReadout,
+    /// Which masks segmented the frames and how pixels were read from them (null for the
+    /// k-means reference, which has no masks).
+    segmentation: Option<Segmentation>,
+    pixels: Option<PixelReadout>,
     /// Robot, cup, container and spheres (background left out).
     per_object: BTreeMap<&'static str, ObjectScore>,
     per_frame: Vec<FrameScore>,
@@ -90,10 +92,38 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
+/// What segments the frames: the encoder's merged slots, or the non-learned k-means reference
+/// (which needs no encoder).
+enum Segmenter {
+    Slots(AsolvEncoder),
+    KMeans { k: usize, grid: (usize, usize) },
+}
+
+impl Segmenter {
+    fn of(args: &EvalSegArgs) -> Result<Self> {
+        Ok(match args.kmeans {
+            Some(k) if !(1..=255).contains(&k) => anyhow::bail!("--kmeans {k}: 1 to 255 clusters"),
+            Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
+            None => Segmenter::Slots(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels)),
+        })
+    }
+
+    /// Each pixel's segment, and the number of segments.
+    fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize)> {
+        match self {
+            Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k)),
+            Segmenter::Slots(encoder) => {
+                let config = encoder.config();
+                let (_, segments) = encoder.segment(std::slice::from_ref(frame))?;
+                let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                Ok((config.pixel_labels(&masks, frame), config.head.k))
+            }
+        }
+    }
+}
+
 pub fn run(args: &EvalSegArgs) -> Result<()> {
-    let encoder = args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels);
-    let config = *encoder.config();
-    let kmeans = args.kmeans.map(|k| parse_size("--kmeans-grid", &args.kmeans_grid, 1).map(|grid| (k, grid))).transpose()?;
+    let segmenter = Segmenter::of(args)?;
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut renderer = Renderer::task_camera(&env)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -111,14 +141,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         }
         let frame = render(&mut renderer, &mut env)?;
         let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| o as u32).collect();
-        let (labels, k) = match kmeans {
-            Some((k, grid)) => (kmeans_labels(&frame, k, grid, seed), k),
-            None => {
-                let (_, segments) = encoder.segment(std::slice::from_ref(&frame))?;
-                let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                (config.pixel_labels(&masks, &frame), config.head.k)
-            }
-        };
+        let (labels, k) = segmenter.labels(&frame, seed)?;
         overlay(&frame, &labels, k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
         let ious = matched_ious(&truth, &pred, background);
@@ -133,17 +156,20 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             (o.name(), ObjectScore { iou: (!seen.is_empty()).then(|| seen.iter().sum::<f64>() / seen.len() as f64), frames: seen.len() })
         })
         .collect();
+    let (encoder, weights, segmentation, pixels) = match &segmenter {
+        Segmenter::KMeans { k, grid: (rows, cols) } => {
+            (format!("kmeans-chromaticity (K = {k}, {rows}x{cols} blocks, not learned)"), serde_json::Value::Null, None, None)
+        }
+        Segmenter::Slots(e) => (e.name(), e.identity()["weights"].clone(), Some(e.config().slots.segmentation), Some(e.config().slots.pixels)),
+    };
     let report = SegReport {
         fg_ari: mean(scores.iter().map(|s| s.fg_ari)),
         miou: mean(scores.iter().map(|s| s.miou)),
         frames: scores.len(),
-        encoder: match kmeans {
-            Some((k, (rows, cols))) => format!("kmeans-chromaticity (K = {k}, {rows}x{cols} blocks, not learned)"),
-            None => encoder.name(),
-        },
-        weights: if kmeans.is_some() { serde_json::Value::Null } else { encoder.identity()["weights"].clone() },
-        segmentation: config.slots.segmentation,
-        pixels: config.slots.pixels,
+        encoder,
+        weights,
+        segmentation,
+        pixels,
         per_object,
         per_frame: scores,
     };
