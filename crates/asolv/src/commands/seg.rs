@@ -95,7 +95,7 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
 /// What segments the frames: the encoder's merged slots, or the non-learned k-means reference
 /// (which needs no encoder).
 enum Segmenter {
-    Slots(AsolvEncoder),
+    Slots(Box<AsolvEncoder>),
     KMeans { k: usize, grid: (usize, usize) },
 }
 
@@ -104,7 +104,7 @@ impl Segmenter {
         Ok(match args.kmeans {
             Some(k) if !(1..=255).contains(&k) => anyhow::bail!("--kmeans {k}: 1 to 255 clusters"),
             Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
-            None => Segmenter::Slots(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels)),
+            None => Segmenter::Slots(Box::new(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels))),
         })
     }
 
