@@ -6,6 +6,7 @@ pub mod checks;
 pub mod env;
 pub mod expert;
 mod mjcf;
+pub mod motion;
 pub mod render;
 pub mod replay;
 pub mod scene;

@@ -4,6 +4,7 @@
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
+use crate::motion::{BodyPoses, Camera, Surface, SurfacePoint};
 use crate::{PourEnv, SceneObject, SimError};
 
 /// TOTO's observation camera and image size.
@@ -90,30 +91,51 @@ impl Renderer {
     /// Per pixel centre, the body its ray hits first and that hit's depth along the camera's
     /// viewing axis (what [`Self::render_with_depth`] reports), or None for the sky.
     pub fn cast_rays(&mut self, env: &PourEnv) -> Result<Vec<Option<(usize, f64)>>, SimError> {
+        let (hits, camera) = self.hits(env)?;
+        Ok(hits.into_iter().zip(camera.cosines()).map(|(hit, cos)| hit.map(|(body, dist)| (body, dist * cos))).collect())
+    }
+
+    /// What the camera sees of the scene's surfaces now: per pixel centre the body hit and the
+    /// hit point in the world and in that body's frame, every body's pose, and the camera.
+    pub fn surface(&mut self, env: &PourEnv) -> Result<Surface, SimError> {
+        let (hits, camera) = self.hits(env)?;
+        let poses = BodyPoses::of(&self.posed);
+        let points = hits
+            .into_iter()
+            .enumerate()
+            .map(|(i, hit)| {
+                hit.map(|(body, dist)| {
+                    let ray = camera.ray(i % camera.width, i / camera.width);
+                    let world = [0, 1, 2].map(|k| camera.position[k] + dist * ray[k]);
+                    SurfacePoint { body, world, local: poses.to_local(body, world) }
+                })
+            })
+            .collect();
+        Ok(Surface { points, poses, camera })
+    }
+
+    /// Every body's pose in the posed copy of `env`'s state.
+    pub fn body_poses(&mut self, env: &PourEnv) -> Result<BodyPoses, SimError> {
         env.pose_into(&mut self.posed)?;
-        let (camera, width, height) = (self.camera, self.width, self.height);
+        Ok(BodyPoses::of(&self.posed))
+    }
+
+    /// Per pixel centre, the body its unit ray hits first and the distance along the ray; with
+    /// the camera it was cast from. Cast in the posed copy, like [`Self::render`].
+    fn hits(&mut self, env: &PourEnv) -> Result<(Vec<Option<(usize, f64)>>, Camera), SimError> {
+        env.pose_into(&mut self.posed)?;
         let model = env.model();
-        let fovy = model.cam_fovy()[camera].to_radians();
-        let pos = self.posed.cam_xpos()[camera];
-        let r = self.posed.cam_xmat()[camera]; // columns: camera x (right), y (up), z (backwards)
-        let t = (fovy / 2.0).tan();
-        let aspect = width as f64 / height as f64;
-        let mut rays = Vec::with_capacity(width * height);
-        // A unit ray's depth is the cosine between it and the viewing axis (-z).
-        let mut cosines = Vec::with_capacity(width * height);
-        for v in 0..height {
-            for u in 0..width {
-                let x = (2.0 * (u as f64 + 0.5) / width as f64 - 1.0) * t * aspect;
-                let y = (1.0 - 2.0 * (v as f64 + 0.5) / height as f64) * t;
-                let d = [r[0] * x + r[1] * y - r[2], r[3] * x + r[4] * y - r[5], r[6] * x + r[7] * y - r[8]];
-                let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                rays.push(d.map(|c| c / n));
-                cosines.push(1.0 / n);
-            }
-        }
+        let camera = Camera {
+            position: self.posed.cam_xpos()[self.camera],
+            rotation: self.posed.cam_xmat()[self.camera],
+            tan_half_fovy: (model.cam_fovy()[self.camera].to_radians() / 2.0).tan(),
+            width: self.width,
+            height: self.height,
+        };
+        let rays: Vec<[f64; 3]> = (0..self.height).flat_map(|v| (0..self.width).map(move |u| (u, v))).map(|(u, v)| camera.ray(u, v)).collect();
         let groups = [1, 1, 1, 0, 0, 0];
         let geom_body: Vec<usize> = model.geom_bodyid().iter().map(|&b| b as usize).collect();
-        let (geoms, distances) = self.posed.multi_ray(&pos, &rays, Some(&groups), true, None, 100.0, None);
-        Ok(geoms.into_iter().zip(distances).zip(cosines).map(|((g, dist), cos)| g.map(|g| (geom_body[g], dist * cos))).collect())
+        let (geoms, distances) = self.posed.multi_ray(&camera.position, &rays, Some(&groups), true, None, 100.0, None);
+        Ok((geoms.into_iter().zip(distances).map(|(g, dist)| g.map(|g| (geom_body[g], dist))).collect(), camera))
     }
 }

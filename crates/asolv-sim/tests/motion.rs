@@ -1,0 +1,53 @@
+//! Optical flow from the simulator's states (`Surface::flow_to`) on a scripted rollout: a
+//! pixel's surface point, carried by its body to the next frame, lands where the next frame's
+//! ray cast sees the same body; what does not move has no flow.
+
+use asolv_sim::expert::{Expert, ExpertConfig};
+use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
+
+#[test]
+fn flow_carries_pixels_onto_the_same_body_in_the_next_frame() {
+    let mut env = PourEnv::new(&Scene::Asolv).unwrap();
+    env.reset(7_000_000).unwrap();
+    let mut expert = Expert::plan(&env, &ExpertConfig::default(), 7_000_000).unwrap();
+    let mut renderer = Renderer::new(&env, "newerview", 128, 96).unwrap();
+    // Into the carry, where the arm moves fastest.
+    // 150 steps in, the arm moves about 0.1 m in 50 steps.
+    for _ in 0..150 {
+        env.step(&expert.act()).unwrap();
+    }
+    let now = renderer.surface(&env).unwrap();
+    let objects = renderer.object_map(&env).unwrap();
+    for _ in 0..50 {
+        env.step(&expert.act()).unwrap();
+    }
+    let later = renderer.surface(&env).unwrap();
+    let flow = now.flow_to(&later.poses);
+    let (mut moving, mut landed, mut static_px) = (0, 0, 0);
+    for (i, (f, p)) in flow.iter().zip(&now.points).enumerate() {
+        let Some(p) = p else { continue };
+        let speed = (f[0] * f[0] + f[1] * f[1]).sqrt();
+        match objects[i] {
+            SceneObject::Background | SceneObject::Container => {
+                assert!(speed < 1e-3, "pixel {i} of the static scene flows {f:?}");
+                static_px += 1;
+            }
+            _ if speed > 0.5 => {
+                moving += 1;
+                let (u, v) = ((i % 128) as f32 + f[0], (i / 128) as f32 + f[1]);
+                let (u, v) = (u.round() as i64, v.round() as i64);
+                if (0..128).contains(&u) && (0..96).contains(&v) {
+                    let hit = later.points[v as usize * 128 + u as usize];
+                    landed += usize::from(hit.is_some_and(|h| env.object_of_body(h.body) == env.object_of_body(p.body)));
+                }
+            }
+            _ => {}
+        }
+    }
+    assert!(static_px > 5000 && moving > 100, "{static_px} static and {moving} moving pixels");
+    // Occlusion and silhouettes aside, moved pixels land on their object.
+    let share = landed as f64 / moving as f64;
+    assert!(share > 0.9, "{landed} of {moving} moving pixels land on their object");
+    let travel = now.travel(&[later.poses.clone()]);
+    assert!(flow.iter().zip(&travel).all(|(f, &t)| (f[0] != 0.0 || f[1] != 0.0) || t < 1e-6), "a point that travels has flow");
+}
