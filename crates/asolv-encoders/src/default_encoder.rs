@@ -11,10 +11,19 @@
 //!
 //! (`default/train.json` records the run that made the shipped files.)
 
+use crate::EncoderError;
+use crate::training::backbone::Supervision;
+
 /// DINOv2-format backbone (`backbone_config` metadata).
 pub const BACKBONE: &[u8] = include_bytes!("../default/backbone.safetensors");
 /// SOLV-format slot model (`slot_config` metadata).
 pub const SLOTS: &[u8] = include_bytes!("../default/slots.safetensors");
+
+/// What supervised the embedded backbone, from its metadata.
+pub fn supervision() -> Result<Option<Supervision>, EncoderError> {
+    let dict = asolv_formats::safetensors_io::read_bytes(BACKBONE, "embedded backbone")?;
+    Supervision::of(&dict).map_err(|reason| EncoderError::Config(format!("<embedded default backbone>: {reason}")))
+}
 
 #[cfg(test)]
 mod tests {

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use asolv_formats::{StateDict, sha256_bytes, sha256_file};
+use asolv_formats::{StateDict, sha256_bytes, sha256_file, tensor_digest};
 use burn::tensor::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -15,6 +15,8 @@ use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, to_tensor};
 use crate::slots::merger::merge_weights;
 use crate::slots::solv::Solv;
 use crate::slots::{PixelReadout, Segmentation, SlotConfig};
+use crate::training::BACKBONE_DIGEST_KEY;
+use crate::training::backbone::Supervision;
 use crate::weights::ParamLoader;
 
 /// What a frame encoder offers; every encoder (A-SOLV, baselines) implements it.
@@ -49,8 +51,9 @@ pub enum WeightSource {
     Files(Vec<WeightsInfo>),
     /// Randomly initialised: for tests and demos only; its features mean nothing.
     RandomInit { seed: u64 },
-    /// asolv's default, trained on simulator videos and embedded in the binary.
-    EmbeddedDefault { backbone_sha256: String, slots_sha256: String },
+    /// asolv's default, trained on simulator videos and embedded in the binary, with what
+    /// supervised its backbone (from the backbone's metadata).
+    EmbeddedDefault { backbone_sha256: String, slots_sha256: String, supervision: Option<Supervision> },
 }
 
 impl WeightSource {
@@ -60,7 +63,7 @@ impl WeightSource {
         match self {
             WeightSource::Files(files) => serde_json::json!(files.iter().map(|f| (f.role.clone(), f.sha256.clone())).collect::<std::collections::BTreeMap<_, _>>()),
             WeightSource::RandomInit { seed } => serde_json::json!({ "random_init": seed }),
-            WeightSource::EmbeddedDefault { backbone_sha256, slots_sha256 } => {
+            WeightSource::EmbeddedDefault { backbone_sha256, slots_sha256, .. } => {
                 serde_json::json!({ "embedded_default": { "backbone": backbone_sha256, "slots": slots_sha256 } })
             }
         }
@@ -128,7 +131,8 @@ impl AsolvEncoder {
         use crate::default_encoder::{BACKBONE, SLOTS};
         let dict = |bytes: &[u8], name: &str| asolv_formats::safetensors_io::read_bytes(bytes, name);
         let files = (PathBuf::from("<embedded default backbone>"), PathBuf::from("<embedded default slots>"));
-        let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS) };
+        let supervision = crate::default_encoder::supervision()?;
+        let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision };
         Self::from_dicts(dict(BACKBONE, "embedded backbone")?, dict(SLOTS, "embedded slots")?, head, weights, &files, device)
     }
 
@@ -146,6 +150,17 @@ impl AsolvEncoder {
         };
         let config = AsolvConfig { backbone: backbone_config, slots: slot_config, head };
         config.validate()?;
+        // asolv's slot files name the backbone they were trained on; SOLV's do not.
+        if let Some(trained_on) = solv.info.get(BACKBONE_DIGEST_KEY) {
+            let digest = tensor_digest(&dino);
+            if trained_on.as_str() != Some(digest.as_str()) {
+                return Err(EncoderError::Config(format!(
+                    "{} was trained on another backbone (digest {trained_on}) than {} (digest {digest:?}): a slot model reads only the features it was trained on",
+                    slots.display(),
+                    backbone.display()
+                )));
+            }
+        }
         let mut l = ParamLoader::from_dict(&dino, device);
         let backbone_model = DinoV2::load(&mut l, &config.backbone);
         l.finish().map_err(|error| EncoderError::Load { path: backbone.to_path_buf(), error })?;

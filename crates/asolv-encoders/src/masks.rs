@@ -78,7 +78,7 @@ fn argmax(values: impl Iterator<Item = f32>) -> usize {
 pub(crate) const CHROMATICITY_FLOOR: f32 = 1e-2;
 
 /// A pixel's colour over its brightness, grey = (1, 1, 1), as the clustering loss computes it.
-fn chromaticity(rgb: [u8; 3]) -> [f32; 3] {
+pub(crate) fn chromaticity(rgb: [u8; 3]) -> [f32; 3] {
     chromaticity_of(rgb.map(|v| v as f32 / 255.0))
 }
 

@@ -14,7 +14,7 @@ pub mod torch;
 
 pub use error::FormatError;
 pub use host_tensor::{HostData, HostTensor};
-pub use state_dict::{StateDict, sha256_bytes, sha256_file};
+pub use state_dict::{StateDict, sha256_bytes, sha256_file, tensor_digest};
 
 /// Writes `bytes` to `path` via a temporary file in the same folder and a rename, so readers
 /// and resumed jobs never see a partial file.

@@ -126,6 +126,23 @@ fn flatten_script_module(archive: &TorchArchive, module: &Value, prefix: &str, d
     Ok(())
 }
 
+/// SHA-256 of a dict's tensors (names, shapes and values as f32, in name order), hex: the same
+/// weights give the same digest whatever file and metadata hold them.
+pub fn tensor_digest(dict: &StateDict) -> String {
+    let mut h = Sha256::new();
+    for (name, t) in &dict.tensors {
+        h.update(name.as_bytes());
+        h.update([0]);
+        for d in &t.shape {
+            h.update((*d as u64).to_le_bytes());
+        }
+        for v in t.to_f32_vec() {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
 /// SHA-256 of bytes in memory (e.g. embedded weights), hex.
 pub fn sha256_bytes(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()

@@ -67,6 +67,8 @@ enum Command {
     BenchTable(commands::table::BenchTableArgs),
     /// Segmentation quality of the slot masks on held-out sim frames (FG-ARI, mIoU).
     EvalSeg(commands::seg::EvalSegArgs),
+    /// Pretrain the stand-in for DINOv2 on expert rollouts (chromaticity, flow, travel, depth).
+    TrainBackbone(commands::train_backbone::TrainBackboneArgs),
     /// Train SOLV's slot model on videos (frame folders, a dataset, or expert rollouts).
     TrainSlots(commands::train_slots::TrainSlotsArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
@@ -141,6 +143,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(args) => commands::policy::run_eval(&args).map(|_| ()),
         Command::BenchTable(args) => commands::table::run(&args),
         Command::EvalSeg(args) => commands::seg::run(&args),
+        Command::TrainBackbone(args) => commands::train_backbone::run(&args),
         Command::TrainSlots(args) => commands::train_slots::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };

@@ -129,6 +129,65 @@ fn train_slots_trains_on_frame_folders_resumes_and_gives_an_encoder() {
 }
 
 #[test]
+fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_names_its_backbone() {
+    let dir = tempfile::tempdir().unwrap();
+    let (bb, slots) = (dir.path().join("bb"), dir.path().join("slots"));
+    let o = asolv(&[
+        "train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--cues", "chromaticity,flow,travel,depth", "--steps", "2", "--batch-size", "2",
+        "--out", bb.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["steps"], 2);
+    assert_eq!(report["config"]["cues"], serde_json::json!(["chromaticity", "flow", "travel", "depth"]));
+    assert!(report["final_loss"].as_f64().unwrap().is_finite());
+    let backbone = bb.join("backbone.safetensors");
+    let o = asolv(&[
+        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "2",
+        "--batch-size", "2", "--cluster-weight", "0", "--out", slots.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let config = &report["config"];
+    assert_eq!(config["target"], "backbone_features", "SOLV's target on a pretrained backbone");
+    assert_eq!(config["slots"]["grid"], serde_json::json!([24, 32]), "the backbone's token grid at its 192x256 input");
+    assert_eq!(config["backbone_supervision"]["cues"], serde_json::json!(["chromaticity", "flow", "travel", "depth"]));
+    assert_eq!(config["backbone_supervision"]["labels"], false);
+    // The slot file names its backbone: on the one it was trained on it segments, on another
+    // it is refused.
+    let seg = |backbone: &std::path::Path| {
+        asolv(&[
+            "eval-seg", "--backbone-weights", backbone.to_str().unwrap(), "--slot-weights", slots.join("slots.safetensors").to_str().unwrap(), "--frames", "1",
+            "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+        ])
+    };
+    let o = seg(&slots.join("backbone.safetensors"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let other = dir.path().join("other");
+    let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--steps", "1", "--batch-size", "1", "--seed", "1", "--out", other.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = seg(&other.join("backbone.safetensors"));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("was trained on another backbone"), "{err}");
+
+    // A backbone without the record of what trained it is refused by the sim-default preset.
+    let mut bare = asolv_formats::StateDict::load(&backbone).unwrap();
+    let meta: std::collections::HashMap<String, String> = bare.info.iter().filter(|(k, _)| k.as_str() != "supervision").map(|(k, v)| (k.clone(), v.to_string())).collect();
+    bare.info.clear();
+    asolv_formats::safetensors_io::write(&dir.path().join("bare.safetensors"), &bare, meta).unwrap();
+    let o = asolv(&[
+        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", dir.path().join("bare.safetensors").to_str().unwrap(), "--out",
+        dir.path().join("s2").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("has no `supervision` metadata"), "{err}");
+    let o = asolv(&["train-backbone", "--cues", "chromaticity,edges", "--out", dir.path().join("e").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown cue \"edges\""));
+}
+
+#[test]
 fn train_slots_renders_depth_and_the_background_for_the_targets_that_need_them() {
     let dir = tempfile::tempdir().unwrap();
     for (target, starts) in [("pixel_patches_and_depth", None), ("foreground_patches", Some("--centred-slot-starts"))] {
@@ -411,6 +470,15 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
     assert!(v["weights"].is_null() && v["segmentation"].is_null() && v["pixels"].is_null(), "no encoder, no masks");
     // Colour alone finds the cup and the container (the probe's figure at 96x128: 0.71 and 0.70).
     assert!(v["per_object"]["container"]["iou"].as_f64().unwrap() > 0.3, "{}", v["per_object"]);
+    // Objects left out count as background: FG-ARI and mIoU then score the others alone.
+    let o = asolv(&["eval-seg", "--kmeans", "4", "--kmeans-grid", "96x128", "--frames", "2", "--objects", "cup,container", "--out", out.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["per_object"].as_object().unwrap().keys().collect::<Vec<_>>(), ["container", "cup"]);
+    let o = asolv(&["eval-seg", "--kmeans", "4", "--frames", "1", "--objects", "robot,mug", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no object \"mug\" in the scene; its objects are robot, cup, container, spheres"), "{err}");
     let o = asolv(&["eval-seg", "--kmeans", "0", "--frames", "1", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--kmeans 0: 1 to 255 clusters"), "{}", String::from_utf8_lossy(&o.stderr));

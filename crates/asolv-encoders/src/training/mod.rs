@@ -22,6 +22,8 @@
 //! Not reproduced: PyTorch's dropout on the temporal transformer's attention weights.
 
 pub mod adam;
+pub mod backbone;
+mod checkpoint;
 pub mod schedule;
 pub mod videos;
 
@@ -29,7 +31,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use asolv_formats::{StateDict, safetensors_io, write_atomic};
+use asolv_formats::{StateDict, safetensors_io, tensor_digest};
+use checkpoint::{checkpoint_err, load_checkpoint, read_progress, save_checkpoint};
 use burn::module::Module;
 use adam::adam;
 use burn::optim::{GradientsParams, ModuleOptimizer};
@@ -132,6 +135,10 @@ pub struct TrainConfig {
     pub cluster_weight: f64,
     pub seed: u64,
     pub checkpoint_every: usize,
+    /// What supervised a pretrained backbone (from its file's metadata); None when the backbone
+    /// trains here, or for DINOv2's files, which record none.
+    #[serde(default)]
+    pub backbone_supervision: Option<backbone::Supervision>,
 }
 
 impl TrainConfig {
@@ -156,6 +163,7 @@ impl TrainConfig {
             cluster_weight: 0.0,
             seed: 0,
             checkpoint_every: 500,
+            backbone_supervision: None,
         }
     }
 
@@ -519,7 +527,7 @@ fn moving_share(frame: &[f32], background: &[f32], (h, w): (usize, usize), p: us
 
 /// Zero mean and unit variance over the map (a constant map becomes zeros): the target then
 /// carries the scene's shape, not its distance from the camera.
-fn standardised(map: &[f32]) -> impl Iterator<Item = f32> + '_ {
+pub fn standardised(map: &[f32]) -> impl Iterator<Item = f32> + '_ {
     let n = map.len() as f64;
     let mean = map.iter().map(|&d| d as f64).sum::<f64>() / n;
     let var = map.iter().map(|&d| (d as f64 - mean).powi(2)).sum::<f64>() / n;
@@ -578,7 +586,7 @@ pub fn train_slots(
     let mut progress = TrainProgress { config: config.clone(), data: source.fingerprint(), steps_done: 0, losses: vec![], grad_norms: vec![], seconds: 0.0 };
     let mut built = Built::new(config, init, &ad)?;
     let mut optim: ModuleOptimizer = adam();
-    if let Some(found) = read_progress(&ckpt)? {
+    if let Some(found) = read_progress::<TrainProgress>(&ckpt)? {
         if !resume {
             return Err(checkpoint_err(&ckpt, format!("already holds a run ({} of {} steps); pass --resume to continue it, or use another folder", found.steps_done, found.config.steps())));
         }
@@ -586,8 +594,7 @@ pub fn train_slots(
             return Err(checkpoint_err(&ckpt, format!("holds a run with other settings or data ({}); use another folder", found.data)));
         }
         if found.steps_done > 0 {
-            let (weights, opt) = (step_file(&ckpt, found.steps_done, "safetensors"), step_file(&ckpt, found.steps_done, "optim"));
-            let all = StateDict::load(&weights)?;
+            let (all, opt) = load_checkpoint(&ckpt, found.steps_done)?;
             let resumed = ModelInit { backbone: Some(all.sub("backbone.")), slots: Some(all.sub("slots.")) };
             built = Built::new(config, &resumed, &ad)?;
             optim = optim.load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
@@ -617,9 +624,9 @@ pub fn train_slots(
         progress.grad_norms.push(norm);
         progress.seconds = seconds_before + started.elapsed().as_secs_f64();
         if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == total {
-            save_checkpoint(&ckpt, &built, &optim, &progress)?;
+            save_checkpoint(&ckpt, progress.steps_done, &built.combined(), &optim, &progress)?;
             // The model so far, loadable as an encoder while training goes on.
-            save_model(dir, &built, config)?;
+            save_model(dir, &built, &progress)?;
         }
         let frames = (config.batch_size * config.slots.window()) as f64;
         on_step(&StepReport { step: step + 1, steps: total, loss: value, lr, frames_per_second: frames / t0.elapsed().as_secs_f64() });
@@ -627,64 +634,43 @@ pub fn train_slots(
     Ok(progress)
 }
 
-/// Writes `backbone.safetensors` and `slots.safetensors` with their configurations.
-pub fn save_model(dir: &Path, built: &Built, config: &TrainConfig) -> Result<(), EncoderError> {
+/// Writes `backbone.safetensors` and `slots.safetensors` with their configurations: the
+/// backbone's training size and what supervised it, and the slot model's backbone (its
+/// [`tensor_digest`]), so that a slot file is not run on another backbone.
+pub fn save_model(dir: &Path, built: &Built, progress: &TrainProgress) -> Result<(), EncoderError> {
+    let config = &progress.config;
     let (backbone, slots) = built.state_dicts();
+    let supervision = config.backbone_supervision.clone().unwrap_or_else(|| backbone::Supervision {
+        method: format!("trained with the slot model, reconstructing {}", json(&config.target)),
+        cues: vec![],
+        labels: false,
+        data: progress.data.clone(),
+        steps: progress.steps_done,
+    });
     let meta_b = HashMap::from([
         ("format".to_string(), "\"asolv-dinov2\"".to_string()),
         ("backbone_config".to_string(), json(&config.backbone)),
+        ("input".to_string(), json(&config.input_size())),
+        (backbone::Supervision::KEY.to_string(), json(&supervision)),
     ]);
     let meta_s = HashMap::from([
         ("format".to_string(), "\"asolv-solv\"".to_string()),
         ("slot_config".to_string(), json(&config.slots)),
         ("grid".to_string(), json(&config.slots.grid)),
         ("target".to_string(), json(&config.target)),
+        (BACKBONE_DIGEST_KEY.to_string(), json(&tensor_digest(&backbone))),
     ]);
     safetensors_io::write(&dir.join("backbone.safetensors"), &backbone, meta_b)?;
     safetensors_io::write(&dir.join("slots.safetensors"), &slots, meta_s)?;
     Ok(())
 }
 
+/// The slot file's metadata key for the [`tensor_digest`] of the backbone it was trained on.
+pub const BACKBONE_DIGEST_KEY: &str = "backbone_digest";
+
 /// A configuration as the JSON string safetensors metadata holds.
 fn json<T: Serialize>(v: &T) -> String {
     serde_json::to_string(v).unwrap_or_default()
-}
-
-fn checkpoint_err(path: &Path, e: impl ToString) -> EncoderError {
-    EncoderError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() }
-}
-
-fn step_file(dir: &Path, step: usize, ext: &str) -> PathBuf {
-    dir.join(format!("step_{step:07}.{ext}"))
-}
-
-fn read_progress(ckpt: &Path) -> Result<Option<TrainProgress>, EncoderError> {
-    let path = ckpt.join("progress.json");
-    if !path.exists() {
-        return Ok(None);
-    }
-    let text = std::fs::read_to_string(&path).map_err(|e| checkpoint_err(&path, e))?;
-    serde_json::from_str(&text).map(Some).map_err(|e| checkpoint_err(&path, e))
-}
-
-fn save_checkpoint(ckpt: &Path, built: &Built, optim: &ModuleOptimizer, progress: &TrainProgress) -> Result<(), EncoderError> {
-    let step = progress.steps_done;
-    safetensors_io::write(&step_file(ckpt, step, "safetensors"), &built.combined(), HashMap::new())?;
-    let opt = step_file(ckpt, step, "optim");
-    let tmp = ckpt.join(".optim.tmp");
-    optim.save(&tmp).map_err(|e| checkpoint_err(&tmp, format!("{e:?}")))?;
-    std::fs::rename(&tmp, &opt).map_err(|e| checkpoint_err(&opt, e))?;
-    let text = serde_json::to_string(progress).map_err(|e| checkpoint_err(ckpt, e))?;
-    write_atomic(&ckpt.join("progress.json"), text.as_bytes())?;
-    // Older checkpoints are no longer needed once progress.json points past them.
-    for entry in std::fs::read_dir(ckpt).map_err(|e| checkpoint_err(ckpt, e))?.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let older = name.strip_prefix("step_").and_then(|r| r.split('.').next()).and_then(|n| n.parse::<usize>().ok()).is_some_and(|n| n < step);
-        if older {
-            let _ = std::fs::remove_file(entry.path());
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]

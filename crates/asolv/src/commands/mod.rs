@@ -10,4 +10,5 @@ pub mod encoder_args;
 pub mod policy;
 pub mod table;
 pub mod seg;
+pub mod train_backbone;
 pub mod train_slots;

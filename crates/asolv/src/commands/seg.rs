@@ -50,6 +50,10 @@ pub struct EvalSegArgs {
     /// taking its block's cluster; the default is the frame's own pixels.
     #[arg(long, default_value = "240x320", value_name = "HxW")]
     pub kmeans_grid: String,
+    /// The objects scored, comma-separated (robot, cup, container, spheres); the others count
+    /// as background (e.g. leave out the spheres, a few pixels inside the cup).
+    #[arg(long, value_delimiter = ',', default_value = "robot,cup,container,spheres")]
+    pub objects: Vec<String>,
     #[arg(long)]
     pub json: bool,
 }
@@ -82,7 +86,7 @@ struct SegReport {
     /// k-means reference, which has no masks).
     segmentation: Option<Segmentation>,
     pixels: Option<PixelReadout>,
-    /// Robot, cup, container and spheres (background left out).
+    /// The objects scored (robot, cup, container and spheres unless --objects says otherwise).
     per_object: BTreeMap<&'static str, ObjectScore>,
     per_frame: Vec<FrameScore>,
 }
@@ -122,7 +126,22 @@ impl Segmenter {
     }
 }
 
+/// The objects named, in [`SceneObject::ALL`]'s order; an unknown name is an error that lists
+/// the known ones.
+fn scored_objects(names: &[String]) -> Result<Vec<SceneObject>> {
+    let known = &SceneObject::ALL[1..];
+    let mut chosen = Vec::new();
+    for name in names {
+        let name = name.trim();
+        let object = known.iter().find(|o| o.name() == name).copied();
+        let list = known.iter().map(|o| o.name()).collect::<Vec<_>>().join(", ");
+        chosen.push(object.with_context(|| format!("--objects: no object {name:?} in the scene; its objects are {list}"))?);
+    }
+    Ok(known.iter().copied().filter(|o| chosen.contains(o)).collect())
+}
+
 pub fn run(args: &EvalSegArgs) -> Result<()> {
+    let scored = scored_objects(&args.objects)?;
     let segmenter = Segmenter::of(args)?;
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut renderer = Renderer::task_camera(&env)?;
@@ -140,7 +159,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             }
         }
         let frame = render(&mut renderer, &mut env)?;
-        let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| o as u32).collect();
+        let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
         let (labels, k) = segmenter.labels(&frame, seed)?;
         overlay(&frame, &labels, k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
@@ -149,7 +168,7 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         let per_object = ious.into_iter().map(|(id, iou)| (SceneObject::ALL[id as usize].name(), iou)).collect();
         scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object });
     }
-    let per_object = SceneObject::ALL[1..]
+    let per_object = scored
         .iter()
         .map(|o| {
             let seen: Vec<f64> = scores.iter().filter_map(|s| s.per_object.get(o.name()).copied()).collect();

@@ -10,7 +10,9 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::from_hf_names;
 use asolv_encoders::preprocess::resize_plane;
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
-use asolv_encoders::training::{ModelInit, TrainConfig, train_slots};
+use asolv_encoders::dinov2::DinoV2Config;
+use asolv_encoders::training::backbone::Supervision;
+use asolv_encoders::training::{ModelInit, Target, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
 use asolv_formats::StateDict;
 use asolv_sim::expert::{Expert, ExpertConfig};
@@ -153,7 +155,11 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
 
     let mut init = ModelInit::default();
     if let Some(path) = &args.backbone_weights {
-        init.backbone = Some(from_hf_names(StateDict::load(path)?));
+        let dict = from_hf_names(StateDict::load(path)?);
+        if args.preset == "sim-default" {
+            use_pretrained_backbone(&mut config, &dict, args.target.is_none()).with_context(|| format!("backbone {}", path.display()))?;
+        }
+        init.backbone = Some(dict);
     } else if args.preset == "solv" {
         bail!("the solv preset trains on frozen DINOv2 features: pass --backbone-weights dinov2_vitb14_pretrain.pth");
     }
@@ -200,6 +206,26 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
             args.out.display()
         )?;
     }
+    Ok(())
+}
+
+/// The sim-default preset on an asolv-pretrained backbone (`asolv train-backbone`): its size,
+/// input and what supervised it from the file's metadata, the slot grid its token grid, and
+/// (unless a target was given) SOLV's target, its frozen features.
+fn use_pretrained_backbone(config: &mut TrainConfig, dict: &StateDict, default_target: bool) -> Result<()> {
+    let supervision = Supervision::of(dict).map_err(anyhow::Error::msg)?.context("has no `supervision` metadata (what it was trained on): asolv's sim-default slot model trains on backbones made by `asolv train-backbone`, which records it")?;
+    config.backbone = DinoV2Config::of(dict).map_err(anyhow::Error::msg)?;
+    let (h, w): (usize, usize) = dict.info.get("input").and_then(|v| serde_json::from_value(v.clone()).ok()).context("has no `input` metadata (its training size)")?;
+    let p = config.backbone.patch_size;
+    config.slots.grid = (h / p, w / p);
+    config.slots.input_dim = config.backbone.embed_dim;
+    if default_target {
+        config.target = Target::BackboneFeatures;
+    }
+    config.slots.target_dim = config.target.dim(p, config.backbone.embed_dim);
+    // Frozen, the backbone is used as it was trained, position embedding included.
+    config.backbone_positions = true;
+    config.backbone_supervision = Some(supervision);
     Ok(())
 }
 

@@ -1,0 +1,426 @@
+//! Pretraining a backbone to play DINOv2's part on simulator videos (issue 22): a small ViT
+//! learns to predict, from one frame, dense cues that the renderer and the simulator give
+//! without a person's labels, each pixel's
+//! - chromaticity (its colour without brightness: what sets the cup and the container apart),
+//! - optical flow to a later frame and how far its surface point travels over the rest of the
+//!   video (from the simulator's states: what sets the moving robot apart from the table of the
+//!   same grey),
+//! - depth (from the depth buffer, standardised per frame).
+//!
+//! A linear head maps each token's features (pre-norm, what SOLV reads) to its patch of cues;
+//! the loss is their mean squared error, each cue channel standardised over the training set.
+//! Features that predict these cues differ between objects and agree within one, which is what
+//! SOLV's slots then group by reconstructing them. The head is dropped afterwards: the backbone
+//! is saved under DINOv2's names with what supervised it in its metadata
+//! ([`Supervision`]).
+//!
+//! Deterministic for a seed and resumable after a kill, as [`super::train_slots`] is.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use asolv_formats::{StateDict, safetensors_io};
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::adam::adam;
+use super::checkpoint::{checkpoint_err, load_checkpoint, read_progress, save_checkpoint};
+use super::schedule::{clip_global_norm, learning_rate};
+use crate::EncoderError;
+use crate::kernels::linear;
+use crate::dinov2::{DinoV2, DinoV2Config, patchify};
+use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, normalised};
+use crate::weights::{ParamLoader, ParamRecord, export_state_dict};
+
+/// A dense cue the backbone learns to predict, per pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Cue {
+    /// Colour over brightness (3 channels), from the frame itself.
+    Chromaticity,
+    /// Optical flow to a later frame (2 channels: right, down), from the simulator's states.
+    Flow,
+    /// The log of how far the pixel's surface point travels over the rest of its video
+    /// (1 channel), from the simulator's states.
+    Travel,
+    /// Depth along the viewing axis, standardised per frame (1 channel), from the depth buffer.
+    Depth,
+}
+
+impl Cue {
+    pub fn channels(self) -> usize {
+        match self {
+            Cue::Chromaticity => 3,
+            Cue::Flow => 2,
+            Cue::Travel | Cue::Depth => 1,
+        }
+    }
+
+    /// Whether a person's labels went into it (none of these: object ids never reach the
+    /// learner; flow and travel follow each point on whatever body it is).
+    pub fn uses_labels(self) -> bool {
+        false
+    }
+}
+
+/// What supervised a backbone, as its weight file's metadata records it (`supervision`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Supervision {
+    /// How it was trained: "dense cue regression on simulator videos".
+    pub method: String,
+    pub cues: Vec<Cue>,
+    /// Whether any labels (object ids, masks) went in.
+    pub labels: bool,
+    /// The training data's fingerprint.
+    pub data: String,
+    pub steps: usize,
+}
+
+impl Supervision {
+    /// The metadata key that holds it.
+    pub const KEY: &'static str = "supervision";
+
+    /// The supervision recorded in a weight file's metadata ([`StateDict::info`]), or None
+    /// where it has none.
+    pub fn of(dict: &StateDict) -> Result<Option<Self>, String> {
+        let found = dict.info.get(Self::KEY);
+        found.map(|v| serde_json::from_value(v.clone()).map_err(|e| format!("metadata {:?} is not a supervision record ({e}): {v}", Self::KEY))).transpose()
+    }
+
+    /// One line for people: "label-free: chromaticity, flow, travel (1500 steps)".
+    pub fn summary(&self) -> String {
+        let cues: Vec<String> = self.cues.iter().map(|c| serde_json::to_value(c).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()).collect();
+        format!("{}: {} ({} steps)", if self.labels { "with labels" } else { "label-free" }, cues.join(", "), self.steps)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BackboneTrainConfig {
+    pub backbone: DinoV2Config,
+    /// Input (H, W) in pixels, multiples of the patch size.
+    pub input: (usize, usize),
+    /// Whether tokens get the ViT's learned position embedding (DINOv2: yes). Off, it is zero
+    /// and untrained, and a token knows its neighbours only by their content.
+    pub positions: bool,
+    pub cues: Vec<Cue>,
+    pub batch_size: usize,
+    pub steps: usize,
+    pub lr: f64,
+    pub warmup_fraction: f64,
+    pub grad_clip: f32,
+    pub seed: u64,
+    pub checkpoint_every: usize,
+}
+
+impl BackboneTrainConfig {
+    /// asolv's stand-in for DINOv2: a 2-block, 128-wide ViT/8 at 192 x 256 (a 24 x 32 token
+    /// grid, on which the container covers about 5 tokens and the cup 2), with positions.
+    pub fn sim_default() -> Self {
+        BackboneTrainConfig {
+            backbone: DinoV2Config { embed_dim: 128, depth: 2, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() },
+            input: (192, 256),
+            positions: true,
+            cues: vec![Cue::Chromaticity, Cue::Flow, Cue::Travel],
+            batch_size: 16,
+            steps: 1500,
+            lr: 1e-3,
+            warmup_fraction: 0.05,
+            grad_clip: 1.0,
+            seed: 0,
+            checkpoint_every: 100,
+        }
+    }
+
+    /// Cue channels per pixel, in the order of `cues`.
+    pub fn channels(&self) -> usize {
+        self.cues.iter().map(|c| c.channels()).sum()
+    }
+
+    fn validate(&self) -> Result<(), EncoderError> {
+        let p = self.backbone.patch_size;
+        let (h, w) = self.input;
+        let problem = if p == 0 || h == 0 || w == 0 || h % p != 0 || w % p != 0 {
+            Some(format!("input {h}x{w} is not a positive multiple of the patch size {p}"))
+        } else if self.cues.is_empty() {
+            Some("no cues to learn".into())
+        } else if self.batch_size == 0 || self.steps == 0 || self.checkpoint_every == 0 {
+            Some("batch size, steps and checkpoint interval must be positive".into())
+        } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
+            Some(format!("learning rate {} and gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.lr, self.grad_clip, self.warmup_fraction))
+        } else {
+            None
+        };
+        problem.map_or(Ok(()), |p| Err(EncoderError::Config(p)))
+    }
+}
+
+/// Training frames with their cues, all at the configuration's input size.
+pub struct CueFrames {
+    pub images: Vec<RgbImage>,
+    /// Per frame, the cue maps other than chromaticity (which comes from the image), in the
+    /// configuration's order, each (H, W) row-major, channels one after another.
+    pub maps: Vec<Vec<f32>>,
+    /// What the frames are, for the fingerprint.
+    pub label: String,
+}
+
+impl CueFrames {
+    pub fn fingerprint(&self) -> String {
+        format!("cues:{}:{} frames", self.label, self.images.len())
+    }
+
+    /// Frame `i`'s cues in the configuration's order: (C, H, W).
+    pub fn cues(&self, config: &BackboneTrainConfig, i: usize) -> Result<Vec<f32>, EncoderError> {
+        let (h, w) = config.input;
+        let image = &self.images[i];
+        if (image.height() as usize, image.width() as usize) != (h, w) {
+            return Err(EncoderError::Config(format!("frame {i} is {}x{}, the backbone trains at {h}x{w}", image.height(), image.width())));
+        }
+        let sim_channels: usize = config.cues.iter().filter(|&&c| c != Cue::Chromaticity).map(|c| c.channels()).sum();
+        let maps = &self.maps[i];
+        if maps.len() != sim_channels * h * w {
+            return Err(EncoderError::Config(format!("frame {i} has {} cue values, {sim_channels} maps of {h}x{w} expected", maps.len())));
+        }
+        let mut out = Vec::with_capacity(config.channels() * h * w);
+        let mut at = 0;
+        for &cue in &config.cues {
+            if cue == Cue::Chromaticity {
+                let chroma: Vec<[f32; 3]> = image.pixels().map(|p| crate::masks::chromaticity(p.0)).collect();
+                for c in 0..3 {
+                    out.extend(chroma.iter().map(|v| v[c]));
+                }
+            } else {
+                let n = cue.channels() * h * w;
+                out.extend_from_slice(&maps[at..at + n]);
+                at += n;
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// The backbone and its cue head (dropped after training).
+#[derive(Module, Debug)]
+pub struct CueModel {
+    pub backbone: DinoV2,
+    head: Linear,
+}
+
+impl CueModel {
+    /// Predicted cues per token, (B, N, C p^2), for normalised images (B, 3, H, W).
+    fn forward(&self, images: Tensor<4>) -> Tensor<3> {
+        let tokens = self.backbone.tokens(images, None);
+        let n = tokens.dims()[1];
+        linear(&self.head, tokens.narrow(1, 1, n - 1))
+    }
+}
+
+/// `DIR/checkpoint/progress.json` of a backbone run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BackboneProgress {
+    pub config: BackboneTrainConfig,
+    pub data: String,
+    /// Per cue channel, its mean and standard deviation over the training frames.
+    pub cue_mean: Vec<f32>,
+    pub cue_std: Vec<f32>,
+    pub steps_done: usize,
+    pub losses: Vec<f32>,
+    pub seconds: f64,
+}
+
+/// A cue model plus how its parameters are named in the files.
+pub struct CueBuilt {
+    pub model: CueModel,
+    backbone_records: Vec<ParamRecord>,
+    head_records: Vec<ParamRecord>,
+}
+
+impl CueBuilt {
+    /// Builds the model from a checkpoint's dict (`backbone.*` and `cue_head.*`), or at random
+    /// from the configuration's seed.
+    pub fn new(config: &BackboneTrainConfig, init: Option<&StateDict>, device: &Device) -> Result<Self, EncoderError> {
+        let load_err = |part: &str, error| EncoderError::Load { path: PathBuf::from(part), error };
+        let backbone_dict = init.map(|d| d.sub("backbone."));
+        let head_dict = init.map(|d| {
+            let mut head = StateDict::default();
+            head.tensors = d.tensors.iter().filter(|(k, _)| k.starts_with("cue_head.")).map(|(k, v)| (k.clone(), v.clone())).collect();
+            head
+        });
+        let mut l = backbone_dict.as_ref().map_or_else(|| ParamLoader::random(config.seed, device), |d| ParamLoader::from_dict(d, device));
+        let backbone = DinoV2::load(&mut l, &config.backbone);
+        let backbone_records = l.records().to_vec();
+        l.finish().map_err(|e| load_err("backbone weights", e))?;
+        let backbone = if config.positions { backbone } else { backbone.without_position_embedding() };
+        let mut l = head_dict.as_ref().map_or_else(|| ParamLoader::random(config.seed.wrapping_add(1), device), |d| ParamLoader::from_dict(d, device));
+        let p = config.backbone.patch_size;
+        let head = l.linear("cue_head", config.backbone.embed_dim, config.channels() * p * p, true);
+        let head_records = l.records().to_vec();
+        l.finish().map_err(|e| load_err("cue head weights", e))?;
+        Ok(CueBuilt { model: CueModel { backbone, head }, backbone_records, head_records })
+    }
+
+    pub fn backbone_dict(&self) -> StateDict {
+        export_state_dict(&self.model.backbone, &self.backbone_records)
+    }
+
+    /// Every parameter with its file name: the backbone's (DINOv2 names), then the head's.
+    pub fn records(&self) -> impl Iterator<Item = &ParamRecord> {
+        self.backbone_records.iter().chain(&self.head_records)
+    }
+
+    /// Both parts in one dict, `backbone.*` and `cue_head.*` (checkpoints).
+    pub fn combined(&self) -> StateDict {
+        let mut all = StateDict::default();
+        for (k, v) in self.backbone_dict().tensors {
+            all.insert(format!("backbone.{k}"), v);
+        }
+        for (k, v) in export_state_dict(&self.model.head, &self.head_records).tensors {
+            all.insert(k, v);
+        }
+        all
+    }
+}
+
+/// Per channel, mean and standard deviation of every frame's cues (C, H, W).
+pub fn cue_statistics(frames: &CueFrames, config: &BackboneTrainConfig) -> Result<(Vec<f32>, Vec<f32>), EncoderError> {
+    let c = config.channels();
+    let plane = config.input.0 * config.input.1;
+    let (mut sum, mut sq) = (vec![0.0f64; c], vec![0.0f64; c]);
+    for i in 0..frames.images.len() {
+        let cues = frames.cues(config, i)?;
+        for (ch, values) in cues.chunks_exact(plane).enumerate() {
+            for &v in values {
+                if !v.is_finite() {
+                    return Err(EncoderError::NonFinite(format!("frame {i}'s cue channel {ch}")));
+                }
+                sum[ch] += v as f64;
+                sq[ch] += (v as f64).powi(2);
+            }
+        }
+    }
+    let n = (frames.images.len() * plane) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    // A constant channel (e.g. no flow at all) is left unscaled rather than divided by zero.
+    let std = sq.iter().zip(&mean).map(|(s, m)| (s / n - m * m).max(0.0).sqrt()).map(|s| if s > 1e-6 { s as f32 } else { 1.0 }).collect();
+    Ok((mean.into_iter().map(|m| m as f32).collect(), std))
+}
+
+fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xb4c6_b0e5);
+    rng.set_stream(step as u64 + 1);
+    rng
+}
+
+/// The loss of step `step`'s batch (drawn from (seed, step) alone), the cues standardised by
+/// the progress's statistics.
+pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgress, step: usize, device: &Device) -> Result<Tensor<1>, EncoderError> {
+    let config = &progress.config;
+    let mut rng = step_rng(config.seed, step);
+    let (h, w) = config.input;
+    let (c, plane) = (config.channels(), h * w);
+    let mut pixels = Vec::with_capacity(config.batch_size * 3 * plane);
+    let mut targets = Vec::with_capacity(config.batch_size * c * plane);
+    for _ in 0..config.batch_size {
+        let i = rng.random_range(0..frames.images.len());
+        pixels.extend(normalised(&frames.images[i], config.input, IMAGENET_MEAN, IMAGENET_STD));
+        let cues = frames.cues(config, i)?;
+        for (ch, values) in cues.chunks_exact(plane).enumerate() {
+            targets.extend(values.iter().map(|v| (v - progress.cue_mean[ch]) / progress.cue_std[ch]));
+        }
+    }
+    let b = config.batch_size;
+    let images = Tensor::<4>::from_data(TensorData::new(pixels, [b, 3, h, w]), device);
+    let target = patchify(Tensor::<4>::from_data(TensorData::new(targets, [b, c, h, w]), device), config.backbone.patch_size);
+    Ok((built.model.forward(images) - target).powi_scalar(2).mean())
+}
+
+/// What the backbone run reports after each step.
+pub struct BackboneStep {
+    pub step: usize,
+    pub steps: usize,
+    pub loss: f32,
+    pub lr: f64,
+}
+
+/// Pretrains a backbone on `frames` into `dir` (see the module docs): `DIR/backbone.safetensors`
+/// with its configuration and supervision in the metadata, checkpoints in `DIR/checkpoint`.
+/// With `resume`, a run already in `dir` with the same settings and data continues from its
+/// last checkpoint; without it, such a run is an error rather than overwritten.
+pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Path, resume: bool, device: &Device, mut on_step: impl FnMut(&BackboneStep)) -> Result<BackboneProgress, EncoderError> {
+    config.validate()?;
+    if frames.images.is_empty() || frames.images.len() != frames.maps.len() {
+        return Err(EncoderError::Config(format!("{} frames with {} cue maps: need at least one frame, each with its maps", frames.images.len(), frames.maps.len())));
+    }
+    let ad = device.clone().autodiff();
+    let ckpt = dir.join("checkpoint");
+    std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
+    let data = frames.fingerprint();
+    let (mut built, mut optim, mut progress): (CueBuilt, ModuleOptimizer, BackboneProgress) = match read_progress::<BackboneProgress>(&ckpt)? {
+        Some(_) if !resume => return Err(checkpoint_err(&ckpt, "already holds a run; pass --resume to continue it, or use another folder")),
+        Some(found) if found.config != *config || found.data != data => {
+            return Err(checkpoint_err(&ckpt, format!("holds a run with other settings or data ({}); use another folder", found.data)));
+        }
+        Some(found) if found.steps_done > 0 => {
+            let (all, opt) = load_checkpoint(&ckpt, found.steps_done)?;
+            let optim = adam().load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
+            (CueBuilt::new(config, Some(&all), &ad)?, optim, found)
+        }
+        Some(found) => (CueBuilt::new(config, None, &ad)?, adam(), found),
+        None => {
+            let (cue_mean, cue_std) = cue_statistics(frames, config)?;
+            let progress = BackboneProgress { config: config.clone(), data, cue_mean, cue_std, steps_done: 0, losses: vec![], seconds: 0.0 };
+            (CueBuilt::new(config, None, &ad)?, adam(), progress)
+        }
+    };
+    let warmup = ((config.steps as f64 * config.warmup_fraction).round() as usize).max(1);
+    let (started, seconds_before) = (Instant::now(), progress.seconds);
+    for step in progress.steps_done..config.steps {
+        let loss = step_loss(&built, frames, &progress, step, &ad)?;
+        let value: f32 = loss.clone().into_scalar();
+        if !value.is_finite() {
+            return Err(EncoderError::Diverged { step, loss: value });
+        }
+        let mut grads = GradientsParams::from_grads(loss.backward(), &built.model);
+        clip_global_norm(&built.model, &mut grads, config.grad_clip);
+        let lr = learning_rate(config.lr, step, config.steps, warmup);
+        built.model = optim.step(lr, built.model, grads);
+        progress.steps_done = step + 1;
+        progress.losses.push(value);
+        progress.seconds = seconds_before + started.elapsed().as_secs_f64();
+        if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == config.steps {
+            save_checkpoint(&ckpt, progress.steps_done, &built.combined(), &optim, &progress)?;
+            save_backbone(dir, &built, &progress)?;
+        }
+        on_step(&BackboneStep { step: step + 1, steps: config.steps, loss: value, lr });
+    }
+    Ok(progress)
+}
+
+/// Writes `backbone.safetensors`: DINOv2's names, its configuration, whether it uses its
+/// position embedding, and what supervised it.
+fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
+    let config = &progress.config;
+    let supervision = Supervision {
+        method: "dense cue regression on simulator videos".into(),
+        cues: config.cues.clone(),
+        labels: config.cues.iter().any(|c| c.uses_labels()),
+        data: progress.data.clone(),
+        steps: progress.steps_done,
+    };
+    let meta = HashMap::from([
+        ("format".to_string(), "\"asolv-dinov2\"".to_string()),
+        ("backbone_config".to_string(), serde_json::to_string(&config.backbone).unwrap_or_default()),
+        ("positions".to_string(), config.positions.to_string()),
+        ("input".to_string(), serde_json::to_string(&config.input).unwrap_or_default()),
+        (Supervision::KEY.to_string(), serde_json::to_string(&supervision).unwrap_or_default()),
+    ]);
+    safetensors_io::write(&dir.join("backbone.safetensors"), &built.backbone_dict(), meta)?;
+    Ok(())
+}

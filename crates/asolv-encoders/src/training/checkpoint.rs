@@ -1,0 +1,56 @@
+//! A training run's checkpoints in `DIR/checkpoint`: `step_NNNNNNN.safetensors` (the model),
+//! `.optim` (the optimizer) and `progress.json` (where the run stands), the last written last
+//! and atomically, so a kill at any point leaves the previous complete checkpoint.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use asolv_formats::{StateDict, safetensors_io, write_atomic};
+use burn::optim::ModuleOptimizer;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::EncoderError;
+
+pub(crate) fn checkpoint_err(path: &Path, e: impl ToString) -> EncoderError {
+    EncoderError::Checkpoint { path: path.to_path_buf(), reason: e.to_string() }
+}
+
+pub(crate) fn step_file(dir: &Path, step: usize, ext: &str) -> PathBuf {
+    dir.join(format!("step_{step:07}.{ext}"))
+}
+
+/// The run's `progress.json`, if it has one.
+pub(crate) fn read_progress<P: DeserializeOwned>(ckpt: &Path) -> Result<Option<P>, EncoderError> {
+    let path = ckpt.join("progress.json");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| checkpoint_err(&path, e))?;
+    serde_json::from_str(&text).map(Some).map_err(|e| checkpoint_err(&path, e))
+}
+
+/// Writes step `step`'s model, optimizer and progress, then removes older steps.
+pub(crate) fn save_checkpoint(ckpt: &Path, step: usize, model: &StateDict, optim: &ModuleOptimizer, progress: &impl Serialize) -> Result<(), EncoderError> {
+    safetensors_io::write(&step_file(ckpt, step, "safetensors"), model, HashMap::new())?;
+    let opt = step_file(ckpt, step, "optim");
+    let tmp = ckpt.join(".optim.tmp");
+    optim.save(&tmp).map_err(|e| checkpoint_err(&tmp, format!("{e:?}")))?;
+    std::fs::rename(&tmp, &opt).map_err(|e| checkpoint_err(&opt, e))?;
+    let text = serde_json::to_string(progress).map_err(|e| checkpoint_err(ckpt, e))?;
+    write_atomic(&ckpt.join("progress.json"), text.as_bytes())?;
+    // Older checkpoints are no longer needed once progress.json points past them.
+    for entry in std::fs::read_dir(ckpt).map_err(|e| checkpoint_err(ckpt, e))?.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let older = name.strip_prefix("step_").and_then(|r| r.split('.').next()).and_then(|n| n.parse::<usize>().ok()).is_some_and(|n| n < step);
+        if older {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+    Ok(())
+}
+
+/// Step `step`'s model and the path of its optimizer state.
+pub(crate) fn load_checkpoint(ckpt: &Path, step: usize) -> Result<(StateDict, PathBuf), EncoderError> {
+    Ok((StateDict::load(&step_file(ckpt, step, "safetensors"))?, step_file(ckpt, step, "optim")))
+}

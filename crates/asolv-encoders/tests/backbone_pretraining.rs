@@ -1,0 +1,204 @@
+//! Backbone pretraining on dense cues (`training::backbone`) on a tiny configuration: the cues
+//! and the loss by hand, gradients against finite differences, resume after a kill, and the
+//! supervision record in the saved file.
+
+use asolv_encoders::burn::module::Module;
+use asolv_encoders::burn::optim::GradientsParams;
+use asolv_encoders::burn::tensor::{Device, Tensor};
+use asolv_encoders::dinov2::DinoV2Config;
+use asolv_encoders::training::backbone::{BackboneProgress, BackboneTrainConfig, Cue, CueBuilt, CueFrames, Supervision, cue_statistics, step_loss, train_backbone};
+use asolv_encoders::weights::transposed;
+use asolv_encoders::EncoderError;
+use asolv_formats::{HostData, StateDict};
+use image::{Rgb, RgbImage};
+
+fn tiny() -> BackboneTrainConfig {
+    BackboneTrainConfig {
+        backbone: DinoV2Config { embed_dim: 16, depth: 1, num_heads: 2, mlp_ratio: 2, patch_size: 2, pos_grid: 4, ..DinoV2Config::vit_s14() },
+        input: (4, 6),
+        positions: true,
+        cues: vec![Cue::Chromaticity, Cue::Travel],
+        batch_size: 3,
+        steps: 40,
+        lr: 3e-3,
+        warmup_fraction: 0.05,
+        grad_clip: 1.0,
+        seed: 9,
+        checkpoint_every: 4,
+    }
+}
+
+/// A red square moving over grey, its travel map 1 on the square and 0 elsewhere.
+fn frames() -> CueFrames {
+    let (mut images, mut maps) = (vec![], vec![]);
+    for t in 0..6u32 {
+        let mut img = RgbImage::from_pixel(6, 4, Rgb([120, 120, 120]));
+        let mut travel = vec![0.0f32; 24];
+        for y in 1..3 {
+            for x in [t % 5, t % 5 + 1] {
+                img.put_pixel(x, y, Rgb([200, 40, 40]));
+                travel[(y * 6 + x) as usize] = 1.0;
+            }
+        }
+        images.push(img);
+        maps.push(travel);
+    }
+    CueFrames { images, maps, label: "square".into() }
+}
+
+fn progress_for(config: &BackboneTrainConfig, frames: &CueFrames) -> BackboneProgress {
+    let (cue_mean, cue_std) = cue_statistics(frames, config).unwrap();
+    BackboneProgress { config: config.clone(), data: frames.fingerprint(), cue_mean, cue_std, steps_done: 0, losses: vec![], seconds: 0.0 }
+}
+
+#[test]
+fn cues_are_chromaticity_then_the_simulators_maps_and_the_loss_is_their_mse() {
+    let config = tiny();
+    let frames = frames();
+    let cues = frames.cues(&config, 0).unwrap();
+    assert_eq!(cues.len(), 4 * 24, "3 chromaticity channels and 1 travel channel of 4x6");
+    // Grey: chromaticity 3 * 120 / (360 + 2.55) for each channel (the floor is 0.01 of 0..3).
+    let grey = 3.0 * (120.0 / 255.0) / (3.0 * 120.0 / 255.0 + 0.01);
+    assert!((cues[0] - grey).abs() < 1e-5 && (cues[24] - grey).abs() < 1e-5 && (cues[48] - grey).abs() < 1e-5);
+    // Red (200, 40, 40) at (0, 1): 3 * 200 / 280 in red, 3 * 40 / 280 in green.
+    let sum = 280.0 / 255.0 + 0.01;
+    assert!((cues[6] - 3.0 * (200.0 / 255.0) / sum).abs() < 1e-5 && (cues[24 + 6] - 3.0 * (40.0 / 255.0) / sum).abs() < 1e-5);
+    assert_eq!(&cues[72..], &frames.maps[0][..], "the travel map follows");
+
+    // A model that predicts its head's bias alone: the loss is the mean of (bias - target)^2
+    // over the standardised cues of the batch's frames.
+    let progress = progress_for(&config, &frames);
+    let built = CueBuilt::new(&config, None, &Device::flex()).unwrap();
+    let mut all = built.combined();
+    let out = all.get("cue_head.weight").unwrap().shape.clone();
+    all.insert("cue_head.weight".to_string(), asolv_formats::HostTensor::f32(out.clone(), vec![0.0; out.iter().product()]));
+    all.insert("cue_head.bias".to_string(), asolv_formats::HostTensor::f32(vec![out[0]], vec![0.25; out[0]]));
+    let zero_head = CueBuilt::new(&config, Some(&all), &Device::flex()).unwrap();
+    let loss: f32 = step_loss(&zero_head, &frames, &progress, 0, &Device::flex()).unwrap().into_scalar();
+    // The batch's frames, drawn as training draws them: every frame's standardised cues.
+    let mean_over = |i: usize| -> f64 {
+        let c = frames.cues(&config, i).unwrap();
+        let (mean, std) = (&progress.cue_mean, &progress.cue_std);
+        let squares: f64 = c.chunks(24).enumerate().map(|(ch, v)| v.iter().map(|x| (0.25 - ((x - mean[ch]) / std[ch]) as f64).powi(2)).sum::<f64>()).sum();
+        squares / c.len() as f64
+    };
+    let candidates: Vec<f64> = (0..6).map(mean_over).collect();
+    // Three frames drawn with replacement: the loss is the mean of three of these.
+    let found = (0..6).flat_map(|a| (0..6).flat_map(move |b| (0..6).map(move |c| (a, b, c)))).any(|(a, b, c)| ((candidates[a] + candidates[b] + candidates[c]) / 3.0 - loss as f64).abs() < 1e-5);
+    assert!(found, "loss {loss} is not a mean of three frames' {candidates:?}");
+}
+
+#[test]
+fn every_gradient_matches_finite_differences() {
+    let config = tiny();
+    let frames = frames();
+    let progress = progress_for(&config, &frames);
+    let ad = Device::flex().autodiff();
+    let mut built = CueBuilt::new(&config, None, &ad).unwrap();
+    built.model = built.model.freeze().set_require_grad(true);
+    let grads = GradientsParams::from_grads(step_loss(&built, &frames, &progress, 3, &ad).unwrap().backward(), &built.model);
+    let dict = built.combined();
+    let loss_at = |d: &StateDict| -> f64 {
+        let b = CueBuilt::new(&config, Some(d), &Device::flex()).unwrap();
+        step_loss(&b, &frames, &progress, 3, &Device::flex()).unwrap().into_scalar::<f32>() as f64
+    };
+    let mut checked = 0;
+    for r in built.records() {
+        // The head reads the tokens before the final norm.
+        if matches!(r.name.as_str(), "norm.weight" | "norm.bias") {
+            continue;
+        }
+        let rank = if r.transposed { 2 } else { r.shape.len() };
+        let g: Vec<f32> = match rank {
+            1 => grads.get::<1>(r.id).map(|t: Tensor<1>| t.try_into_vec_as::<f32>().unwrap()),
+            2 => grads.get::<2>(r.id).map(|t: Tensor<2>| t.try_into_vec_as::<f32>().unwrap()),
+            3 => grads.get::<3>(r.id).map(|t: Tensor<3>| t.try_into_vec_as::<f32>().unwrap()),
+            _ => None,
+        }
+        .unwrap_or_else(|| panic!("{} got no gradient", r.name));
+        let g = if r.transposed { transposed(&g, g.len() / r.shape[0], r.shape[0]) } else { g };
+        let name = if r.name.starts_with("cue_head") { r.name.clone() } else { format!("backbone.{}", r.name) };
+        let largest = (0..g.len()).max_by(|&a, &b| g[a].abs().total_cmp(&g[b].abs())).unwrap();
+        let values = match &dict.get(&name).unwrap().data {
+            HostData::F32(v) => v.clone(),
+            HostData::I64(_) => unreachable!(),
+        };
+        let rms = (values.iter().map(|x| x * x).sum::<f32>() / values.len() as f32).sqrt();
+        let eps = 1e-2 * rms.clamp(0.1, 1.0);
+        let central = |h: f32| {
+            let shifted = |delta: f32| {
+                let mut d = dict.clone();
+                if let HostData::F32(v) = &mut d.tensors.get_mut(&name).unwrap().data {
+                    v[largest] += delta;
+                }
+                loss_at(&d)
+            };
+            let (lp, lm) = (shifted(h), shifted(-h));
+            ((lp - lm) / (2.0 * h as f64), lp.abs().max(lm.abs()))
+        };
+        // Richardson's extrapolation, as the slot model's gradient test does.
+        let ((near, loss), (far, _)) = (central(eps), central(2.0 * eps));
+        let fd = (4.0 * near - far) / 3.0;
+        let resolution = 1.5 * 2.0 * f64::from(f32::EPSILON) * loss / eps as f64;
+        let a = g[largest] as f64;
+        assert!((fd - a).abs() <= 0.05 * a.abs().max(fd.abs()) + resolution, "{name}[{largest}]: autodiff {a:.6}, finite differences {fd:.6}");
+        checked += 1;
+    }
+    assert!(checked >= 12, "{checked} parameters checked");
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_weights_and_the_file_says_what_supervised_it() {
+    let config = tiny();
+    let frames = frames();
+    let device = Device::flex();
+    let whole = tempfile::tempdir().unwrap();
+    let full = train_backbone(&frames, &config, whole.path(), false, &device, |_| {}).unwrap();
+    let first: f32 = full.losses[..5].iter().sum::<f32>() / 5.0;
+    let last: f32 = full.losses[35..].iter().sum::<f32>() / 5.0;
+    assert!(last < 0.8 * first, "loss {first} -> {last}");
+
+    let killed = tempfile::tempdir().unwrap();
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train_backbone(&frames, &config, killed.path(), false, &device, |s| assert!(s.step < 11, "killed at step 11"))
+    }));
+    assert!(run.is_err(), "the run was interrupted");
+    let again = train_backbone(&frames, &config, killed.path(), false, &device, |_| {});
+    assert!(matches!(again, Err(EncoderError::Checkpoint { .. })), "an existing run is not overwritten without --resume");
+    let resumed = train_backbone(&frames, &config, killed.path(), true, &device, |_| {}).unwrap();
+    assert_eq!(resumed.losses, full.losses);
+    let (a, b) = (StateDict::load(&whole.path().join("backbone.safetensors")).unwrap(), StateDict::load(&killed.path().join("backbone.safetensors")).unwrap());
+    assert_eq!(a.tensors, b.tensors, "the backbone differs after resuming");
+    assert!(a.tensors.keys().all(|k| !k.starts_with("cue_head")), "the cue head is not part of the backbone");
+    let other = BackboneTrainConfig { lr: 1e-3, ..config.clone() };
+    assert!(matches!(train_backbone(&frames, &other, killed.path(), true, &device, |_| {}), Err(EncoderError::Checkpoint { .. })));
+
+    let supervision = Supervision::of(&a).unwrap().expect("the file records its supervision");
+    assert_eq!(supervision.cues, config.cues);
+    assert!(!supervision.labels);
+    assert_eq!((supervision.steps, supervision.data.as_str()), (40, frames.fingerprint().as_str()));
+    assert_eq!(supervision.summary(), "label-free: chromaticity, travel (40 steps)");
+    assert_eq!(DinoV2Config::of(&a).unwrap(), config.backbone);
+    // A file without the record has none; a malformed record is an error naming the key.
+    let mut bare = a.clone();
+    bare.info.remove(Supervision::KEY);
+    assert_eq!(Supervision::of(&bare).unwrap(), None);
+    bare.info.insert(Supervision::KEY.into(), serde_json::json!({"cues": 3}));
+    assert!(Supervision::of(&bare).unwrap_err().contains("supervision"));
+}
+
+#[test]
+fn frames_of_the_wrong_size_or_without_their_maps_are_errors() {
+    let config = tiny();
+    let mut frames = frames();
+    frames.maps[2].pop();
+    let err = cue_statistics(&frames, &config).unwrap_err().to_string();
+    assert!(err.contains("frame 2 has 23 cue values"), "{err}");
+    let mut frames = self::frames();
+    frames.images[1] = RgbImage::new(8, 4);
+    let err = cue_statistics(&frames, &config).unwrap_err().to_string();
+    assert!(err.contains("frame 1 is 4x8"), "{err}");
+    let mut frames = self::frames();
+    frames.maps[0][3] = f32::NAN;
+    assert!(matches!(cue_statistics(&frames, &config), Err(EncoderError::NonFinite(_))));
+}

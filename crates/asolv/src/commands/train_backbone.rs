@@ -1,0 +1,206 @@
+//! `asolv train-backbone`: pretrains the stand-in for DINOv2 on scripted-expert rollouts, to
+//! predict each pixel's chromaticity, optical flow, travel and depth from one frame (see
+//! `asolv_encoders::training::backbone`). `asolv train-slots --backbone-weights` then trains
+//! SOLV's slot model on its frozen features.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::Device;
+use asolv_encoders::preprocess::resize_plane;
+use asolv_encoders::training::backbone::{BackboneTrainConfig, Cue, CueFrames, train_backbone};
+use asolv_encoders::training::standardised;
+use asolv_eval::plot::line_plot;
+use asolv_sim::expert::{Expert, ExpertConfig};
+use asolv_sim::motion::Surface;
+use asolv_sim::{PourEnv, Renderer, Scene};
+use clap::Args;
+use image::RgbImage;
+use image::imageops::FilterType;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+
+#[derive(Args, Debug)]
+pub struct TrainBackboneArgs {
+    /// Scripted-expert rollouts (noise drawn from [0, --max-noise]) rendered every --frame-step
+    /// steps, from seeds --first-seed.. (far from the collection's, evaluation's, eval-seg's and
+    /// train-slots' default seeds).
+    #[arg(long, default_value_t = 40)]
+    pub sim_episodes: usize,
+    #[arg(long, default_value_t = 4_000_000)]
+    pub first_seed: u64,
+    #[arg(long, default_value_t = 3.0)]
+    pub max_noise: f64,
+    /// Simulator steps (10 ms) between consecutive video frames.
+    #[arg(long, default_value_t = 10)]
+    pub frame_step: usize,
+    /// Frames ahead that the optical flow looks.
+    #[arg(long, default_value_t = 5)]
+    pub flow_frames: usize,
+    /// Frames ahead over which a point's travel is measured.
+    #[arg(long, default_value_t = 20)]
+    pub travel_frames: usize,
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+    /// The cues to predict, comma-separated: chromaticity, flow, travel, depth.
+    #[arg(long, value_delimiter = ',', default_value = "chromaticity,flow,travel")]
+    pub cues: Vec<String>,
+    /// Transformer blocks (default 2).
+    #[arg(long)]
+    pub depth: Option<usize>,
+    /// Leave the position embedding out (zero and untrained).
+    #[arg(long)]
+    pub no_positions: bool,
+    #[arg(long)]
+    pub steps: Option<usize>,
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub checkpoint_every: Option<usize>,
+    /// Continue the run already in --out from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value = "out/train-backbone")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Cue maps are computed at half the input size (a ray per pixel) and resized up.
+const CUE_DOWNSCALE: usize = 2;
+
+/// Travel is given as ln(1 + d / 1 cm): static points 0, a point that moves 1 m about 4.6.
+const TRAVEL_SCALE_M: f32 = 0.01;
+
+pub fn run(args: &TrainBackboneArgs) -> Result<()> {
+    let started = Instant::now();
+    let mut config = BackboneTrainConfig::sim_default();
+    config.cues = args
+        .cues
+        .iter()
+        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel or depth")))
+        .collect::<Result<_>>()?;
+    config.backbone.depth = args.depth.unwrap_or(config.backbone.depth);
+    config.positions = !args.no_positions;
+    config.steps = args.steps.unwrap_or(config.steps);
+    config.batch_size = args.batch_size.unwrap_or(config.batch_size);
+    config.lr = args.lr.unwrap_or(config.lr);
+    config.seed = args.seed;
+    config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
+    if args.frame_step == 0 || args.flow_frames == 0 || args.travel_frames == 0 {
+        bail!("--frame-step, --flow-frames and --travel-frames must be at least 1");
+    }
+    let frames = render(args, &config)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let bar = ProgressBar::new(config.steps as u64)
+        .with_style(ProgressStyle::with_template("train-backbone [{bar:30}] {pos}/{len} steps, {msg}, {elapsed}, eta {eta}").expect("valid template"));
+    let progress = train_backbone(&frames, &config, &args.out, args.resume, &Device::flex(), |s| {
+        bar.set_position(s.step as u64);
+        bar.set_message(format!("loss {:.4}, lr {:.1e}", s.loss, s.lr));
+    })?;
+    bar.finish_and_clear();
+    let window = 25;
+    let curve: Vec<f64> = progress.losses.chunks(window).map(|c| c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64).collect();
+    line_plot("Backbone pretraining loss (cue MSE, standardised)", &curve, "x25 steps").save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
+    let report = serde_json::json!({
+        "out": args.out,
+        "backbone": args.out.join("backbone.safetensors"),
+        "steps": progress.steps_done,
+        "frames": frames.images.len(),
+        "data": progress.data,
+        "first_loss": progress.losses.first(),
+        "final_loss": progress.losses.last(),
+        "train_seconds": progress.seconds,
+        "wall_seconds": started.elapsed().as_secs_f64(),
+        "config": config,
+    });
+    asolv_formats::write_atomic(&args.out.join("train.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    if args.json {
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
+    } else {
+        outln!(
+            "pretrained the backbone {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
+            progress.steps_done,
+            frames.images.len(),
+            progress.seconds,
+            progress.losses.first().copied().unwrap_or(f32::NAN),
+            progress.losses.last().copied().unwrap_or(f32::NAN),
+            args.out.join("backbone.safetensors").display()
+        )?;
+    }
+    Ok(())
+}
+
+/// Renders the rollouts with the cues the configuration asks for.
+fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueFrames> {
+    let (h, w) = config.input;
+    let cue_size = (h / CUE_DOWNSCALE, w / CUE_DOWNSCALE);
+    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+    let mut camera = Renderer::task_camera(&env)?;
+    let mut rays = Renderer::new(&env, asolv_sim::render::CAMERA, cue_size.1, cue_size.0)?;
+    let needs_motion = config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
+    let needs_depth = config.cues.contains(&Cue::Depth);
+    let mut out = CueFrames { images: vec![], maps: vec![], label: String::new() };
+    let bar = ProgressBar::new(args.sim_episodes as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
+    for i in 0..args.sim_episodes as u64 {
+        let seed = args.first_seed + i;
+        let noise = args.max_noise * rand_chacha::ChaCha8Rng::seed_from_u64(seed).random::<f64>();
+        env.reset(seed)?;
+        // Noisy targets can be out of reach: such a rollout is skipped, as `collect` does.
+        let Ok(mut expert) = Expert::plan(&env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
+        let (mut surfaces, mut depths) = (Vec::<Surface>::new(), Vec::<Vec<f32>>::new());
+        let first_frame = out.images.len();
+        for t in 0..expert.len() {
+            if t % args.frame_step == 0 {
+                let (frame, depth) = if needs_depth { camera.render_with_depth(&env).map(|(f, d)| (f, Some(d)))? } else { (camera.render(&env)?, None) };
+                let image = RgbImage::from_raw(frame.width as u32, frame.height as u32, frame.rgb).context("a rendered frame has the wrong size")?;
+                out.images.push(image::imageops::resize(&image, w as u32, h as u32, FilterType::Triangle));
+                if let Some(d) = depth {
+                    depths.push(resize_plane(&d, (frame.height, frame.width), (h, w)));
+                }
+                if needs_motion {
+                    surfaces.push(rays.surface(&env)?);
+                }
+            }
+            if env.step(&expert.act())?.done {
+                break;
+            }
+        }
+        let frames_here = out.images.len() - first_frame;
+        for t in 0..frames_here {
+            let mut maps = Vec::new();
+            for &cue in &config.cues {
+                match cue {
+                    Cue::Chromaticity => {}
+                    Cue::Depth => maps.extend(standardised(&depths[t])),
+                    Cue::Flow => {
+                        let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
+                        let flow = surfaces[t].flow_to(later);
+                        for c in 0..2 {
+                            let plane: Vec<f32> = flow.iter().map(|f| f[c] * CUE_DOWNSCALE as f32).collect();
+                            maps.extend(resize_plane(&plane, cue_size, (h, w)));
+                        }
+                    }
+                    Cue::Travel => {
+                        let ahead: Vec<_> = surfaces[t + 1..(t + 1 + args.travel_frames).min(frames_here)].iter().map(|s| s.poses.clone()).collect();
+                        let plane: Vec<f32> = surfaces[t].travel(&ahead).into_iter().map(|d| (1.0 + d / TRAVEL_SCALE_M).ln()).collect();
+                        maps.extend(resize_plane(&plane, cue_size, (h, w)));
+                    }
+                }
+            }
+            out.maps.push(maps);
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    out.label = format!(
+        "{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps; flow {} frames ahead, travel over {}",
+        args.sim_episodes, args.scene, args.first_seed, args.max_noise, args.frame_step, args.flow_frames, args.travel_frames
+    );
+    Ok(out)
+}
