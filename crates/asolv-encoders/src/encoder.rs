@@ -253,6 +253,14 @@ impl AsolvEncoder {
         Ok((AsolvOutput { representation: out.representation, masks: out.masks }, segments))
     }
 
+    /// The backbone's features of RGB frames, what the slot model reads: (B, N, D), pre-norm
+    /// patch tokens without the CLS token.
+    pub fn backbone_features(&self, frames: &[RgbImage]) -> Result<Tensor<3>, EncoderError> {
+        let tokens = self.backbone.tokens(self.preprocess(frames)?, None);
+        let t = tokens.dims()[1];
+        Ok(tokens.narrow(1, 1, t - 1))
+    }
+
     /// Resizes and normalises RGB frames (DESIGN §2.1), then [`Self::forward`].
     pub fn encode_images(&self, frames: &[RgbImage]) -> Result<AsolvOutput, EncoderError> {
         self.forward(self.preprocess(frames)?)

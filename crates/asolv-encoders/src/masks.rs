@@ -116,7 +116,6 @@ fn mixture(priors: &[f32], chroma: &[[f32; 3]], k: usize) -> (Vec<[f32; 3]>, f32
 /// block's cluster. What colour alone separates, for comparison with learned slots. At most
 /// 255 clusters (labels are bytes), and no more than there are blocks.
 pub fn kmeans_labels(frame: &RgbImage, k: usize, grid: (usize, usize), seed: u64) -> Vec<u8> {
-    use rand::{Rng, SeedableRng};
     let (w, h) = (frame.width() as usize, frame.height() as usize);
     let (rows, cols) = (grid.0.clamp(1, h), grid.1.clamp(1, w));
     // Block edges as the probe's area average: [i * H / rows, (i + 1) * H / rows).
@@ -134,47 +133,61 @@ pub fn kmeans_labels(frame: &RgbImage, k: usize, grid: (usize, usize), seed: u64
             chromaticity_of(sum.map(|v| (v / n / 255.0) as f32))
         })
         .collect();
-    let k = k.clamp(1, blocks.len().min(255));
-    let nearest = |p: &[f32; 3], centres: &[[f32; 3]]| {
-        (0..centres.len()).map(|c| (c, squared_distance(p, &centres[c]))).fold((0, f32::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
-    };
+    let points: Vec<Vec<f32>> = blocks.iter().map(|b| b.to_vec()).collect();
+    block_labels_per_pixel(&kmeans(&points, k.min(255), seed), (rows, cols), (h, w))
+}
+
+/// Each pixel of an (H, W) frame labelled by the block of a (rows, cols) grid it falls in.
+pub fn block_labels_per_pixel(labels: &[usize], (rows, cols): (usize, usize), (h, w): (usize, usize)) -> Vec<u8> {
+    (0..h * w).map(|i| labels[(i / w * rows / h) * cols + (i % w) * cols / w] as u8).collect()
+}
+
+/// k-means of points of any dimension (Lloyd's, k-means++ starts, the best of three runs by
+/// inertia, seeded): each point's cluster, at most `k` and no more than there are points.
+pub fn kmeans(points: &[Vec<f32>], k: usize, seed: u64) -> Vec<usize> {
+    use rand::{Rng, SeedableRng};
+    if points.is_empty() {
+        return Vec::new();
+    }
+    let k = k.clamp(1, points.len());
+    let distance = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>();
+    let nearest = |p: &[f32], centres: &[Vec<f32>]| (0..centres.len()).map(|c| (c, distance(p, &centres[c]))).fold((0, f32::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut best: Option<(f64, Vec<usize>)> = None;
     for _ in 0..3 {
         // k-means++: each next start drawn with probability proportional to its squared
         // distance from the starts so far.
-        let mut centres = vec![blocks[rng.random_range(0..blocks.len())]];
+        let mut centres = vec![points[rng.random_range(0..points.len())].clone()];
         while centres.len() < k {
-            let d: Vec<f64> = blocks.iter().map(|p| nearest(p, &centres).1 as f64).collect();
+            let d: Vec<f64> = points.iter().map(|p| nearest(p, &centres).1 as f64).collect();
             let total: f64 = d.iter().sum();
             let mut t = rng.random::<f64>() * total;
             let pick = d.iter().position(|&x| {
                 t -= x;
                 t <= 0.0
             });
-            centres.push(blocks[pick.unwrap_or(blocks.len() - 1)]);
+            centres.push(points[pick.unwrap_or(points.len() - 1)].clone());
         }
-        let mut labels = vec![usize::MAX; blocks.len()];
+        let mut labels = vec![usize::MAX; points.len()];
         for _ in 0..100 {
-            let next: Vec<usize> = blocks.iter().map(|p| nearest(p, &centres).0).collect();
+            let next: Vec<usize> = points.iter().map(|p| nearest(p, &centres).0).collect();
             if next == labels {
                 break;
             }
             labels = next;
             for (c, centre) in centres.iter_mut().enumerate() {
-                let members: Vec<&[f32; 3]> = blocks.iter().zip(&labels).filter(|(_, l)| **l == c).map(|(p, _)| p).collect();
+                let members: Vec<&Vec<f32>> = points.iter().zip(&labels).filter(|(_, l)| **l == c).map(|(p, _)| p).collect();
                 if !members.is_empty() {
-                    *centre = std::array::from_fn(|j| members.iter().map(|p| p[j]).sum::<f32>() / members.len() as f32);
+                    *centre = (0..centre.len()).map(|j| members.iter().map(|p| p[j]).sum::<f32>() / members.len() as f32).collect();
                 }
             }
         }
-        let inertia: f64 = blocks.iter().zip(&labels).map(|(p, &l)| squared_distance(p, &centres[l]) as f64).sum();
+        let inertia: f64 = points.iter().zip(&labels).map(|(p, &l)| distance(p, &centres[l]) as f64).sum();
         if best.as_ref().is_none_or(|(b, _)| inertia < *b) {
             best = Some((inertia, labels));
         }
     }
-    let labels = best.expect("three runs").1;
-    (0..h * w).map(|i| labels[(i / w * rows / h) * cols + (i % w) * cols / w] as u8).collect()
+    best.expect("three runs").1
 }
 
 /// The frame with each slot's region tinted in its palette colour (alpha 0.5): `labels` from

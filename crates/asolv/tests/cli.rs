@@ -163,6 +163,15 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     };
     let o = seg(&slots.join("backbone.safetensors"));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // What the backbone's features separate before any slot model: k-means of its tokens.
+    let o = asolv(&[
+        "eval-seg", "--backbone-weights", slots.join("backbone.safetensors").to_str().unwrap(), "--slot-weights", slots.join("slots.safetensors").to_str().unwrap(),
+        "--kmeans", "4", "--kmeans-features", "--frames", "1", "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["encoder"], "kmeans-backbone-features (K = 4, 24x32 tokens, not learned)");
+    assert!(v["weights"]["backbone"].is_string() && v["segmentation"].is_null());
     let other = dir.path().join("other");
     let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--steps", "1", "--batch-size", "1", "--seed", "1", "--out", other.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

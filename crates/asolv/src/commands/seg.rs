@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
-use asolv_encoders::masks::{kmeans_labels, overlay};
+use asolv_encoders::masks::{block_labels_per_pixel, kmeans, kmeans_labels, overlay};
 use asolv_encoders::{AsolvEncoder, Encoder};
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
@@ -50,6 +50,10 @@ pub struct EvalSegArgs {
     /// taking its block's cluster; the default is the frame's own pixels.
     #[arg(long, default_value = "240x320", value_name = "HxW")]
     pub kmeans_grid: String,
+    /// With --kmeans, cluster the encoder's backbone features token by token instead of
+    /// colours (what the backbone's features separate, before any slot model).
+    #[arg(long, requires = "kmeans")]
+    pub kmeans_features: bool,
     /// The objects scored, comma-separated (robot, cup, container, spheres); the others count
     /// as background (e.g. leave out the spheres, a few pixels inside the cup).
     #[arg(long, value_delimiter = ',', default_value = "robot,cup,container,spheres")]
@@ -96,17 +100,19 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
     v.iter().sum::<f64>() / v.len().max(1) as f64
 }
 
-/// What segments the frames: the encoder's merged slots, or the non-learned k-means reference
-/// (which needs no encoder).
+/// What segments the frames: the encoder's merged slots, or a non-learned k-means reference of
+/// the pixels' chromaticity (which needs no encoder) or of the encoder's backbone features.
 enum Segmenter {
     Slots(Box<AsolvEncoder>),
     KMeans { k: usize, grid: (usize, usize) },
+    FeatureKMeans { k: usize, encoder: Box<AsolvEncoder> },
 }
 
 impl Segmenter {
     fn of(args: &EvalSegArgs) -> Result<Self> {
         Ok(match args.kmeans {
             Some(k) if !(1..=255).contains(&k) => anyhow::bail!("--kmeans {k}: 1 to 255 clusters"),
+            Some(k) if args.kmeans_features => Segmenter::FeatureKMeans { k, encoder: Box::new(args.encoder.build(&Device::flex())?) },
             Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
             None => Segmenter::Slots(Box::new(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels))),
         })
@@ -116,6 +122,15 @@ impl Segmenter {
     fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize)> {
         match self {
             Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k)),
+            Segmenter::FeatureKMeans { k, encoder } => {
+                let features = encoder.backbone_features(std::slice::from_ref(frame))?;
+                let [_, n, d] = features.dims();
+                let values: Vec<f32> = features.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                let tokens: Vec<Vec<f32>> = values.chunks(d).take(n).map(<[f32]>::to_vec).collect();
+                let grid = encoder.config().slots.grid;
+                let size = (frame.height() as usize, frame.width() as usize);
+                Ok((block_labels_per_pixel(&kmeans(&tokens, *k, seed), grid, size), *k))
+            }
             Segmenter::Slots(encoder) => {
                 let config = encoder.config();
                 let (_, segments) = encoder.segment(std::slice::from_ref(frame))?;
@@ -178,6 +193,10 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
     let (encoder, weights, segmentation, pixels) = match &segmenter {
         Segmenter::KMeans { k, grid: (rows, cols) } => {
             (format!("kmeans-chromaticity (K = {k}, {rows}x{cols} blocks, not learned)"), serde_json::Value::Null, None, None)
+        }
+        Segmenter::FeatureKMeans { k, encoder } => {
+            let (rows, cols) = encoder.config().slots.grid;
+            (format!("kmeans-backbone-features (K = {k}, {rows}x{cols} tokens, not learned)"), encoder.identity()["weights"].clone(), None, None)
         }
         Segmenter::Slots(e) => (e.name(), e.identity()["weights"].clone(), Some(e.config().slots.segmentation), Some(e.config().slots.pixels)),
     };
