@@ -43,7 +43,7 @@ fn frames() -> CueFrames {
         images.push(img);
         maps.push(travel);
     }
-    CueFrames { images, maps, label: "square".into() }
+    CueFrames { images, maps, background: Some(RgbImage::from_pixel(6, 4, Rgb([120, 120, 120]))), label: "square".into() }
 }
 
 fn progress_for(config: &BackboneTrainConfig, frames: &CueFrames) -> BackboneProgress {
@@ -86,6 +86,32 @@ fn cues_are_chromaticity_then_the_simulators_maps_and_the_loss_is_their_mse() {
     // Three frames drawn with replacement: the loss is the mean of three of these.
     let found = (0..6).flat_map(|a| (0..6).flat_map(move |b| (0..6).map(move |c| (a, b, c)))).any(|(a, b, c)| ((candidates[a] + candidates[b] + candidates[c]) / 3.0 - loss as f64).abs() < 1e-5);
     assert!(found, "loss {loss} is not a mean of three frames' {candidates:?}");
+}
+
+#[test]
+fn foreground_cues_are_what_differs_from_the_background_and_its_colour() {
+    let config = BackboneTrainConfig { cues: vec![Cue::Foreground, Cue::ForegroundChromaticity], ..tiny() };
+    let mut frames = frames();
+    frames.maps = vec![vec![]; frames.images.len()];
+    let cues = frames.cues(&config, 0).unwrap();
+    assert_eq!(cues.len(), 4 * 24);
+    // Frame 0's square covers x 0..2, y 1..3 (pixels 6, 7, 12, 13).
+    let square = [6usize, 7, 12, 13];
+    for i in 0..24 {
+        let inside = square.contains(&i);
+        assert_eq!(cues[i], f32::from(u8::from(inside)), "foreground at pixel {i}");
+        // Red (200, 40, 40): chromaticity 3 * 200 / 280 (less the floor) inside, 0 outside.
+        let red = 3.0 * (200.0 / 255.0) / (280.0 / 255.0 + 0.01);
+        assert!((cues[24 + i] - if inside { red } else { 0.0 }).abs() < 1e-5, "red chromaticity at pixel {i}: {}", cues[24 + i]);
+    }
+    // A pixel within 10/255 of the background is background.
+    frames.images[0].put_pixel(5, 0, Rgb([125, 120, 115]));
+    assert_eq!(frames.cues(&config, 0).unwrap()[5], 0.0);
+    frames.images[0].put_pixel(5, 0, Rgb([131, 120, 120]));
+    assert_eq!(frames.cues(&config, 0).unwrap()[5], 1.0);
+    frames.background = None;
+    let err = frames.cues(&config, 0).unwrap_err().to_string();
+    assert!(err.contains("need the videos' background"), "{err}");
 }
 
 #[test]

@@ -7,7 +7,7 @@ use asolv_encoders::burn::tensor::{Device, Tensor};
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::slots::SlotConfig;
 use asolv_encoders::training::videos::InMemoryVideos;
-use asolv_encoders::training::{Batch, Built, ModelInit, Target, TrainConfig, train_slots};
+use asolv_encoders::training::{Batch, Built, ClusterValues, ModelInit, Target, TrainConfig, train_slots};
 use asolv_encoders::weights::{ParamRecord, transposed};
 use asolv_encoders::{AsolvEncoder, EncoderError};
 use asolv_formats::{HostData, StateDict};
@@ -105,10 +105,23 @@ fn perturbed(dict: &StateDict, name: &str, direction: &[f32], delta: f32) -> Sta
 
 #[test]
 fn every_trainable_gradient_matches_finite_differences() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     // With the decoder's background layer, the motion-mask loss and the clustering loss, so
     // that they are checked too.
-    let config = TrainConfig { cluster_weight: 0.5, ..with_motion_masks(tiny(Target::PixelPatches)) };
+    check_gradients(TrainConfig { cluster_weight: 0.5, ..with_motion_masks(tiny(Target::PixelPatches)) }, 150, 30);
+}
+
+#[test]
+fn the_slot_models_gradients_on_a_frozen_backbone_with_feature_clustering_match_finite_differences() {
+    let config = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneFeatures, ..tiny(Target::BackboneFeatures) };
+    check_gradients(config, 60, 10);
+}
+
+/// Every trainable parameter's gradient (the slot model's alone where the backbone is frozen)
+/// against central finite differences: at least `min_checked` slopes, `min_strong` of them
+/// large enough to be decisive.
+fn check_gradients(config: TrainConfig, min_checked: usize, min_strong: usize) {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let frozen = config.target == Target::BackboneFeatures;
     let source = videos();
     let mut batch = Batch::draw(&source, &config, 0).unwrap();
     // The merger's cluster labels are piecewise constant; the gradient is checked without it.
@@ -120,8 +133,9 @@ fn every_trainable_gradient_matches_finite_differences() {
     let grads = GradientsParams::from_grads(built.loss(&config, &batch).backward(), &built.model);
     let (backbone, slots) = built.state_dicts();
     let (b_records, s_records) = built.records();
-    assert!(s_records.iter().any(|r| r.name == "dec.background_logit"));
+    assert_eq!(s_records.iter().any(|r| r.name == "dec.background_logit"), config.slots.background_layer);
     let (mut checked, mut strong) = (0, 0);
+    let b_records = if frozen { &[][..] } else { b_records };
     for (r, dict, is_backbone) in b_records.iter().map(|r| (r, &backbone, true)).chain(s_records.iter().map(|r| (r, &slots, false))) {
         let g = grad_in_file_layout(&grads, r);
         // SOLV reads the last block's tokens before the final norm.
@@ -169,10 +183,10 @@ fn every_trainable_gradient_matches_finite_differences() {
             strong += usize::from(a.abs() > 20.0 * resolution);
         }
     }
-    assert!(checked > 150, "{checked} entries checked");
+    assert!(checked > min_checked, "{checked} entries checked");
     // Most slopes of a freshly initialised model are tiny; these are the decisive ones.
     eprintln!("{checked} slopes checked, {strong} of them large enough to be decisive");
-    assert!(strong >= 30, "only {strong} of {checked} slopes large enough to compare");
+    assert!(strong >= min_strong, "only {strong} of {checked} slopes large enough to compare");
 }
 
 #[test]

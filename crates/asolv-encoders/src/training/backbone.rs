@@ -52,14 +52,22 @@ pub enum Cue {
     Travel,
     /// Depth along the viewing axis, standardised per frame (1 channel), from the depth buffer.
     Depth,
+    /// Whether the pixel differs from the fixed camera's background, the per-pixel median of
+    /// the videos' frames (1 channel, 0 or 1): what varies between or within episodes (robot,
+    /// cup, container, spheres) against the static table and floor, from the frames alone.
+    Foreground,
+    /// Chromaticity where the pixel differs from the background, 0 elsewhere (3 channels): the
+    /// colour of what is not background, so that the floor and the table, static in every
+    /// episode, are one thing to predict whatever their colours.
+    ForegroundChromaticity,
 }
 
 impl Cue {
     pub fn channels(self) -> usize {
         match self {
-            Cue::Chromaticity => 3,
+            Cue::Chromaticity | Cue::ForegroundChromaticity => 3,
             Cue::Flow => 2,
-            Cue::Travel | Cue::Depth => 1,
+            Cue::Travel | Cue::Depth | Cue::Foreground => 1,
         }
     }
 
@@ -67,6 +75,11 @@ impl Cue {
     /// learner; flow and travel follow each point on whatever body it is).
     pub fn uses_labels(self) -> bool {
         false
+    }
+
+    /// Whether the frames give it (rather than the simulator).
+    pub fn from_frames(self) -> bool {
+        matches!(self, Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity)
     }
 }
 
@@ -164,9 +177,12 @@ impl BackboneTrainConfig {
 /// Training frames with their cues, all at the configuration's input size.
 pub struct CueFrames {
     pub images: Vec<RgbImage>,
-    /// Per frame, the cue maps other than chromaticity (which comes from the image), in the
+    /// Per frame, the cue maps the simulator gives (those not [`Cue::from_frames`]), in the
     /// configuration's order, each (H, W) row-major, channels one after another.
     pub maps: Vec<Vec<f32>>,
+    /// The fixed camera's background (e.g. [`super::videos::median_frame`]), for the
+    /// foreground cues.
+    pub background: Option<RgbImage>,
     /// What the frames are, for the fingerprint.
     pub label: String,
 }
@@ -183,23 +199,36 @@ impl CueFrames {
         if (image.height() as usize, image.width() as usize) != (h, w) {
             return Err(EncoderError::Config(format!("frame {i} is {}x{}, the backbone trains at {h}x{w}", image.height(), image.width())));
         }
-        let sim_channels: usize = config.cues.iter().filter(|&&c| c != Cue::Chromaticity).map(|c| c.channels()).sum();
+        let sim_channels: usize = config.cues.iter().filter(|c| !c.from_frames()).map(|c| c.channels()).sum();
         let maps = &self.maps[i];
         if maps.len() != sim_channels * h * w {
             return Err(EncoderError::Config(format!("frame {i} has {} cue values, {sim_channels} maps of {h}x{w} expected", maps.len())));
         }
+        let foreground = || -> Result<Vec<f32>, EncoderError> {
+            let background = self.background.as_ref().filter(|b| b.dimensions() == image.dimensions());
+            let background = background.ok_or_else(|| EncoderError::Config(format!("the foreground cues need the videos' background at {h}x{w}")))?;
+            let differs = |a: u8, b: u8| (a as f32 - b as f32).abs() / 255.0 > super::MOVING_THRESHOLD;
+            Ok(image.pixels().zip(background.pixels()).map(|(p, q)| f32::from(u8::from((0..3).any(|c| differs(p.0[c], q.0[c]))))).collect())
+        };
+        let chroma = || -> Vec<[f32; 3]> { image.pixels().map(|p| crate::masks::chromaticity(p.0)).collect() };
         let mut out = Vec::with_capacity(config.channels() * h * w);
         let mut at = 0;
         for &cue in &config.cues {
-            if cue == Cue::Chromaticity {
-                let chroma: Vec<[f32; 3]> = image.pixels().map(|p| crate::masks::chromaticity(p.0)).collect();
-                for c in 0..3 {
-                    out.extend(chroma.iter().map(|v| v[c]));
+            match cue {
+                Cue::Chromaticity => {
+                    let chroma = chroma();
+                    (0..3).for_each(|c| out.extend(chroma.iter().map(|v| v[c])));
                 }
-            } else {
-                let n = cue.channels() * h * w;
-                out.extend_from_slice(&maps[at..at + n]);
-                at += n;
+                Cue::Foreground => out.extend(foreground()?),
+                Cue::ForegroundChromaticity => {
+                    let (chroma, fg) = (chroma(), foreground()?);
+                    (0..3).for_each(|c| out.extend(chroma.iter().zip(&fg).map(|(v, f)| v[c] * f)));
+                }
+                Cue::Flow | Cue::Travel | Cue::Depth => {
+                    let n = cue.channels() * h * w;
+                    out.extend_from_slice(&maps[at..at + n]);
+                    at += n;
+                }
             }
         }
         Ok(out)

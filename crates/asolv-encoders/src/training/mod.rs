@@ -87,6 +87,15 @@ impl Target {
     }
 }
 
+/// The values the clustering loss groups tokens by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClusterValues {
+    #[default]
+    Chromaticity,
+    BackboneFeatures,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     pub backbone: DinoV2Config,
@@ -133,6 +142,11 @@ pub struct TrainConfig {
     /// ([`crate::slots::Segmentation::Binder`]).
     #[serde(default)]
     pub cluster_weight: f64,
+    /// What the clustering loss clusters: the pixels' chromaticity, or the frozen backbone's
+    /// features (each token's standardised over its channels), which on a pretrained backbone
+    /// carry more than colour (e.g. motion).
+    #[serde(default)]
+    pub cluster_on: ClusterValues,
     pub seed: u64,
     pub checkpoint_every: usize,
     /// What supervised a pretrained backbone (from its file's metadata); None when the backbone
@@ -161,6 +175,7 @@ impl TrainConfig {
             merge_distance: 0.12,
             motion_mask_weight: 0.0,
             cluster_weight: 0.0,
+            cluster_on: ClusterValues::Chromaticity,
             seed: 0,
             checkpoint_every: 500,
             backbone_supervision: None,
@@ -248,6 +263,8 @@ impl TrainConfig {
             Some(format!("the decoder's background layer paints the videos' median frame, so it needs the pixel_patches target, not {:?}", self.target))
         } else if !(self.cluster_weight >= 0.0) {
             Some(format!("clustering weight {} must be at least 0", self.cluster_weight))
+        } else if self.cluster_on == ClusterValues::BackboneFeatures && self.target != Target::BackboneFeatures {
+            Some(format!("clustering on the backbone's features needs it frozen (target backbone_features), not {:?}", self.target))
         } else if !(self.motion_mask_weight >= 0.0) || (self.motion_mask_weight > 0.0 && !s.background_layer) {
             Some(format!("motion-mask weight {} must be at least 0, and above 0 only with the decoder's background layer", self.motion_mask_weight))
         } else if s.slot_dim % 8 != 0 {
@@ -347,13 +364,20 @@ impl Built {
         let keep = Tensor::<2, Int>::from_data(TensorData::new(batch.keep.clone(), [b * f, n_keep]), device);
         let present = Tensor::<2, Bool>::from_data(TensorData::new(batch.present.clone(), [b, f]), device);
         let middle = images.clone().reshape([b, f, 3, h, w]).narrow(1, f / 2, 1).reshape([b, 3, h, w]);
-        let chroma = (config.cluster_weight > 0.0).then(|| chromaticity_patches(middle.clone(), config.backbone.patch_size));
+        let chroma = (config.cluster_weight > 0.0 && config.cluster_on == ClusterValues::Chromaticity).then(|| chromaticity_patches(middle.clone(), config.backbone.patch_size));
+        let features_of_middle = || {
+            let t = self.model.backbone.tokens(middle.clone(), None);
+            let n = t.dims()[1];
+            t.narrow(1, 1, n - 1).detach()
+        };
+        let features = matches!(config.target, Target::BackboneFeatures).then(features_of_middle);
+        let cluster_values = match config.cluster_on {
+            _ if config.cluster_weight == 0.0 => None,
+            ClusterValues::Chromaticity => chroma,
+            ClusterValues::BackboneFeatures => Some(standardised_tokens(features.clone().unwrap_or_else(features_of_middle))),
+        };
         let target = match config.target {
-            Target::BackboneFeatures => {
-                let t = self.model.backbone.tokens(middle, None);
-                let n = t.dims()[1];
-                t.narrow(1, 1, n - 1).detach()
-            }
+            Target::BackboneFeatures => features.expect("computed for this target"),
             Target::PixelPatches => patchify(middle, config.backbone.patch_size),
             Target::PixelPatchesAndDepth => {
                 let depth = Tensor::<4>::from_data(TensorData::new(batch.depth.clone(), [b, 1, h, w]), device);
@@ -375,9 +399,9 @@ impl Built {
         let kept_mid = keep.clone().reshape([b, f, n_keep]).narrow(1, f / 2, 1).reshape([b, n_keep]);
         let out = self.model.solv.forward(features, keep, present, &mode, background);
         let mut loss = reconstruction_loss(out.reconstruction, target);
-        if let Some(chroma) = chroma {
-            let d = chroma.dims()[2];
-            let kept = chroma.gather(1, kept_mid.unsqueeze_dim::<3>(2).expand([b, n_keep, d]));
+        if let Some(values) = cluster_values {
+            let d = values.dims()[2];
+            let kept = values.gather(1, kept_mid.unsqueeze_dim::<3>(2).expand([b, n_keep, d]));
             loss = loss + clustering_loss(out.spatial_assign_mid, kept) * config.cluster_weight;
         }
         if config.motion_mask_weight > 0.0 {
@@ -476,6 +500,15 @@ fn yes() -> bool {
     true
 }
 
+/// Tokens (B, N, D) each standardised over its D channels (zero mean, unit variance), so that
+/// clustering weighs every channel alike whatever the features' scale.
+fn standardised_tokens(tokens: Tensor<3>) -> Tensor<3> {
+    let mean = tokens.clone().mean_dim(2);
+    let centred = tokens - mean;
+    let std = (centred.clone().powi_scalar(2).mean_dim(2) + 1e-6).sqrt();
+    centred / std
+}
+
 /// ImageNet-normalised frames (B, 3, H, W) -> each pixel's chromaticity, its colour over its
 /// brightness scaled so that grey is (1, 1, 1), in patches of `p`: (B, N, 3 p^2).
 fn chromaticity_patches(frames: Tensor<4>, p: usize) -> Tensor<3> {
@@ -505,7 +538,7 @@ pub fn clustering_loss(assign: Tensor<3>, values: Tensor<3>) -> Tensor<1> {
 
 /// A pixel moves when one of its colour channels is this far from the background's, in 0..1
 /// (10/255: above the renderer's noise-free shading, below any object's contrast).
-const MOVING_THRESHOLD: f32 = 10.0 / 255.0;
+pub(crate) const MOVING_THRESHOLD: f32 = 10.0 / 255.0;
 
 /// Per token (patches of `p` pixels, row-major), the share of its pixels in `frame` that
 /// differ from `background`: both (3, H, W) ImageNet-normalised.
@@ -694,6 +727,28 @@ mod tests {
         assert!((cost(vec![0.5; 8]) - 2.75).abs() < 1e-5);
         // Tokens {0, 1, 2} and {4}: centroids 2/3 and 4, errors 4/9, 4/9, 16/9, 0.
         assert!((cost(vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]) - 2.0 / 3.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn tokens_are_standardised_over_their_channels() {
+        // Token (1, 2, 3, 6): mean 3, variance (4 + 1 + 0 + 9) / 4 = 3.5.
+        let out: Vec<f32> = standardised_tokens(tensor3(vec![1.0, 2.0, 3.0, 6.0, 5.0, 5.0, 5.0, 5.0], [1, 2, 4])).try_into_vec_as::<f32>().unwrap();
+        let s = 3.5f32.sqrt();
+        for (got, want) in out[..4].iter().zip([-2.0 / s, -1.0 / s, 0.0, 3.0 / s]) {
+            assert!((got - want).abs() < 1e-5, "{out:?}");
+        }
+        assert!(out[4..].iter().all(|v| v.abs() < 1e-6), "a constant token becomes zeros: {out:?}");
+    }
+
+    #[test]
+    fn clustering_backbone_features_needs_a_frozen_backbone() {
+        let mut config = TrainConfig::sim_default();
+        config.cluster_on = ClusterValues::BackboneFeatures;
+        let err = config.validate().unwrap_err().to_string();
+        assert!(err.contains("needs it frozen (target backbone_features)"), "{err}");
+        config.target = Target::BackboneFeatures;
+        config.slots.target_dim = config.backbone.embed_dim;
+        config.validate().unwrap();
     }
 
     #[test]

@@ -11,6 +11,7 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::preprocess::resize_plane;
 use asolv_encoders::training::backbone::{BackboneTrainConfig, Cue, CueFrames, train_backbone};
 use asolv_encoders::training::standardised;
+use asolv_encoders::training::videos::median_frame;
 use asolv_eval::plot::line_plot;
 use asolv_sim::expert::{Expert, ExpertConfig};
 use asolv_sim::motion::Surface;
@@ -43,7 +44,8 @@ pub struct TrainBackboneArgs {
     pub travel_frames: usize,
     #[arg(long, default_value = "asolv")]
     pub scene: String,
-    /// The cues to predict, comma-separated: chromaticity, flow, travel, depth.
+    /// The cues to predict, comma-separated: chromaticity, flow, travel, depth, foreground,
+    /// foreground_chromaticity.
     #[arg(long, value_delimiter = ',', default_value = "chromaticity,flow,travel")]
     pub cues: Vec<String>,
     /// Transformer blocks (default 2).
@@ -83,7 +85,7 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     config.cues = args
         .cues
         .iter()
-        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel or depth")))
+        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground or foreground_chromaticity")))
         .collect::<Result<_>>()?;
     config.backbone.depth = args.depth.unwrap_or(config.backbone.depth);
     config.positions = !args.no_positions;
@@ -145,7 +147,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
     let mut rays = Renderer::new(&env, asolv_sim::render::CAMERA, cue_size.1, cue_size.0)?;
     let needs_motion = config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
     let needs_depth = config.cues.contains(&Cue::Depth);
-    let mut out = CueFrames { images: vec![], maps: vec![], label: String::new() };
+    let mut out = CueFrames { images: vec![], maps: vec![], background: None, label: String::new() };
     let bar = ProgressBar::new(args.sim_episodes as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
     for i in 0..args.sim_episodes as u64 {
         let seed = args.first_seed + i;
@@ -176,7 +178,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
             let mut maps = Vec::new();
             for &cue in &config.cues {
                 match cue {
-                    Cue::Chromaticity => {}
+                    Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity => {}
                     Cue::Depth => maps.extend(standardised(&depths[t])),
                     Cue::Flow => {
                         let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
@@ -198,6 +200,10 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // The camera is fixed: the median of 500 frames is the empty scene.
+    if config.cues.iter().any(|c| matches!(c, Cue::Foreground | Cue::ForegroundChromaticity)) {
+        out.background = median_frame(std::slice::from_ref(&out.images), 500);
+    }
     out.label = format!(
         "{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps; flow {} frames ahead, travel over {}",
         args.sim_episodes, args.scene, args.first_seed, args.max_noise, args.frame_step, args.flow_frames, args.travel_frames

@@ -82,6 +82,10 @@ pub struct TrainSlotsArgs {
     /// trained model then segments by that assignment (see docs/training.md).
     #[arg(long)]
     pub cluster_weight: Option<f64>,
+    /// What the clustering loss clusters: chromaticity (the pixels' colour) or
+    /// backbone_features (a frozen pretrained backbone's tokens).
+    #[arg(long)]
+    pub cluster_on: Option<String>,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
@@ -152,6 +156,9 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
     config.motion_mask_weight = args.motion_mask_weight.unwrap_or(config.motion_mask_weight);
     config.set_cluster_weight(args.cluster_weight.unwrap_or(config.cluster_weight));
+    if let Some(on) = &args.cluster_on {
+        config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity or backbone_features"))?;
+    }
 
     let mut init = ModelInit::default();
     if let Some(path) = &args.backbone_weights {
