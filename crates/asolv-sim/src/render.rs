@@ -20,6 +20,9 @@ pub struct Frame {
     pub rgb: Vec<u8>,
 }
 
+/// A pixel's ray: the body it hits first and the distance along the unit ray, or None.
+type Hit = Option<(usize, f64)>;
+
 /// One renderer for one camera; creating it costs 0.25-0.7 s, so keep it.
 pub struct Renderer {
     inner: MjRenderer,
@@ -122,7 +125,7 @@ impl Renderer {
 
     /// Per pixel centre, the body its unit ray hits first and the distance along the ray; with
     /// the camera it was cast from. Cast in the posed copy, like [`Self::render`].
-    fn hits(&mut self, env: &PourEnv) -> Result<(Vec<Option<(usize, f64)>>, Camera), SimError> {
+    fn hits(&mut self, env: &PourEnv) -> Result<(Vec<Hit>, Camera), SimError> {
         env.pose_into(&mut self.posed)?;
         let model = env.model();
         let camera = Camera {

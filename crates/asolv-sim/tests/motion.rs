@@ -48,6 +48,6 @@ fn flow_carries_pixels_onto_the_same_body_in_the_next_frame() {
     // Occlusion and silhouettes aside, moved pixels land on their object.
     let share = landed as f64 / moving as f64;
     assert!(share > 0.9, "{landed} of {moving} moving pixels land on their object");
-    let travel = now.travel(&[later.poses.clone()]);
+    let travel = now.travel(std::slice::from_ref(&later.poses));
     assert!(flow.iter().zip(&travel).all(|(f, &t)| (f[0] != 0.0 || f[1] != 0.0) || t < 1e-6), "a point that travels has flow");
 }

@@ -277,11 +277,7 @@ impl CueBuilt {
     pub fn new(config: &BackboneTrainConfig, init: Option<&StateDict>, device: &Device) -> Result<Self, EncoderError> {
         let load_err = |part: &str, error| EncoderError::Load { path: PathBuf::from(part), error };
         let backbone_dict = init.map(|d| d.sub("backbone."));
-        let head_dict = init.map(|d| {
-            let mut head = StateDict::default();
-            head.tensors = d.tensors.iter().filter(|(k, _)| k.starts_with("cue_head.")).map(|(k, v)| (k.clone(), v.clone())).collect();
-            head
-        });
+        let head_dict = init.map(|d| StateDict { tensors: d.tensors.iter().filter(|(k, _)| k.starts_with("cue_head.")).map(|(k, v)| (k.clone(), v.clone())).collect(), ..Default::default() });
         let mut l = backbone_dict.as_ref().map_or_else(|| ParamLoader::random(config.seed, device), |d| ParamLoader::from_dict(d, device));
         let backbone = DinoV2::load(&mut l, &config.backbone);
         let backbone_records = l.records().to_vec();

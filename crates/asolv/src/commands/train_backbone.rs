@@ -13,6 +13,7 @@ use asolv_encoders::training::backbone::{BackboneTrainConfig, Cue, CueFrames, tr
 use asolv_encoders::training::standardised;
 use asolv_encoders::training::videos::median_frame;
 use asolv_eval::plot::line_plot;
+use super::train_slots::{smoothed, write_report};
 use asolv_sim::expert::{Expert, ExpertConfig};
 use asolv_sim::motion::Surface;
 use asolv_sim::{PourEnv, Renderer, Scene};
@@ -106,8 +107,7 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
         bar.set_message(format!("loss {:.4}, lr {:.1e}", s.loss, s.lr));
     })?;
     bar.finish_and_clear();
-    let window = 25;
-    let curve: Vec<f64> = progress.losses.chunks(window).map(|c| c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64).collect();
+    let curve = smoothed(&progress.losses, 25);
     line_plot("Backbone pretraining loss (cue MSE, standardised)", &curve, "x25 steps").save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
     let report = serde_json::json!({
         "out": args.out,
@@ -121,20 +121,16 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
         "wall_seconds": started.elapsed().as_secs_f64(),
         "config": config,
     });
-    asolv_formats::write_atomic(&args.out.join("train.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
-    if args.json {
-        outln!("{}", serde_json::to_string_pretty(&report)?)?;
-    } else {
-        outln!(
-            "pretrained the backbone {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
-            progress.steps_done,
-            frames.images.len(),
-            progress.seconds,
-            progress.losses.first().copied().unwrap_or(f32::NAN),
-            progress.losses.last().copied().unwrap_or(f32::NAN),
-            args.out.join("backbone.safetensors").display()
-        )?;
-    }
+    let summary = format!(
+        "pretrained the backbone {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
+        progress.steps_done,
+        frames.images.len(),
+        progress.seconds,
+        progress.losses.first().copied().unwrap_or(f32::NAN),
+        progress.losses.last().copied().unwrap_or(f32::NAN),
+        args.out.join("backbone.safetensors").display()
+    );
+    write_report(&args.out, &report, args.json, &summary)?;
     Ok(())
 }
 

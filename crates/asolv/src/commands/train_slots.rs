@@ -199,20 +199,16 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         "wall_seconds": started.elapsed().as_secs_f64(),
         "config": config,
     });
-    asolv_formats::write_atomic(&args.out.join("train.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
-    if args.json {
-        outln!("{}", serde_json::to_string_pretty(&report)?)?;
-    } else {
-        outln!(
-            "trained {} steps on {frames} frames of {} videos in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
-            progress.steps_done,
-            source.videos(),
-            progress.seconds,
-            progress.losses.first().copied().unwrap_or(f32::NAN),
-            progress.losses.last().copied().unwrap_or(f32::NAN),
-            args.out.display()
-        )?;
-    }
+    let summary = format!(
+        "trained {} steps on {frames} frames of {} videos in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
+        progress.steps_done,
+        source.videos(),
+        progress.seconds,
+        progress.losses.first().copied().unwrap_or(f32::NAN),
+        progress.losses.last().copied().unwrap_or(f32::NAN),
+        args.out.display()
+    );
+    write_report(&args.out, &report, args.json, &summary)?;
     Ok(())
 }
 
@@ -236,8 +232,20 @@ fn use_pretrained_backbone(config: &mut TrainConfig, dict: &StateDict, default_t
     Ok(())
 }
 
+/// Writes a training run's report as `OUT/train.json` and prints it (`--json`) or `summary`.
+pub(crate) fn write_report(out: &Path, report: &serde_json::Value, json: bool, summary: &str) -> Result<()> {
+    let text = serde_json::to_string_pretty(report)?;
+    asolv_formats::write_atomic(&out.join("train.json"), text.as_bytes())?;
+    if json {
+        outln!("{text}")?;
+    } else {
+        outln!("{summary}")?;
+    }
+    Ok(())
+}
+
 /// Running mean over `window` steps (the per-step loss is noisy).
-fn smoothed(values: &[f32], window: usize) -> Vec<f64> {
+pub(crate) fn smoothed(values: &[f32], window: usize) -> Vec<f64> {
     values.chunks(window).map(|c| c.iter().map(|&v| v as f64).sum::<f64>() / c.len() as f64).collect()
 }
 
