@@ -21,8 +21,12 @@ pub const SLOTS: &[u8] = include_bytes!("../default/slots.safetensors");
 
 /// What supervised the embedded backbone, from its metadata.
 pub fn supervision() -> Result<Option<Supervision>, EncoderError> {
-    let dict = asolv_formats::safetensors_io::read_bytes(BACKBONE, "embedded backbone")?;
-    Supervision::of(&dict).map_err(|reason| EncoderError::Config(format!("<embedded default backbone>: {reason}")))
+    supervision_in(&asolv_formats::safetensors_io::read_bytes(BACKBONE, "embedded backbone")?)
+}
+
+/// [`supervision`] from the embedded backbone already read.
+pub(crate) fn supervision_in(backbone: &asolv_formats::StateDict) -> Result<Option<Supervision>, EncoderError> {
+    Supervision::of(backbone).map_err(|reason| EncoderError::Config(format!("<embedded default backbone>: {reason}")))
 }
 
 #[cfg(test)]

@@ -131,9 +131,10 @@ impl AsolvEncoder {
         use crate::default_encoder::{BACKBONE, SLOTS};
         let dict = |bytes: &[u8], name: &str| asolv_formats::safetensors_io::read_bytes(bytes, name);
         let files = (PathBuf::from("<embedded default backbone>"), PathBuf::from("<embedded default slots>"));
-        let supervision = crate::default_encoder::supervision()?;
+        let backbone = dict(BACKBONE, "embedded backbone")?;
+        let supervision = crate::default_encoder::supervision_in(&backbone)?;
         let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision };
-        Self::from_dicts(dict(BACKBONE, "embedded backbone")?, dict(SLOTS, "embedded slots")?, head, weights, &files, device)
+        Self::from_dicts(backbone, dict(SLOTS, "embedded slots")?, head, weights, &files, device)
     }
 
     /// `files` name the two dicts in errors.

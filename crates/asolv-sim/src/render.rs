@@ -117,12 +117,6 @@ impl Renderer {
         Ok(Surface { points, poses, camera })
     }
 
-    /// Every body's pose in the posed copy of `env`'s state.
-    pub fn body_poses(&mut self, env: &PourEnv) -> Result<BodyPoses, SimError> {
-        env.pose_into(&mut self.posed)?;
-        Ok(BodyPoses::of(&self.posed))
-    }
-
     /// Per pixel centre, the body its unit ray hits first and the distance along the ray; with
     /// the camera it was cast from. Cast in the posed copy, like [`Self::render`].
     fn hits(&mut self, env: &PourEnv) -> Result<(Vec<Hit>, Camera), SimError> {

@@ -207,8 +207,8 @@ impl CueFrames {
         let foreground = || -> Result<Vec<f32>, EncoderError> {
             let background = self.background.as_ref().filter(|b| b.dimensions() == image.dimensions());
             let background = background.ok_or_else(|| EncoderError::Config(format!("the foreground cues need the videos' background at {h}x{w}")))?;
-            let differs = |a: u8, b: u8| (a as f32 - b as f32).abs() / 255.0 > super::MOVING_THRESHOLD;
-            Ok(image.pixels().zip(background.pixels()).map(|(p, q)| f32::from(u8::from((0..3).any(|c| differs(p.0[c], q.0[c]))))).collect())
+            let differs = |p: &image::Rgb<u8>, q: &image::Rgb<u8>| super::differs_from_background([0, 1, 2].map(|c| (p.0[c] as f32 - q.0[c] as f32) / 255.0));
+            Ok(image.pixels().zip(background.pixels()).map(|(p, q)| f32::from(u8::from(differs(p, q)))).collect())
         };
         let chroma = || -> Vec<[f32; 3]> { image.pixels().map(|p| crate::masks::chromaticity(p.0)).collect() };
         let mut out = Vec::with_capacity(config.channels() * h * w);

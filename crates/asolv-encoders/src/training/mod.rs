@@ -364,17 +364,17 @@ impl Built {
         let keep = Tensor::<2, Int>::from_data(TensorData::new(batch.keep.clone(), [b * f, n_keep]), device);
         let present = Tensor::<2, Bool>::from_data(TensorData::new(batch.present.clone(), [b, f]), device);
         let middle = images.clone().reshape([b, f, 3, h, w]).narrow(1, f / 2, 1).reshape([b, 3, h, w]);
-        let chroma = (config.cluster_weight > 0.0 && config.cluster_on == ClusterValues::Chromaticity).then(|| chromaticity_patches(middle.clone(), config.backbone.patch_size));
-        let features_of_middle = || {
+        // The frozen backbone's features of the middle frame: the target, and what the
+        // clustering may group by (`validate` allows that only with this target).
+        let features = matches!(config.target, Target::BackboneFeatures).then(|| {
             let t = self.model.backbone.tokens(middle.clone(), None);
             let n = t.dims()[1];
             t.narrow(1, 1, n - 1).detach()
-        };
-        let features = matches!(config.target, Target::BackboneFeatures).then(features_of_middle);
+        });
         let cluster_values = match config.cluster_on {
             _ if config.cluster_weight == 0.0 => None,
-            ClusterValues::Chromaticity => chroma,
-            ClusterValues::BackboneFeatures => Some(standardised_tokens(features.clone().unwrap_or_else(features_of_middle))),
+            ClusterValues::Chromaticity => Some(chromaticity_patches(middle.clone(), config.backbone.patch_size)),
+            ClusterValues::BackboneFeatures => features.clone().map(standardised_tokens),
         };
         let target = match config.target {
             Target::BackboneFeatures => features.expect("computed for this target"),
@@ -538,7 +538,13 @@ pub fn clustering_loss(assign: Tensor<3>, values: Tensor<3>) -> Tensor<1> {
 
 /// A pixel moves when one of its colour channels is this far from the background's, in 0..1
 /// (10/255: above the renderer's noise-free shading, below any object's contrast).
-pub(crate) const MOVING_THRESHOLD: f32 = 10.0 / 255.0;
+const MOVING_THRESHOLD: f32 = 10.0 / 255.0;
+
+/// Whether a pixel differs from the background: `differences` are its three channels' in 0..1.
+/// The motion-mask loss and the backbone's foreground cues share this rule.
+pub(crate) fn differs_from_background(differences: [f32; 3]) -> bool {
+    differences.iter().any(|d| d.abs() > MOVING_THRESHOLD)
+}
 
 /// Per token (patches of `p` pixels, row-major), the share of its pixels in `frame` that
 /// differ from `background`: both (3, H, W) ImageNet-normalised.
@@ -549,7 +555,7 @@ fn moving_share(frame: &[f32], background: &[f32], (h, w): (usize, usize), p: us
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
-            let moved = (0..3).any(|c| (frame[c * plane + i] - background[c * plane + i]).abs() * IMAGENET_STD[c] > MOVING_THRESHOLD);
+            let moved = differs_from_background([0, 1, 2].map(|c| (frame[c * plane + i] - background[c * plane + i]) * IMAGENET_STD[c]));
             if moved {
                 share[(y / p) * cols + x / p] += 1.0 / (p * p) as f32;
             }

@@ -124,9 +124,9 @@ impl Segmenter {
             Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k)),
             Segmenter::FeatureKMeans { k, encoder } => {
                 let features = encoder.backbone_features(std::slice::from_ref(frame))?;
-                let [_, n, d] = features.dims();
+                let d = features.dims()[2];
                 let values: Vec<f32> = features.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let tokens: Vec<Vec<f32>> = values.chunks(d).take(n).map(<[f32]>::to_vec).collect();
+                let tokens: Vec<Vec<f32>> = values.chunks(d).map(<[f32]>::to_vec).collect();
                 let grid = encoder.config().slots.grid;
                 let size = (frame.height() as usize, frame.width() as usize);
                 Ok((block_labels_per_pixel(&kmeans(&tokens, *k, seed), grid, size), *k))
