@@ -4,9 +4,9 @@
 
 use asolv_encoders::burn::module::Module;
 use asolv_encoders::burn::optim::GradientsParams;
-use asolv_encoders::burn::tensor::{Device, Tensor};
+use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
 use asolv_encoders::dinov2::DinoV2Config;
-use asolv_encoders::training::backbone::{BackboneProgress, BackboneTrainConfig, Cue, CueBuilt, CueFrames, Supervision, cue_statistics, step_loss, train_backbone};
+use asolv_encoders::training::backbone::{BackboneProgress, BackboneTrainConfig, CUE_HEAD_FILE, Cue, CueBuilt, CueFrames, CueHead, Supervision, cue_statistics, step_loss, train_backbone};
 use asolv_encoders::weights::transposed;
 use asolv_encoders::EncoderError;
 use asolv_formats::{HostData, StateDict};
@@ -112,6 +112,91 @@ fn foreground_cues_are_what_differs_from_the_background_and_its_colour() {
     frames.background = None;
     let err = frames.cues(&config, 0).unwrap_err().to_string();
     assert!(err.contains("need the videos' background"), "{err}");
+}
+
+#[test]
+fn moving_cues_are_the_simulators_mask_and_the_colour_under_it() {
+    let config = BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], ..tiny() };
+    let mut frames = frames();
+    // One mask per moving cue: the square's travel map serves as what moves.
+    frames.maps = frames.maps.iter().map(|m| [m.clone(), m.clone()].concat()).collect();
+    frames.background = None;
+    let cues = frames.cues(&config, 0).unwrap();
+    assert_eq!(cues.len(), 4 * 24, "the mask, then 3 chromaticity channels under it");
+    let red = 3.0 * (200.0 / 255.0) / (280.0 / 255.0 + 0.01);
+    let green = 3.0 * (40.0 / 255.0) / (280.0 / 255.0 + 0.01);
+    for i in 0..24 {
+        let inside = [6usize, 7, 12, 13].contains(&i);
+        assert_eq!(cues[i], f32::from(u8::from(inside)), "moving at pixel {i}");
+        let (r, g) = if inside { (red, green) } else { (0.0, 0.0) };
+        assert!((cues[24 + i] - r).abs() < 1e-5 && (cues[48 + i] - g).abs() < 1e-5, "chromaticity at pixel {i}");
+    }
+    // A fractional mask (the map resized at an edge) scales the colour.
+    frames.maps[0][24 + 6] = 0.5;
+    assert!((frames.cues(&config, 0).unwrap()[24 + 6] - 0.5 * red).abs() < 1e-5);
+    frames.maps[1].truncate(24);
+    let err = frames.cues(&config, 1).unwrap_err().to_string();
+    assert!(err.contains("frame 1 has 24 cue values, 2 maps"), "{err}");
+}
+
+#[test]
+fn the_cue_head_file_gives_each_tokens_mean_predicted_cue_and_only_for_its_backbone() {
+    let config = BackboneTrainConfig { steps: 4, ..tiny() };
+    let dir = tempfile::tempdir().unwrap();
+    train_backbone(&frames(), &config, dir.path(), false, &Device::flex(), |_| {}).unwrap();
+    let backbone = StateDict::load(&dir.path().join("backbone.safetensors")).unwrap();
+    let file = StateDict::load(&dir.path().join(CUE_HEAD_FILE)).unwrap();
+    let head = CueHead::from_dict(&file, &backbone, 16, 2, &Device::flex()).unwrap();
+    // By hand: out = W x + b over 4 channels x 4 pixels, channel-major; each channel's mean.
+    let x: Vec<f32> = (0..16).map(|i| (i as f32 * 0.37).sin()).collect();
+    let (w, b) = (file.get("cue_head.weight").unwrap(), file.get("cue_head.bias").unwrap());
+    assert_eq!((w.shape.clone(), b.shape.clone()), (vec![16, 16], vec![16]));
+    let (w, b) = (w.to_f32_vec(), b.to_f32_vec());
+    let out: Vec<f32> = (0..16).map(|j| b[j] + (0..16).map(|d| w[j * 16 + d] * x[d]).sum::<f32>()).collect();
+    let expected: Vec<f32> = out.chunks(4).map(|c| c.iter().sum::<f32>() / 4.0).collect();
+    let tokens = Tensor::<3>::from_data(TensorData::new(x, [1, 1, 16]), &Device::flex());
+    let got = head.token_cues(tokens).try_into_vec_as::<f32>().unwrap();
+    assert!(got.iter().zip(&expected).all(|(g, e)| (g - e).abs() < 1e-5), "{got:?} vs {expected:?}");
+    // Another backbone's head, or a head without the record, is refused.
+    let mut other = backbone.clone();
+    let t = other.tensors.get_mut("cls_token").unwrap();
+    *t = asolv_formats::HostTensor::f32(t.shape.clone(), vec![0.5; t.shape.iter().product()]);
+    let err = CueHead::from_dict(&file, &other, 16, 2, &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("another backbone"), "{err}");
+    let mut bare = file.clone();
+    bare.info.clear();
+    let err = CueHead::from_dict(&bare, &backbone, 16, 2, &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("backbone_digest"), "{err}");
+    let mut short = file.clone();
+    short.info.insert("cue_std".into(), serde_json::json!([1.0, 1.0]));
+    let err = CueHead::from_dict(&short, &backbone, 16, 2, &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("4 / 2 channel statistics"), "{err}");
+}
+
+#[test]
+fn with_the_moving_cues_tokens_cluster_by_the_colour_of_what_moves_in_them() {
+    let config = BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], ..tiny() };
+    let backbone = CueBuilt::new(&config, None, &Device::flex()).unwrap().backbone_dict();
+    // A head whose weight is 0 predicts its bias: per channel, its 4 pixels' standardised values.
+    let (mean, std) = ([0.1f32, 0.2, 0.2, 0.1], [0.3f32, 0.5, 0.5, 0.4]);
+    let head_for = |moving: [f32; 4], colour: [f32; 3]| {
+        let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| if ch == 0 { moving[px] } else { colour[ch - 1] * moving[px] })).collect();
+        let bias: Vec<f32> = raw.iter().enumerate().map(|(i, v)| (v - mean[i / 4]) / std[i / 4]).collect();
+        let mut head = StateDict::default();
+        head.insert("cue_head.weight", asolv_formats::HostTensor::f32(vec![16, 16], vec![0.0; 256]));
+        head.insert("cue_head.bias", asolv_formats::HostTensor::f32(vec![16], bias));
+        head.info.insert("cues".into(), serde_json::json!(["moving", "moving_chromaticity"]));
+        head.info.insert("cue_mean".into(), serde_json::json!(mean));
+        head.info.insert("cue_std".into(), serde_json::json!(std));
+        head.info.insert("backbone_digest".into(), serde_json::json!(asolv_formats::tensor_digest(&backbone)));
+        CueHead::from_dict(&head, &backbone, 16, 2, &Device::flex()).unwrap()
+    };
+    let values = |head: &CueHead| head.clustering_values(Tensor::<3>::zeros([1, 1, 16], &Device::flex())).try_into_vec_as::<f32>().unwrap();
+    // Most of the token moves (mean 0.75): its moving pixels' colour, (sum of m c) / (sum of m).
+    let got = values(&head_for([0.5, 1.0, 0.5, 1.0], [1.5, 1.2, 0.3]));
+    assert!(got.iter().zip([1.5, 1.2, 0.3]).all(|(g, e)| (g - e).abs() < 1e-4), "{got:?}");
+    // An edge token, a quarter moving, is the static stage: 0.
+    assert_eq!(values(&head_for([0.0, 1.0, 0.0, 0.0], [1.5, 1.2, 0.3])), vec![0.0; 3]);
 }
 
 #[test]

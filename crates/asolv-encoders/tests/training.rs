@@ -10,7 +10,7 @@ use asolv_encoders::training::videos::InMemoryVideos;
 use asolv_encoders::training::{Batch, Built, ClusterValues, ModelInit, Target, TrainConfig, train_slots};
 use asolv_encoders::weights::{ParamRecord, transposed};
 use asolv_encoders::{AsolvEncoder, EncoderError};
-use asolv_formats::{HostData, StateDict};
+use asolv_formats::{HostData, HostTensor, StateDict, tensor_digest};
 use image::{Rgb, RgbImage};
 
 /// Training seeds the backend's global generator (dropout): runs must not overlap.
@@ -64,8 +64,8 @@ fn with_motion_masks(config: TrainConfig) -> TrainConfig {
     TrainConfig { slots: SlotConfig { background_layer: true, ..config.slots }, motion_mask_weight: 0.5, ..config }
 }
 
-fn loss_of(config: &TrainConfig, backbone: &StateDict, slots: &StateDict, batch: &Batch) -> f64 {
-    let init = ModelInit { backbone: Some(backbone.clone()), slots: Some(slots.clone()) };
+fn loss_of(config: &TrainConfig, backbone: &StateDict, slots: &StateDict, cue_head: &Option<StateDict>, batch: &Batch) -> f64 {
+    let init = ModelInit { backbone: Some(backbone.clone()), slots: Some(slots.clone()), cue_head: cue_head.clone() };
     let built = Built::new(config, &init, &Device::flex()).unwrap();
     built.loss(config, batch).into_scalar::<f32>() as f64
 }
@@ -107,19 +107,55 @@ fn perturbed(dict: &StateDict, name: &str, direction: &[f32], delta: f32) -> Sta
 fn every_trainable_gradient_matches_finite_differences() {
     // With the decoder's background layer, the motion-mask loss and the clustering loss, so
     // that they are checked too.
-    check_gradients(TrainConfig { cluster_weight: 0.5, ..with_motion_masks(tiny(Target::PixelPatches)) }, 150, 30);
+    check_gradients(TrainConfig { cluster_weight: 0.5, ..with_motion_masks(tiny(Target::PixelPatches)) }, ModelInit::default(), 150, 30);
 }
 
 #[test]
 fn the_slot_models_gradients_on_a_frozen_backbone_with_feature_clustering_match_finite_differences() {
     let config = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneFeatures, ..tiny(Target::BackboneFeatures) };
-    check_gradients(config, 60, 10);
+    check_gradients(config, ModelInit::default(), 60, 10);
+}
+
+#[test]
+fn the_slot_models_gradients_with_clustering_on_the_backbones_predicted_cues_match_finite_differences() {
+    let config = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneCues, ..tiny(Target::BackboneFeatures) };
+    let (init, _) = with_cue_head(&config);
+    check_gradients(config, init, 60, 10);
+}
+
+/// A random backbone with a random 3-channel cue head made for it.
+fn with_cue_head(config: &TrainConfig) -> (ModelInit, StateDict) {
+    let backbone = Built::new(&TrainConfig { cluster_on: ClusterValues::Chromaticity, ..config.clone() }, &ModelInit::default(), &Device::flex()).unwrap().state_dicts().0;
+    let out = 3 * 2 * 2;
+    let mut head = StateDict::default();
+    head.insert("cue_head.weight", HostTensor::f32(vec![out, 16], (0..out * 16).map(|i| (i as f32 * 0.71).sin()).collect()));
+    head.insert("cue_head.bias", HostTensor::f32(vec![out], (0..out).map(|i| (i as f32 * 0.3).cos()).collect()));
+    head.info.insert("backbone_digest".into(), serde_json::json!(tensor_digest(&backbone)));
+    head.info.insert("cues".into(), serde_json::json!(["chromaticity"]));
+    head.info.insert("cue_mean".into(), serde_json::json!([1.0, 1.0, 1.0]));
+    head.info.insert("cue_std".into(), serde_json::json!([0.5, 0.5, 0.5]));
+    (ModelInit { backbone: Some(backbone.clone()), slots: None, cue_head: Some(head) }, backbone)
+}
+
+#[test]
+fn clustering_on_cues_needs_the_cue_head_of_this_backbone() {
+    let config = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneCues, ..tiny(Target::BackboneFeatures) };
+    let err = Built::new(&config, &ModelInit::default(), &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("needs a pretrained backbone and its cue head"), "{err}");
+    let (mut init, _) = with_cue_head(&config);
+    let other = Built::new(&TrainConfig { seed: 99, cluster_on: ClusterValues::Chromaticity, ..config.clone() }, &ModelInit::default(), &Device::flex()).unwrap().state_dicts().0;
+    init.backbone = Some(other);
+    let err = Built::new(&config, &init, &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("another backbone"), "{err}");
+    let pixels = TrainConfig { target: Target::PixelPatches, slots: SlotConfig { target_dim: Target::PixelPatches.dim(2, 16), ..config.slots }, ..config };
+    let err = Built::new(&pixels, &ModelInit::default(), &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("needs it frozen"), "{err}");
 }
 
 /// Every trainable parameter's gradient (the slot model's alone where the backbone is frozen)
 /// against central finite differences: at least `min_checked` slopes, `min_strong` of them
 /// large enough to be decisive.
-fn check_gradients(config: TrainConfig, min_checked: usize, min_strong: usize) {
+fn check_gradients(config: TrainConfig, init: ModelInit, min_checked: usize, min_strong: usize) {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let frozen = config.target == Target::BackboneFeatures;
     let source = videos();
@@ -127,7 +163,7 @@ fn check_gradients(config: TrainConfig, min_checked: usize, min_strong: usize) {
     // The merger's cluster labels are piecewise constant; the gradient is checked without it.
     batch.skip = vec![true; config.batch_size];
     let ad = Device::flex().autodiff();
-    let mut built = Built::new(&config, &ModelInit::default(), &ad).unwrap();
+    let mut built = Built::new(&config, &init, &ad).unwrap();
     // Dropout off (the finite differences run without it), every parameter tracked.
     built.model = built.model.freeze().set_require_grad(true);
     let grads = GradientsParams::from_grads(built.loss(&config, &batch).backward(), &built.model);
@@ -167,9 +203,9 @@ fn check_gradients(config: TrainConfig, min_checked: usize, min_strong: usize) {
             let central = |h: f32| {
                 let (plus, minus) = (perturbed(dict, &r.name, &direction, h), perturbed(dict, &r.name, &direction, -h));
                 let (lp, lm) = if is_backbone {
-                    (loss_of(&config, &plus, &slots, &batch), loss_of(&config, &minus, &slots, &batch))
+                    (loss_of(&config, &plus, &slots, &init.cue_head, &batch), loss_of(&config, &minus, &slots, &init.cue_head, &batch))
                 } else {
-                    (loss_of(&config, &backbone, &plus, &batch), loss_of(&config, &backbone, &minus, &batch))
+                    (loss_of(&config, &backbone, &plus, &init.cue_head, &batch), loss_of(&config, &backbone, &minus, &init.cue_head, &batch))
                 };
                 ((lp - lm) / (2.0 * h as f64), lp.abs().max(lm.abs()))
             };

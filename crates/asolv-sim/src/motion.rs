@@ -129,6 +129,24 @@ impl Surface {
     }
 }
 
+/// Per body, whether its pose changes anywhere over `tracks` (every instant of a set of videos,
+/// in any order): more than `tolerance` in position (metres) or in any rotation-matrix entry.
+/// A point on a rigid body moves iff its body does (up to points on a rotation axis), so this is
+/// whether a surface point ever travels, without tracking each one through every instant.
+pub fn moving_bodies<'a>(tracks: impl IntoIterator<Item = &'a BodyPoses>, tolerance: f64) -> Vec<bool> {
+    let mut tracks = tracks.into_iter();
+    let Some(first) = tracks.next() else { return Vec::new() };
+    let mut moving = vec![false; first.position.len()];
+    for poses in tracks {
+        for (b, m) in moving.iter_mut().enumerate() {
+            let moved = (0..3).any(|k| (poses.position[b][k] - first.position[b][k]).abs() > tolerance)
+                || (0..9).any(|k| (poses.rotation[b][k] - first.rotation[b][k]).abs() > tolerance);
+            *m |= moved;
+        }
+    }
+    moving
+}
+
 fn norm(d: [f64; 3]) -> f64 {
     (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
 }
@@ -181,8 +199,17 @@ mod tests {
         // At depth 2 the image's half-width spans 2 * tan * aspect = 4 m over 2 pixels: 1 m is 0.5 px.
         assert!((flow[2][0] + 0.5).abs() < 1e-6 && flow[2][1].abs() < 1e-6, "{:?}", flow[2]);
         assert_eq!(flow[0], [0.0; 2], "the sky has no flow");
-        let travel = surface.travel(&[now.clone(), later.clone(), now]);
+        let travel = surface.travel(&[now.clone(), later.clone(), now.clone()]);
         assert!((travel[2] - 1.0).abs() < 1e-6, "{}", travel[2]);
         assert_eq!((travel[0], travel[1]), (0.0, 0.0));
+        // Over both instants body 1 moves and body 0 does not.
+        assert_eq!(moving_bodies([&now, &later], 1e-6), vec![false, true]);
+        // A turn alone is a move; a change below the tolerance is not.
+        let mut turned = now.clone();
+        turned.rotation[0] = [0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let mut nudged = now.clone();
+        nudged.position[1][2] += 1e-9;
+        assert_eq!(moving_bodies([&now, &turned, &nudged], 1e-6), vec![true, false]);
+        assert!(moving_bodies(std::iter::empty(), 1e-6).is_empty());
     }
 }

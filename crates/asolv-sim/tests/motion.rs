@@ -1,8 +1,10 @@
 //! Optical flow from the simulator's states (`Surface::flow_to`) on a scripted rollout: a
 //! pixel's surface point, carried by its body to the next frame, lands where the next frame's
-//! ray cast sees the same body; what does not move has no flow.
+//! ray cast sees the same body; what does not move has no flow. And which bodies move at all
+//! over episodes (`moving_bodies`).
 
 use asolv_sim::expert::{Expert, ExpertConfig};
+use asolv_sim::motion::moving_bodies;
 use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 
 #[test]
@@ -50,4 +52,38 @@ fn flow_carries_pixels_onto_the_same_body_in_the_next_frame() {
     assert!(share > 0.9, "{landed} of {moving} moving pixels land on their object");
     let travel = now.travel(std::slice::from_ref(&later.poses));
     assert!(flow.iter().zip(&travel).all(|(f, &t)| (f[0] != 0.0 || f[1] != 0.0) || t < 1e-6), "a point that travels has flow");
+}
+
+/// Over two expert episodes (the container placed anew in each), what moves is the robot's
+/// moving links, the cup and the container, never the table or the floor; and every object
+/// the camera sees moves somewhere, so a `moving` mask covers it but for the robot's fixed base.
+#[test]
+fn over_two_episodes_the_objects_move_and_the_stage_does_not() {
+    let mut env = PourEnv::new(&Scene::Asolv).unwrap();
+    let mut renderer = Renderer::new(&env, "newerview", 128, 96).unwrap();
+    let (mut tracks, mut seen) = (Vec::new(), Vec::new());
+    for seed in [7_000_001, 7_000_002] {
+        env.reset(seed).unwrap();
+        let mut expert = Expert::plan(&env, &ExpertConfig::default(), seed).unwrap();
+        for t in 0..400 {
+            if t % 50 == 0 {
+                let surface = renderer.surface(&env).unwrap();
+                seen.extend(surface.points.iter().flatten().map(|p| p.body));
+                tracks.push(surface.poses);
+            }
+            env.step(&expert.act()).unwrap();
+        }
+    }
+    let moving = moving_bodies(&tracks, 1e-3);
+    seen.sort_unstable();
+    seen.dedup();
+    let mut robot_still = 0;
+    for body in seen {
+        match env.object_of_body(body) {
+            SceneObject::Background => assert!(!moving[body], "stage body {body} moved"),
+            SceneObject::Cup | SceneObject::Container | SceneObject::Spheres => assert!(moving[body], "{:?} body {body} never moved", env.object_of_body(body)),
+            SceneObject::Robot => robot_still += usize::from(!moving[body]),
+        }
+    }
+    assert!(robot_still <= 1, "{robot_still} visible robot bodies never moved (only the base is fixed)");
 }

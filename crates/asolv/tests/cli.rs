@@ -133,25 +133,27 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     let dir = tempfile::tempdir().unwrap();
     let (bb, slots) = (dir.path().join("bb"), dir.path().join("slots"));
     let o = asolv(&[
-        "train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--cues", "chromaticity,flow,travel,depth", "--steps", "2", "--batch-size", "2",
+        "train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--cues", "chromaticity,flow,travel,depth,moving,moving_chromaticity", "--steps", "2", "--batch-size", "2",
         "--out", bb.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(report["steps"], 2);
-    assert_eq!(report["config"]["cues"], serde_json::json!(["chromaticity", "flow", "travel", "depth"]));
+    let cues = serde_json::json!(["chromaticity", "flow", "travel", "depth", "moving", "moving_chromaticity"]);
+    assert_eq!(report["config"]["cues"], cues);
     assert!(report["final_loss"].as_f64().unwrap().is_finite());
     let backbone = bb.join("backbone.safetensors");
     let o = asolv(&[
         "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "2",
-        "--batch-size", "2", "--cluster-weight", "0", "--out", slots.to_str().unwrap(), "--json",
+        "--batch-size", "2", "--cluster-weight", "1", "--cluster-on", "backbone_cues", "--out", slots.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let config = &report["config"];
     assert_eq!(config["target"], "backbone_features", "SOLV's target on a pretrained backbone");
     assert_eq!(config["slots"]["grid"], serde_json::json!([24, 32]), "the backbone's token grid at its 192x256 input");
-    assert_eq!(config["backbone_supervision"]["cues"], serde_json::json!(["chromaticity", "flow", "travel", "depth"]));
+    assert_eq!(config["backbone_supervision"]["cues"], cues);
+    assert_eq!(config["cluster_on"], "backbone_cues", "clustered by the cues its head (beside the backbone) predicts");
     assert_eq!(config["backbone_supervision"]["labels"], false);
     // The slot file names its backbone: on the one it was trained on it segments, on another
     // it is refused.
@@ -172,6 +174,21 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["encoder"], "kmeans-backbone-features (K = 4, 24x32 tokens, not learned)");
     assert!(v["weights"]["backbone"].is_string() && v["segmentation"].is_null());
+    // Or of the cues its head predicts, read beside the backbone it was trained with.
+    let kmeans_cues = |backbone: &std::path::Path| {
+        asolv(&[
+            "eval-seg", "--backbone-weights", backbone.to_str().unwrap(), "--slot-weights", slots.join("slots.safetensors").to_str().unwrap(), "--kmeans", "4",
+            "--kmeans-features", "--kmeans-cues", "--frames", "1", "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+        ])
+    };
+    let o = kmeans_cues(&backbone);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["encoder"], "kmeans-backbone-cues (K = 4, 24x32 tokens, not learned)");
+    let o = kmeans_cues(&slots.join("backbone.safetensors"));
+    assert!(!o.status.success(), "no cue head beside the slot run's copy");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("cue_head.safetensors"), "{err}");
     let other = dir.path().join("other");
     let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--steps", "1", "--batch-size", "1", "--seed", "1", "--out", other.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -20,7 +20,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use asolv_formats::{StateDict, safetensors_io};
+use asolv_formats::{StateDict, safetensors_io, tensor_digest};
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::optim::{GradientsParams, ModuleOptimizer};
@@ -60,14 +60,33 @@ pub enum Cue {
     /// colour of what is not background, so that the floor and the table, static in every
     /// episode, are one thing to predict whatever their colours.
     ForegroundChromaticity,
+    /// Whether the pixel's surface point moves anywhere in the training videos (1 channel, 0 or
+    /// 1), from the simulator's states: the robot's moving links, the cup and the container
+    /// (placed anew each episode) against the table and floor, which never move. Unlike
+    /// [`Cue::Foreground`] it needs no background image, which on these videos holds the robot
+    /// in its most frequent pose.
+    Moving,
+    /// Chromaticity where the pixel's surface point moves ([`Cue::Moving`]), 0 elsewhere (3
+    /// channels): the colour of what moves, the static stage one thing whatever its colours.
+    MovingChromaticity,
 }
 
 impl Cue {
     pub fn channels(self) -> usize {
         match self {
-            Cue::Chromaticity | Cue::ForegroundChromaticity => 3,
+            Cue::Chromaticity | Cue::ForegroundChromaticity | Cue::MovingChromaticity => 3,
             Cue::Flow => 2,
-            Cue::Travel | Cue::Depth | Cue::Foreground => 1,
+            Cue::Travel | Cue::Depth | Cue::Foreground | Cue::Moving => 1,
+        }
+    }
+
+    /// Channels of the simulator's map it is made from ([`CueFrames::maps`]): 0 for the cues
+    /// the frames give; the moving mask for both moving cues.
+    pub fn map_channels(self) -> usize {
+        match self {
+            Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity => 0,
+            Cue::Flow | Cue::Travel | Cue::Depth => self.channels(),
+            Cue::Moving | Cue::MovingChromaticity => 1,
         }
     }
 
@@ -77,9 +96,9 @@ impl Cue {
         false
     }
 
-    /// Whether the frames give it (rather than the simulator).
+    /// Whether the frames alone give it (no simulator map).
     pub fn from_frames(self) -> bool {
-        matches!(self, Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity)
+        self.map_channels() == 0
     }
 }
 
@@ -177,7 +196,7 @@ impl BackboneTrainConfig {
 /// Training frames with their cues, all at the configuration's input size.
 pub struct CueFrames {
     pub images: Vec<RgbImage>,
-    /// Per frame, the cue maps the simulator gives (those not [`Cue::from_frames`]), in the
+    /// Per frame, the simulator's maps the cues are made from ([`Cue::map_channels`]), in the
     /// configuration's order, each (H, W) row-major, channels one after another.
     pub maps: Vec<Vec<f32>>,
     /// The fixed camera's background (e.g. [`super::videos::median_frame`]), for the
@@ -199,7 +218,7 @@ impl CueFrames {
         if (image.height() as usize, image.width() as usize) != (h, w) {
             return Err(EncoderError::Config(format!("frame {i} is {}x{}, the backbone trains at {h}x{w}", image.height(), image.width())));
         }
-        let sim_channels: usize = config.cues.iter().filter(|c| !c.from_frames()).map(|c| c.channels()).sum();
+        let sim_channels: usize = config.cues.iter().map(|c| c.map_channels()).sum();
         let maps = &self.maps[i];
         if maps.len() != sim_channels * h * w {
             return Err(EncoderError::Config(format!("frame {i} has {} cue values, {sim_channels} maps of {h}x{w} expected", maps.len())));
@@ -224,10 +243,15 @@ impl CueFrames {
                     let (chroma, fg) = (chroma(), foreground()?);
                     (0..3).for_each(|c| out.extend(chroma.iter().zip(&fg).map(|(v, f)| v[c] * f)));
                 }
-                Cue::Flow | Cue::Travel | Cue::Depth => {
+                Cue::Flow | Cue::Travel | Cue::Depth | Cue::Moving => {
                     let n = cue.channels() * h * w;
                     out.extend_from_slice(&maps[at..at + n]);
                     at += n;
+                }
+                Cue::MovingChromaticity => {
+                    let (chroma, moving) = (chroma(), &maps[at..at + h * w]);
+                    (0..3).for_each(|c| out.extend(chroma.iter().zip(moving).map(|(v, m)| v[c] * m)));
+                    at += h * w;
                 }
             }
         }
@@ -428,8 +452,9 @@ pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Pa
     Ok(progress)
 }
 
-/// Writes `backbone.safetensors`: DINOv2's names, its configuration, whether it uses its
-/// position embedding, and what supervised it.
+/// Writes `backbone.safetensors` (DINOv2's names, its configuration, whether it uses its
+/// position embedding, and what supervised it) and `cue_head.safetensors` beside it
+/// ([`CUE_HEAD_FILE`]).
 fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
     let config = &progress.config;
     let supervision = Supervision {
@@ -446,6 +471,102 @@ fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> R
         ("input".to_string(), serde_json::to_string(&config.input).unwrap_or_default()),
         (Supervision::KEY.to_string(), serde_json::to_string(&supervision).unwrap_or_default()),
     ]);
-    safetensors_io::write(&dir.join("backbone.safetensors"), &built.backbone_dict(), meta)?;
+    let backbone = built.backbone_dict();
+    safetensors_io::write(&dir.join("backbone.safetensors"), &backbone, meta)?;
+    let head_meta = HashMap::from([
+        ("format".to_string(), "\"asolv-cue-head\"".to_string()),
+        ("cues".to_string(), serde_json::to_string(&config.cues).unwrap_or_default()),
+        ("cue_mean".to_string(), serde_json::to_string(&progress.cue_mean).unwrap_or_default()),
+        ("cue_std".to_string(), serde_json::to_string(&progress.cue_std).unwrap_or_default()),
+        (CUE_HEAD_BACKBONE_KEY.to_string(), serde_json::to_string(&tensor_digest(&backbone)).unwrap_or_default()),
+    ]);
+    safetensors_io::write(&dir.join(CUE_HEAD_FILE), &export_state_dict(&built.model.head, &built.head_records), head_meta)?;
     Ok(())
+}
+
+/// The cue head's file beside `backbone.safetensors`: `cue_head.weight` (C p^2, D) and
+/// `cue_head.bias`, mapping a token's features to its patch of standardised cues, channel-major
+/// in the order of the metadata's `cues`, each channel's training mean and deviation in
+/// `cue_mean` and `cue_std`. Kept for what reads the backbone's cues, such as the
+/// slot model's clustering on them ([`super::ClusterValues::BackboneCues`]).
+pub const CUE_HEAD_FILE: &str = "cue_head.safetensors";
+
+/// The cue head's metadata key for the [`tensor_digest`] of its backbone.
+pub const CUE_HEAD_BACKBONE_KEY: &str = "backbone_digest";
+
+/// A trained cue head, frozen: each token's predicted cues, averaged over its patch.
+pub struct CueHead {
+    linear: Linear,
+    cues: Vec<Cue>,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    patch: usize,
+}
+
+/// A token is moving, for [`CueHead::clustering_values`], when most of its pixels are.
+const MOVING_MAJORITY: f32 = 0.5;
+
+impl CueHead {
+    /// The head in `dict` ([`CUE_HEAD_FILE`]) for `backbone` (whose digest its metadata must
+    /// name) of width `embed_dim` and patch size `patch`.
+    pub fn from_dict(dict: &StateDict, backbone: &StateDict, embed_dim: usize, patch: usize, device: &Device) -> Result<Self, EncoderError> {
+        let config = |m: String| EncoderError::Config(format!("cue head: {m}"));
+        let trained_on = dict.info.get(CUE_HEAD_BACKBONE_KEY).and_then(|v| v.as_str()).ok_or_else(|| config(format!("no {CUE_HEAD_BACKBONE_KEY:?} metadata (the backbone it was trained with)")))?;
+        let digest = tensor_digest(backbone);
+        if trained_on != digest {
+            return Err(config(format!("trained with another backbone (digest {trained_on:?}) than this one ({digest:?})")));
+        }
+        let meta = |key: &str| dict.info.get(key).cloned().ok_or_else(|| config(format!("no {key:?} metadata")));
+        let cues: Vec<Cue> = serde_json::from_value(meta("cues")?).map_err(|e| config(format!("metadata \"cues\": {e}")))?;
+        let mean: Vec<f32> = serde_json::from_value(meta("cue_mean")?).map_err(|e| config(format!("metadata \"cue_mean\": {e}")))?;
+        let std: Vec<f32> = serde_json::from_value(meta("cue_std")?).map_err(|e| config(format!("metadata \"cue_std\": {e}")))?;
+        let channels: usize = cues.iter().map(|c| c.channels()).sum();
+        let out = dict.get("cue_head.bias").map(|t| t.shape.clone()).ok_or_else(|| config("no tensor cue_head.bias".into()))?;
+        if out != [channels * patch * patch] || mean.len() != channels || std.len() != channels {
+            return Err(config(format!("cue_head.bias has shape {out:?} and {} / {} channel statistics; cues {cues:?} at patch {patch} need {channels} x {patch}^2 and {channels}", mean.len(), std.len())));
+        }
+        let mut l = ParamLoader::from_dict(dict, device);
+        let linear = l.linear("cue_head", embed_dim, channels * patch * patch, true);
+        l.finish().map_err(|error| EncoderError::Load { path: PathBuf::from("cue head weights"), error })?;
+        Ok(CueHead { linear, cues, mean, std, patch })
+    }
+
+    fn channels(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// The first channel of `cue` among the head's outputs, if it predicts it.
+    fn offset(&self, cue: Cue) -> Option<usize> {
+        let at = self.cues.iter().position(|&c| c == cue)?;
+        Some(self.cues[..at].iter().map(|c| c.channels()).sum())
+    }
+
+    /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),
+    /// (B, N, V) for tokens (B, N, D). A head that predicts [`Cue::Moving`] and
+    /// [`Cue::MovingChromaticity`] gives the mean chromaticity of a token's moving pixels where
+    /// most of them move, and 0 elsewhere (3 values): an object's colour whether the token
+    /// covers it wholly or at an edge, the static stage one value. Otherwise each token's
+    /// standardised cues ([`Self::token_cues`]).
+    pub fn clustering_values(&self, tokens: Tensor<3>) -> Tensor<3> {
+        let cues = self.token_cues(tokens);
+        let (Some(m), Some(mc)) = (self.offset(Cue::Moving), self.offset(Cue::MovingChromaticity)) else { return cues };
+        let [b, n, _] = cues.dims();
+        let raw = |from: usize, len: usize| {
+            let device = cues.device();
+            let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v[from..from + len].to_vec(), [1, 1, len]), &device);
+            cues.clone().narrow(2, from, len) * row(&self.std) + row(&self.mean)
+        };
+        let moving = raw(m, 1);
+        let majority = moving.clone().greater_equal_elem(MOVING_MAJORITY).float();
+        (raw(mc, 3) / moving.clamp_min(MOVING_MAJORITY) * majority).reshape([b, n, 3])
+    }
+
+    /// Tokens (B, N, D), pre-norm as the head was trained on -> each token's cues, the mean of
+    /// its patch's predicted pixels per channel (standardised units): (B, N, C), no gradient.
+    pub fn token_cues(&self, tokens: Tensor<3>) -> Tensor<3> {
+        let [b, n, _] = tokens.dims();
+        let pixels = self.patch * self.patch;
+        let c = self.channels();
+        linear(&self.linear, tokens.detach()).reshape([b, n, c, pixels]).mean_dim(3).reshape([b, n, c]).detach()
+    }
 }

@@ -94,6 +94,10 @@ pub enum ClusterValues {
     #[default]
     Chromaticity,
     BackboneFeatures,
+    /// The cues a backbone from `asolv train-backbone` predicts for each token from its frozen
+    /// features (its cue head, [`backbone::CueHead`]): what it was taught tells objects apart,
+    /// without the rest of the features (position, shading).
+    BackboneCues,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -263,8 +267,8 @@ impl TrainConfig {
             Some(format!("the decoder's background layer paints the videos' median frame, so it needs the pixel_patches target, not {:?}", self.target))
         } else if !(self.cluster_weight >= 0.0) {
             Some(format!("clustering weight {} must be at least 0", self.cluster_weight))
-        } else if self.cluster_on == ClusterValues::BackboneFeatures && self.target != Target::BackboneFeatures {
-            Some(format!("clustering on the backbone's features needs it frozen (target backbone_features), not {:?}", self.target))
+        } else if matches!(self.cluster_on, ClusterValues::BackboneFeatures | ClusterValues::BackboneCues) && self.target != Target::BackboneFeatures {
+            Some(format!("clustering on the backbone's {:?} needs it frozen (target backbone_features), not {:?}", self.cluster_on, self.target))
         } else if !(self.motion_mask_weight >= 0.0) || (self.motion_mask_weight > 0.0 && !s.background_layer) {
             Some(format!("motion-mask weight {} must be at least 0, and above 0 only with the decoder's background layer", self.motion_mask_weight))
         } else if s.slot_dim % 8 != 0 {
@@ -282,6 +286,8 @@ impl TrainConfig {
 pub struct ModelInit {
     pub backbone: Option<StateDict>,
     pub slots: Option<StateDict>,
+    /// The backbone's cue head ([`backbone::CUE_HEAD_FILE`]), for clustering on its cues.
+    pub cue_head: Option<StateDict>,
 }
 
 /// The trained parts: backbone and SOLV's slot model.
@@ -297,6 +303,8 @@ pub struct Built {
     device: Device,
     backbone_records: Vec<ParamRecord>,
     slot_records: Vec<ParamRecord>,
+    /// Frozen, not saved: what the clustering groups by with [`ClusterValues::BackboneCues`].
+    cue_head: Option<backbone::CueHead>,
 }
 
 impl Built {
@@ -311,6 +319,13 @@ impl Built {
         let backbone = DinoV2::load(&mut l, &config.backbone);
         let backbone_records = l.records().to_vec();
         l.finish().map_err(|e| load_err("backbone weights", e))?;
+        let cue_head = match (config.cluster_on, &init.cue_head, &init.backbone) {
+            (ClusterValues::BackboneCues, Some(head), Some(backbone)) => Some(backbone::CueHead::from_dict(head, backbone, config.backbone.embed_dim, config.backbone.patch_size, device)?),
+            (ClusterValues::BackboneCues, _, _) => {
+                return Err(EncoderError::Config("clustering on the backbone's cues needs a pretrained backbone and its cue head (asolv train-backbone writes both)".into()));
+            }
+            _ => None,
+        };
         let slots = init.slots.as_ref().map(|d| d.clone().strip_prefix("module."));
         let mut l = match &slots {
             Some(d) => ParamLoader::from_dict(d, device),
@@ -327,7 +342,7 @@ impl Built {
             Target::BackboneFeatures => backbone.no_grad(),
             Target::PixelPatches | Target::PixelPatchesAndDepth | Target::ForegroundPatches => backbone,
         };
-        Ok(Built { model: SlotModel { backbone, solv }, device: device.clone(), backbone_records, slot_records })
+        Ok(Built { model: SlotModel { backbone, solv }, device: device.clone(), backbone_records, slot_records, cue_head })
     }
 
     /// The backbone under DINOv2's names and the slot model under SOLV's.
@@ -375,6 +390,7 @@ impl Built {
             _ if config.cluster_weight == 0.0 => None,
             ClusterValues::Chromaticity => Some(chromaticity_patches(middle.clone(), config.backbone.patch_size)),
             ClusterValues::BackboneFeatures => features.clone().map(standardised_tokens),
+            ClusterValues::BackboneCues => features.clone().zip(self.cue_head.as_ref()).map(|(f, head)| head.clustering_values(f)),
         };
         let target = match config.target {
             Target::BackboneFeatures => features.expect("computed for this target"),
@@ -634,7 +650,7 @@ pub fn train_slots(
         }
         if found.steps_done > 0 {
             let (all, opt) = load_checkpoint(&ckpt, found.steps_done)?;
-            let resumed = ModelInit { backbone: Some(all.sub("backbone.")), slots: Some(all.sub("slots.")) };
+            let resumed = ModelInit { backbone: Some(all.sub("backbone.")), slots: Some(all.sub("slots.")), cue_head: init.cue_head.clone() };
             built = Built::new(config, &resumed, &ad)?;
             optim = optim.load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
         }

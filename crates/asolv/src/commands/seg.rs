@@ -9,7 +9,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::{block_labels_per_pixel, kmeans, kmeans_labels, overlay};
+use asolv_encoders::training::backbone::{CUE_HEAD_FILE, CueHead};
 use asolv_encoders::{AsolvEncoder, Encoder};
+use asolv_formats::StateDict;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
 use asolv_eval::seg::{fg_ari, matched_ious, mean_iou};
@@ -54,6 +56,11 @@ pub struct EvalSegArgs {
     /// colours (what the backbone's features separate, before any slot model).
     #[arg(long, requires = "kmeans")]
     pub kmeans_features: bool,
+    /// With --kmeans-features, cluster the cues that an `asolv train-backbone` backbone
+    /// predicts for each token (its cue_head.safetensors, beside --backbone-weights) instead of
+    /// its raw features.
+    #[arg(long, requires = "kmeans_features")]
+    pub kmeans_cues: bool,
     /// The objects scored, comma-separated (robot, cup, container, spheres); the others count
     /// as background (e.g. leave out the spheres, a few pixels inside the cup).
     #[arg(long, value_delimiter = ',', default_value = "robot,cup,container,spheres")]
@@ -105,14 +112,18 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
 enum Segmenter {
     Slots(Box<AsolvEncoder>),
     KMeans { k: usize, grid: (usize, usize) },
-    FeatureKMeans { k: usize, encoder: Box<AsolvEncoder> },
+    FeatureKMeans { k: usize, encoder: Box<AsolvEncoder>, cue_head: Option<CueHead> },
 }
 
 impl Segmenter {
     fn of(args: &EvalSegArgs) -> Result<Self> {
         Ok(match args.kmeans {
             Some(k) if !(1..=255).contains(&k) => anyhow::bail!("--kmeans {k}: 1 to 255 clusters"),
-            Some(k) if args.kmeans_features => Segmenter::FeatureKMeans { k, encoder: Box::new(args.encoder.build(&Device::flex())?) },
+            Some(k) if args.kmeans_features => {
+                let encoder = Box::new(args.encoder.build(&Device::flex())?);
+                let cue_head = args.kmeans_cues.then(|| cue_head_of(args, &encoder)).transpose()?;
+                Segmenter::FeatureKMeans { k, encoder, cue_head }
+            }
             Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
             None => Segmenter::Slots(Box::new(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels))),
         })
@@ -122,8 +133,12 @@ impl Segmenter {
     fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize)> {
         match self {
             Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k)),
-            Segmenter::FeatureKMeans { k, encoder } => {
+            Segmenter::FeatureKMeans { k, encoder, cue_head } => {
                 let features = encoder.backbone_features(std::slice::from_ref(frame))?;
+                let features = match cue_head {
+                    Some(head) => head.clustering_values(features),
+                    None => features,
+                };
                 let d = features.dims()[2];
                 let values: Vec<f32> = features.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
                 let tokens: Vec<Vec<f32>> = values.chunks(d).map(<[f32]>::to_vec).collect();
@@ -139,6 +154,15 @@ impl Segmenter {
             }
         }
     }
+}
+
+/// The cue head beside --backbone-weights, checked against that backbone.
+fn cue_head_of(args: &EvalSegArgs, encoder: &AsolvEncoder) -> Result<CueHead> {
+    let backbone = args.encoder.backbone_weights.as_ref().context("--kmeans-cues reads the cue head of a backbone from `asolv train-backbone`: pass --backbone-weights")?;
+    let path = backbone.with_file_name(CUE_HEAD_FILE);
+    let head = StateDict::load(&path).with_context(|| format!("--kmeans-cues reads the backbone's cue head {}", path.display()))?;
+    let config = &encoder.config().backbone;
+    Ok(CueHead::from_dict(&head, &StateDict::load(backbone)?, config.embed_dim, config.patch_size, &Device::flex())?)
 }
 
 /// The objects named, in [`SceneObject::ALL`]'s order; an unknown name is an error that lists
@@ -194,9 +218,10 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         Segmenter::KMeans { k, grid: (rows, cols) } => {
             (format!("kmeans-chromaticity (K = {k}, {rows}x{cols} blocks, not learned)"), serde_json::Value::Null, None, None)
         }
-        Segmenter::FeatureKMeans { k, encoder } => {
+        Segmenter::FeatureKMeans { k, encoder, cue_head } => {
             let (rows, cols) = encoder.config().slots.grid;
-            (format!("kmeans-backbone-features (K = {k}, {rows}x{cols} tokens, not learned)"), encoder.identity()["weights"].clone(), None, None)
+            let what = if cue_head.is_some() { "cues" } else { "features" };
+            (format!("kmeans-backbone-{what} (K = {k}, {rows}x{cols} tokens, not learned)"), encoder.identity()["weights"].clone(), None, None)
         }
         Segmenter::Slots(e) => (e.name(), e.identity()["weights"].clone(), Some(e.config().slots.segmentation), Some(e.config().slots.pixels)),
     };

@@ -15,7 +15,7 @@ use asolv_encoders::training::videos::median_frame;
 use asolv_eval::plot::line_plot;
 use super::train_slots::{smoothed, write_report};
 use asolv_sim::expert::{Expert, ExpertConfig};
-use asolv_sim::motion::Surface;
+use asolv_sim::motion::{BodyPoses, Surface, moving_bodies};
 use asolv_sim::{PourEnv, Renderer, Scene};
 use clap::Args;
 use image::RgbImage;
@@ -46,7 +46,7 @@ pub struct TrainBackboneArgs {
     #[arg(long, default_value = "asolv")]
     pub scene: String,
     /// The cues to predict, comma-separated: chromaticity, flow, travel, depth, foreground,
-    /// foreground_chromaticity.
+    /// foreground_chromaticity, moving, moving_chromaticity.
     #[arg(long, value_delimiter = ',', default_value = "chromaticity,flow,travel")]
     pub cues: Vec<String>,
     /// Transformer blocks (default 2).
@@ -80,13 +80,25 @@ const CUE_DOWNSCALE: usize = 2;
 /// Travel is given as ln(1 + d / 1 cm): static points 0, a point that moves 1 m about 4.6.
 const TRAVEL_SCALE_M: f32 = 0.01;
 
+/// A body moves when its position changes by more than 1 mm (or a rotation entry by 1e-3)
+/// somewhere in the videos: above contact jitter, below any motion of the task.
+const MOVING_TOLERANCE: f64 = 1e-3;
+
+/// Where a frame's moving mask goes once every video has been seen: the frame's body map at
+/// the cue size (`u16::MAX` for the sky) and the offsets in its maps waiting for the mask.
+struct PendingMask {
+    frame: usize,
+    bodies: Vec<u16>,
+    offsets: Vec<usize>,
+}
+
 pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     let started = Instant::now();
     let mut config = BackboneTrainConfig::sim_default();
     config.cues = args
         .cues
         .iter()
-        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground or foreground_chromaticity")))
+        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground, foreground_chromaticity, moving or moving_chromaticity")))
         .collect::<Result<_>>()?;
     config.backbone.depth = args.depth.unwrap_or(config.backbone.depth);
     config.positions = !args.no_positions;
@@ -141,7 +153,9 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut camera = Renderer::task_camera(&env)?;
     let mut rays = Renderer::new(&env, asolv_sim::render::CAMERA, cue_size.1, cue_size.0)?;
-    let needs_motion = config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
+    let needs_moving = config.cues.iter().any(|c| matches!(c, Cue::Moving | Cue::MovingChromaticity));
+    let needs_motion = needs_moving || config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
+    let (mut tracks, mut pending) = (Vec::<BodyPoses>::new(), Vec::<PendingMask>::new());
     let needs_depth = config.cues.contains(&Cue::Depth);
     let mut out = CueFrames { images: vec![], maps: vec![], background: None, label: String::new() };
     let bar = ProgressBar::new(args.sim_episodes as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
@@ -172,9 +186,14 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
         let frames_here = out.images.len() - first_frame;
         for t in 0..frames_here {
             let mut maps = Vec::new();
+            let mut offsets = Vec::new();
             for &cue in &config.cues {
                 match cue {
                     Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity => {}
+                    Cue::Moving | Cue::MovingChromaticity => {
+                        offsets.push(maps.len());
+                        maps.extend(std::iter::repeat_n(0.0, h * w));
+                    }
                     Cue::Depth => maps.extend(standardised(&depths[t])),
                     Cue::Flow => {
                         let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
@@ -191,11 +210,25 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                     }
                 }
             }
+            if needs_moving {
+                let bodies = surfaces[t].points.iter().map(|p| p.map_or(u16::MAX, |p| p.body as u16)).collect();
+                pending.push(PendingMask { frame: out.maps.len(), bodies, offsets });
+                tracks.push(surfaces[t].poses.clone());
+            }
             out.maps.push(maps);
         }
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // Which bodies move is known only once every video is seen.
+    let moving = moving_bodies(&tracks, MOVING_TOLERANCE);
+    for p in pending {
+        let plane: Vec<f32> = p.bodies.iter().map(|&b| f32::from(u8::from(moving.get(b as usize).copied().unwrap_or(false)))).collect();
+        let mask = resize_plane(&plane, cue_size, (h, w));
+        for at in p.offsets {
+            out.maps[p.frame][at..at + h * w].copy_from_slice(&mask);
+        }
+    }
     // The camera is fixed: the median of 500 frames is the empty scene.
     if config.cues.iter().any(|c| matches!(c, Cue::Foreground | Cue::ForegroundChromaticity)) {
         out.background = median_frame(std::slice::from_ref(&out.images), 500);

@@ -12,7 +12,8 @@ use asolv_encoders::preprocess::resize_plane;
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::training::backbone::Supervision;
-use asolv_encoders::training::{ModelInit, Target, TrainConfig, train_slots};
+use asolv_encoders::training::backbone::CUE_HEAD_FILE;
+use asolv_encoders::training::{ClusterValues, ModelInit, Target, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
 use asolv_formats::StateDict;
 use asolv_sim::expert::{Expert, ExpertConfig};
@@ -82,10 +83,15 @@ pub struct TrainSlotsArgs {
     /// trained model then segments by that assignment (see docs/training.md).
     #[arg(long)]
     pub cluster_weight: Option<f64>,
-    /// What the clustering loss clusters: chromaticity (the pixels' colour) or
-    /// backbone_features (a frozen pretrained backbone's tokens).
+    /// What the clustering loss clusters: chromaticity (the pixels' colour), backbone_features
+    /// (a frozen pretrained backbone's tokens) or backbone_cues (the cues an `asolv
+    /// train-backbone` backbone predicts, by its cue head).
     #[arg(long)]
     pub cluster_on: Option<String>,
+    /// The cue head for --cluster-on backbone_cues [default: cue_head.safetensors beside
+    /// --backbone-weights].
+    #[arg(long)]
+    pub cue_head: Option<PathBuf>,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
@@ -157,7 +163,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.motion_mask_weight = args.motion_mask_weight.unwrap_or(config.motion_mask_weight);
     config.set_cluster_weight(args.cluster_weight.unwrap_or(config.cluster_weight));
     if let Some(on) = &args.cluster_on {
-        config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity or backbone_features"))?;
+        config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity, backbone_features or backbone_cues"))?;
     }
 
     let mut init = ModelInit::default();
@@ -165,6 +171,10 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         let dict = from_hf_names(StateDict::load(path)?);
         if args.preset == "sim-default" {
             use_pretrained_backbone(&mut config, &dict, args.target.is_none()).with_context(|| format!("backbone {}", path.display()))?;
+        }
+        if config.cluster_on == ClusterValues::BackboneCues {
+            let head = args.cue_head.clone().unwrap_or_else(|| path.with_file_name(CUE_HEAD_FILE));
+            init.cue_head = Some(StateDict::load(&head).with_context(|| format!("--cluster-on backbone_cues reads the backbone's cue head {}", head.display()))?);
         }
         init.backbone = Some(dict);
     } else if args.preset == "solv" {
