@@ -50,6 +50,12 @@ pub fn mean_iou(ious: &[(u32, f64)]) -> Option<f64> {
 /// with its IoU with the predicted segment it is matched to, each predicted segment matched to
 /// at most one so that the total IoU is largest; a segment left without a match scores 0.
 pub fn matched_ious(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> bool) -> Vec<(u32, f64)> {
+    matched_segments(truth, pred, is_background).into_iter().map(|(g, _, iou)| (g, iou)).collect()
+}
+
+/// [`matched_ious`] with the predicted segment each ground-truth segment is matched to (None
+/// when it is left without one): (truth id, predicted id, IoU).
+pub fn matched_segments(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> bool) -> Vec<(u32, Option<u32>, f64)> {
     let mut gt_ids: Vec<u32> = truth.iter().copied().filter(|&t| !is_background(t)).collect();
     gt_ids.sort_unstable();
     gt_ids.dedup();
@@ -79,7 +85,7 @@ pub fn matched_ious(truth: &[u32], pred: &[u32], is_background: impl Fn(u32) -> 
         })
         .collect();
     let assignment = hungarian_max(&iou, ng, np);
-    gt_ids.iter().zip(&assignment).enumerate().map(|(i, (&g, j))| (g, j.map_or(0.0, |j| iou[i * np + j]))).collect()
+    gt_ids.iter().zip(&assignment).enumerate().map(|(i, (&g, j))| (g, j.map(|j| pred_ids[j]), j.map_or(0.0, |j| iou[i * np + j]))).collect()
 }
 
 /// Maximum-weight assignment of rows to columns (each used at most once) for a row-major
@@ -189,6 +195,9 @@ mod tests {
         assert_eq!(matched_ious(&with_background, &[5, 6, 5, 5, 6, 6], |t| t == 0), vec![(1, 2.0 / 3.0), (2, 2.0 / 3.0)]);
         assert!(matched_ious(&[0, 0], &[1, 2], |t| t == 0).is_empty());
         assert_eq!(mean_iou(&[]), None);
+        // The segments matched: 1 to A (0), 2 to B (1); an object left over has none.
+        assert_eq!(matched_segments(&truth, &pred, |_| false), vec![(1, Some(0), 2.0 / 3.0), (2, Some(1), 0.5)]);
+        assert_eq!(matched_segments(&[1, 1, 2, 2], &[7, 7, 7, 7], |_| false).iter().filter(|m| m.1.is_none()).count(), 1);
     }
 
     #[test]

@@ -479,6 +479,12 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
             assert!((0.0..=1.0).contains(&iou), "{name} {iou}");
         }
     }
+    // Each matched slot's "where" centroid against its object's, within the 10x10 grid.
+    for (name, s) in objects {
+        let placed = &s["where_error"];
+        assert!(placed.is_null() || (0.0..=10.0 * 2f64.sqrt()).contains(&placed.as_f64().unwrap()), "{name} {placed}");
+    }
+    assert!(v["per_frame"][0]["where_error"].as_object().unwrap().keys().all(|k| objects.contains_key(k)));
     for f in v["per_frame"].as_array().unwrap() {
         let ious: Vec<f64> = f["per_object"].as_object().unwrap().values().map(|x| x.as_f64().unwrap()).collect();
         let mean = ious.iter().sum::<f64>() / ious.len() as f64;
@@ -494,6 +500,7 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["encoder"], "kmeans-chromaticity (K = 4, 96x128 blocks, not learned)");
     assert!(v["weights"].is_null() && v["segmentation"].is_null() && v["pixels"].is_null(), "no encoder, no masks");
+    assert!(v["per_object"]["robot"]["where_error"].is_null(), "no \"where\" without an encoder");
     // Colour alone finds the cup and the container (the probe's figure at 96x128: 0.71 and 0.70).
     assert!(v["per_object"]["container"]["iou"].as_f64().unwrap() > 0.3, "{}", v["per_object"]);
     // Objects left out count as background: FG-ARI and mIoU then score the others alone.

@@ -10,11 +10,12 @@ use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::{block_labels_per_pixel, kmeans, kmeans_labels, overlay};
 use asolv_encoders::training::backbone::{CUE_HEAD_FILE, CueHead};
+use asolv_encoders::encoder::AsolvConfig;
 use asolv_encoders::{AsolvEncoder, Encoder};
 use asolv_formats::StateDict;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
-use asolv_eval::seg::{fg_ari, matched_ious, mean_iou};
+use asolv_eval::seg::{fg_ari, matched_segments, mean_iou};
 use asolv_sim::expert::Expert;
 use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 use clap::Args;
@@ -77,6 +78,10 @@ struct FrameScore {
     miou: Option<f64>,
     /// The objects in view, each with its matched slot's IoU.
     per_object: BTreeMap<&'static str, f64>,
+    /// The objects matched to a slot, each with how far (in cells of the 10x10 grid) the
+    /// centroid of that slot's "where" vector is from the centroid of the object's pixels
+    /// (empty for the k-means references, which have no "where").
+    where_error: BTreeMap<&'static str, f64>,
 }
 
 /// An object's IoU with its matched slot, averaged over the frames it is in view in.
@@ -84,6 +89,8 @@ struct FrameScore {
 struct ObjectScore {
     iou: Option<f64>,
     frames: usize,
+    /// Mean over the frames it is matched in of its slot's "where" error, in grid cells.
+    where_error: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -129,10 +136,11 @@ impl Segmenter {
         })
     }
 
-    /// Each pixel's segment, and the number of segments.
-    fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize)> {
+    /// Each pixel's segment, the number of segments and, for the encoder, its "where" grid's
+    /// side with each slot's centroid on it ([`where_centroids`]).
+    fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize, Option<(usize, Vec<[f64; 2]>)>)> {
         match self {
-            Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k)),
+            Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k, None)),
             Segmenter::FeatureKMeans { k, encoder, cue_head } => {
                 let features = encoder.backbone_features(std::slice::from_ref(frame))?;
                 let features = match cue_head {
@@ -144,16 +152,46 @@ impl Segmenter {
                 let tokens: Vec<Vec<f32>> = values.chunks(d).map(<[f32]>::to_vec).collect();
                 let grid = encoder.config().slots.grid;
                 let size = (frame.height() as usize, frame.width() as usize);
-                Ok((block_labels_per_pixel(&kmeans(&tokens, *k, seed), grid, size), *k))
+                Ok((block_labels_per_pixel(&kmeans(&tokens, *k, seed), grid, size), *k, None))
             }
             Segmenter::Slots(encoder) => {
                 let config = encoder.config();
-                let (_, segments) = encoder.segment(std::slice::from_ref(frame))?;
+                let (out, segments) = encoder.segment(std::slice::from_ref(frame))?;
                 let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                Ok((config.pixel_labels(&masks, frame), config.head.k))
+                let representation: Vec<f32> = out.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                Ok((config.pixel_labels(&masks, frame), config.head.k, where_centroids(&representation, config)))
             }
         }
     }
+}
+
+/// The "where" grid's side and each merged slot's centroid (row, column) on it, in cells, from
+/// one frame's representation; None for a what-only head.
+fn where_centroids(representation: &[f32], config: &AsolvConfig) -> Option<(usize, Vec<[f64; 2]>)> {
+    let head = &config.head;
+    let (d, g) = (config.slots.slot_dim, head.where_grid);
+    let centroids = (!head.what_only).then(|| {
+        representation
+            .chunks(d + g * g)
+            .map(|slot| {
+                let weights = &slot[d..];
+                let at = |axis: fn(usize, usize) -> usize| weights.iter().enumerate().map(|(i, &w)| w as f64 * (axis(i, g) as f64 + 0.5)).sum::<f64>();
+                [at(|i, g| i / g), at(|i, g| i % g)]
+            })
+            .collect()
+    });
+    centroids.map(|c| (g, c))
+}
+
+/// The centroid (row, column) of `object`'s pixels in a `size` frame, in cells of a g x g grid.
+fn object_centroid(truth: &[u32], object: u32, (h, w): (usize, usize), g: usize) -> Option<[f64; 2]> {
+    let (mut sum, mut n) = ([0.0f64; 2], 0usize);
+    for (i, _) in truth.iter().enumerate().filter(|&(_, &t)| t == object) {
+        sum[0] += ((i / w) as f64 + 0.5) * g as f64 / h as f64;
+        sum[1] += ((i % w) as f64 + 0.5) * g as f64 / w as f64;
+        n += 1;
+    }
+    (n > 0).then(|| sum.map(|s| s / n as f64))
 }
 
 /// The cue head beside --backbone-weights, checked against that backbone.
@@ -199,19 +237,32 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         }
         let frame = render(&mut renderer, &mut env)?;
         let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
-        let (labels, k) = segmenter.labels(&frame, seed)?;
+        let (labels, k, wheres) = segmenter.labels(&frame, seed)?;
         overlay(&frame, &labels, k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
-        let ious = matched_ious(&truth, &pred, background);
+        let matched = matched_segments(&truth, &pred, background);
+        let ious: Vec<(u32, f64)> = matched.iter().map(|&(id, _, iou)| (id, iou)).collect();
         let miou = mean_iou(&ious);
-        let per_object = ious.into_iter().map(|(id, iou)| (SceneObject::ALL[id as usize].name(), iou)).collect();
-        scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object });
+        let per_object = ious.iter().map(|&(id, iou)| (SceneObject::ALL[id as usize].name(), iou)).collect();
+        let size = (frame.height() as usize, frame.width() as usize);
+        let where_error = matched
+            .iter()
+            .filter_map(|&(id, slot, _)| {
+                let (grid, centroids) = wheres.as_ref()?;
+                let centroid = centroids.get(slot? as usize)?;
+                let truth_at = object_centroid(&truth, id, size, *grid)?;
+                Some((SceneObject::ALL[id as usize].name(), (centroid[0] - truth_at[0]).hypot(centroid[1] - truth_at[1])))
+            })
+            .collect();
+        scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object, where_error });
     }
     let per_object = scored
         .iter()
         .map(|o| {
             let seen: Vec<f64> = scores.iter().filter_map(|s| s.per_object.get(o.name()).copied()).collect();
-            (o.name(), ObjectScore { iou: (!seen.is_empty()).then(|| seen.iter().sum::<f64>() / seen.len() as f64), frames: seen.len() })
+            let placed: Vec<f64> = scores.iter().filter_map(|s| s.where_error.get(o.name()).copied()).collect();
+            let where_error = (!placed.is_empty()).then(|| placed.iter().sum::<f64>() / placed.len() as f64);
+            (o.name(), ObjectScore { iou: (!seen.is_empty()).then(|| seen.iter().sum::<f64>() / seen.len() as f64), frames: seen.len(), where_error })
         })
         .collect();
     let (encoder, weights, segmentation, pixels) = match &segmenter {
@@ -244,7 +295,10 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         let objects: Vec<String> = report
             .per_object
             .iter()
-            .map(|(name, s)| format!("{name} {} ({} frames)", s.iou.map_or("-".to_string(), |iou| format!("{iou:.3}")), s.frames))
+            .map(|(name, s)| {
+                let placed = s.where_error.map_or(String::new(), |e| format!(", \"where\" {e:.2} cells off"));
+                format!("{name} {} ({} frames{placed})", s.iou.map_or("-".to_string(), |iou| format!("{iou:.3}")), s.frames)
+            })
             .collect();
         outln!(
             "{} (weights {}): FG-ARI {:.3}, mIoU {:.3} over {} held-out frames; IoU {}; overlays in {}",
