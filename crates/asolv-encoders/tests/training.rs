@@ -118,7 +118,16 @@ fn the_slot_models_gradients_on_a_frozen_backbone_with_feature_clustering_match_
 
 #[test]
 fn the_slot_models_gradients_with_clustering_on_the_backbones_predicted_cues_match_finite_differences() {
-    let config = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneCues, ..tiny(Target::BackboneFeatures) };
+    // With the slot-value loss too, which reads the same values, on centred slot starts (as it
+    // is trained): through a learned start's spread near 0 (S_s ~ N(0, 0.02)) the slots curve too
+    // sharply for finite differences.
+    let config = TrainConfig {
+        cluster_weight: 0.5,
+        cluster_on: ClusterValues::BackboneCues,
+        slot_value_weight: 0.5,
+        learned_slot_starts: false,
+        ..tiny(Target::BackboneFeatures)
+    };
     let (init, _) = with_cue_head(&config);
     check_gradients(config, init, 60, 10);
 }
@@ -177,6 +186,10 @@ fn check_gradients(config: TrainConfig, init: ModelInit, min_checked: usize, min
         // SOLV reads the last block's tokens before the final norm.
         if is_backbone && matches!(r.name.as_str(), "norm.weight" | "norm.bias") {
             assert!(g.is_none() || g.as_ref().unwrap().iter().all(|&x| x == 0.0), "{} should not affect the loss", r.name);
+            continue;
+        }
+        // Centred starts overwrite the starts' positions and spreads on loading: not trained.
+        if !config.learned_slot_starts && matches!(r.name.as_str(), "s_bind.S_s" | "s_bind.S_p") {
             continue;
         }
         let g = g.unwrap_or_else(|| panic!("{} got no gradient", r.name));

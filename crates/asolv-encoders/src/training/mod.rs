@@ -151,6 +151,14 @@ pub struct TrainConfig {
     /// carry more than colour (e.g. motion).
     #[serde(default)]
     pub cluster_on: ClusterValues,
+    /// Weight of the slot-value loss (0: none; needs the clustering loss's values): each
+    /// middle-frame slot of the spatial binder carries in its first V channels the clustering
+    /// values of the tokens it is assigned ([`slot_value_loss`]). Without it the
+    /// slots of a frame take two vectors, one for the background and one for whatever moves, and
+    /// the binder tells objects apart by position alone, so the merger, which compares the
+    /// vectors, cannot.
+    #[serde(default)]
+    pub slot_value_weight: f64,
     pub seed: u64,
     pub checkpoint_every: usize,
     /// What supervised a pretrained backbone (from its file's metadata); None when the backbone
@@ -180,6 +188,7 @@ impl TrainConfig {
             motion_mask_weight: 0.0,
             cluster_weight: 0.0,
             cluster_on: ClusterValues::Chromaticity,
+            slot_value_weight: 0.0,
             seed: 0,
             checkpoint_every: 500,
             backbone_supervision: None,
@@ -267,6 +276,8 @@ impl TrainConfig {
             Some(format!("the decoder's background layer paints the videos' median frame, so it needs the pixel_patches target, not {:?}", self.target))
         } else if !(self.cluster_weight >= 0.0) {
             Some(format!("clustering weight {} must be at least 0", self.cluster_weight))
+        } else if !(self.slot_value_weight >= 0.0) || (self.slot_value_weight > 0.0 && self.cluster_weight == 0.0) {
+            Some(format!("slot-value weight {} must be at least 0, and above 0 only with the clustering loss, whose values it reads", self.slot_value_weight))
         } else if matches!(self.cluster_on, ClusterValues::BackboneFeatures | ClusterValues::BackboneCues) && self.target != Target::BackboneFeatures {
             Some(format!("clustering on the backbone's {:?} needs it frozen (target backbone_features), not {:?}", self.cluster_on, self.target))
         } else if !(self.motion_mask_weight >= 0.0) || (self.motion_mask_weight > 0.0 && !s.background_layer) {
@@ -418,6 +429,11 @@ impl Built {
         if let Some(values) = cluster_values {
             let d = values.dims()[2];
             let kept = values.gather(1, kept_mid.unsqueeze_dim::<3>(2).expand([b, n_keep, d]));
+            if config.slot_value_weight > 0.0 {
+                let s = config.slots.num_slots;
+                let slots_mid = out.spatial_slots.clone().reshape([b, f, s, config.slots.slot_dim]).narrow(1, f / 2, 1).reshape([b, s, config.slots.slot_dim]);
+                loss = loss + slot_value_loss(slots_mid, out.spatial_assign_mid.clone(), kept.clone()) * config.slot_value_weight;
+            }
             loss = loss + clustering_loss(out.spatial_assign_mid, kept) * config.cluster_weight;
         }
         if config.motion_mask_weight > 0.0 {
@@ -550,6 +566,24 @@ pub fn clustering_loss(assign: Tensor<3>, values: Tensor<3>) -> Tensor<1> {
     let centroids = assign.clone().matmul(values.clone()) / (assign.clone().sum_dim(2) + 1e-6); // (B, S, D)
     let estimate = assign.swap_dims(1, 2).matmul(centroids); // (B, N', D)
     (values - estimate).powi_scalar(2).mean()
+}
+
+/// The slot-value loss: slots (B, S, D) whose first V channels should hold the values (B, N',
+/// V) of the tokens assigned to them (B, S, N', summing to 1 over slots): each token's squared
+/// error from its slots' channels, weighted by its assignment, per channel. A slot's channels
+/// are best at its tokens' mean, and a token is cheapest in the slot whose channels hold its
+/// values, so slots carry what they cover and tokens go to the slot that carries theirs. (The
+/// sum is expanded so that no slot's mean, undefined for an empty slot, is divided out.)
+pub fn slot_value_loss(slots: Tensor<3>, assign: Tensor<3>, values: Tensor<3>) -> Tensor<1> {
+    let [b, _, n] = assign.dims();
+    let v = values.dims()[2];
+    let carried = slots.narrow(2, 0, v); // (B, S, V)
+    let mass = assign.clone().sum_dim(2); // (B, S, 1)
+    let sums = assign.clone().matmul(values.clone()); // (B, S, V)
+    let squares = assign.matmul(values.powi_scalar(2).sum_dim(2)); // (B, S, 1)
+    // sum_t a_st |c_s - v_t|^2 = m_s |c_s|^2 - 2 c_s . (A V)_s + sum_t a_st |v_t|^2
+    let per_slot = carried.clone().powi_scalar(2).sum_dim(2) * mass - (carried * sums).sum_dim(2) * 2.0 + squares;
+    per_slot.sum() / (b * n * v) as f64
 }
 
 /// A pixel moves when one of its colour channels is this far from the background's, in 0..1
@@ -760,6 +794,23 @@ mod tests {
             assert!((got - want).abs() < 1e-5, "{out:?}");
         }
         assert!(out[4..].iter().all(|v| v.abs() < 1e-6), "a constant token becomes zeros: {out:?}");
+    }
+
+    #[test]
+    fn the_slot_value_loss_is_each_tokens_error_from_its_slots_channels_weighted_by_assignment() {
+        let d = Device::flex();
+        // Tokens' values 0, 2 (slot 0) and 4 (slot 1); V = 1, D = 2.
+        let values = tensor3(vec![0.0, 2.0, 4.0], [1, 3, 1]);
+        let assign = tensor3(vec![1.0, 1.0, 0.0, 0.0, 0.0, 1.0], [1, 2, 3]);
+        let slots = Tensor::<3>::from_data(TensorData::new(vec![1.5f32, 9.0, 3.0, -9.0], [1, 2, 2]), &d);
+        // Slot 0 carries 1.5 for tokens 0 and 2: 1.5^2 + 0.5^2; slot 1 carries 3 for token 4:
+        // 1; over 3 tokens and 1 channel. The second channel is free.
+        let loss: f32 = slot_value_loss(slots.clone(), assign.clone(), values.clone()).into_scalar();
+        assert!((loss - (2.25 + 0.25 + 1.0) / 3.0).abs() < 1e-5, "{loss}");
+        // Token 2 half in each slot: half its error from each.
+        let half = tensor3(vec![1.0, 1.0, 0.5, 0.0, 0.0, 0.5], [1, 2, 3]);
+        let loss: f32 = slot_value_loss(slots, half, values).into_scalar();
+        assert!((loss - (2.25 + 0.25 + 0.5 * 6.25 + 0.5 * 1.0) / 3.0).abs() < 1e-5, "{loss}");
     }
 
     #[test]

@@ -88,6 +88,10 @@ pub struct TrainSlotsArgs {
     /// train-backbone` backbone predicts, by its cue head).
     #[arg(long)]
     pub cluster_on: Option<String>,
+    /// Weight of the slot-value loss: each slot's first channels carry the mean clustering
+    /// value of its tokens (needs --cluster-weight above 0; see docs/training.md).
+    #[arg(long)]
+    pub slot_value_weight: Option<f64>,
     /// The cue head for --cluster-on backbone_cues [default: cue_head.safetensors beside
     /// --backbone-weights].
     #[arg(long)]
@@ -162,6 +166,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
     config.motion_mask_weight = args.motion_mask_weight.unwrap_or(config.motion_mask_weight);
     config.set_cluster_weight(args.cluster_weight.unwrap_or(config.cluster_weight));
+    config.slot_value_weight = args.slot_value_weight.unwrap_or(config.slot_value_weight);
     if let Some(on) = &args.cluster_on {
         config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity, backbone_features or backbone_cues"))?;
     }
