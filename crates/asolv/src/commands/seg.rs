@@ -119,7 +119,7 @@ fn mean(xs: impl Iterator<Item = Option<f64>>) -> f64 {
 enum Segmenter {
     Slots(Box<AsolvEncoder>),
     KMeans { k: usize, grid: (usize, usize) },
-    FeatureKMeans { k: usize, encoder: Box<AsolvEncoder>, cue_head: Option<CueHead> },
+    FeatureKMeans { k: usize, encoder: Box<AsolvEncoder>, cue_head: Option<Box<CueHead>> },
 }
 
 impl Segmenter {
@@ -128,7 +128,7 @@ impl Segmenter {
             Some(k) if !(1..=255).contains(&k) => anyhow::bail!("--kmeans {k}: 1 to 255 clusters"),
             Some(k) if args.kmeans_features => {
                 let encoder = Box::new(args.encoder.build(&Device::flex())?);
-                let cue_head = args.kmeans_cues.then(|| cue_head_of(args, &encoder)).transpose()?;
+                let cue_head = args.kmeans_cues.then(|| cue_head_of(args, &encoder).map(Box::new)).transpose()?;
                 Segmenter::FeatureKMeans { k, encoder, cue_head }
             }
             Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
@@ -138,7 +138,7 @@ impl Segmenter {
 
     /// Each pixel's segment, the number of segments and, for the encoder, its "where" grid's
     /// side with each slot's centroid on it ([`where_centroids`]).
-    fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize, Option<(usize, Vec<[f64; 2]>)>)> {
+    fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize, Option<WhereCentroids>)> {
         match self {
             Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k, None)),
             Segmenter::FeatureKMeans { k, encoder, cue_head } => {
@@ -165,9 +165,11 @@ impl Segmenter {
     }
 }
 
-/// The "where" grid's side and each merged slot's centroid (row, column) on it, in cells, from
-/// one frame's representation; None for a what-only head.
-fn where_centroids(representation: &[f32], config: &AsolvConfig) -> Option<(usize, Vec<[f64; 2]>)> {
+/// A "where" grid's side and each merged slot's centroid (row, column) on it, in cells.
+type WhereCentroids = (usize, Vec<[f64; 2]>);
+
+/// [`WhereCentroids`] from one frame's representation; None for a what-only head.
+fn where_centroids(representation: &[f32], config: &AsolvConfig) -> Option<WhereCentroids> {
     let head = &config.head;
     let (d, g) = (config.slots.slot_dim, head.where_grid);
     let centroids = (!head.what_only).then(|| {
