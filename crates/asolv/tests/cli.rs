@@ -145,7 +145,8 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     let backbone = bb.join("backbone.safetensors");
     let o = asolv(&[
         "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "2",
-        "--batch-size", "2", "--cluster-weight", "1", "--cluster-on", "backbone_cues", "--out", slots.to_str().unwrap(), "--json",
+        "--batch-size", "2", "--cluster-weight", "1", "--cluster-on", "backbone_cues", "--slot-value-weight", "0.5", "--merge-distance", "0", "--out",
+        slots.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -154,6 +155,7 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     assert_eq!(config["slots"]["grid"], serde_json::json!([24, 32]), "the backbone's token grid at its 192x256 input");
     assert_eq!(config["backbone_supervision"]["cues"], cues);
     assert_eq!(config["cluster_on"], "backbone_cues", "clustered by the cues its head (beside the backbone) predicts");
+    assert_eq!((config["slot_value_weight"].as_f64(), config["merge_distance"].as_f64()), (Some(0.5), Some(0.0)));
     assert_eq!(config["backbone_supervision"]["labels"], false);
     // The slot file names its backbone: on the one it was trained on it segments, on another
     // it is refused.

@@ -127,7 +127,7 @@ pub struct TrainConfig {
     pub grad_clip: f32,
     /// Fraction of each frame's tokens kept before the ViT blocks (SOLV: 0.5).
     pub token_keep: f64,
-    /// The merger's cosine-distance cut (SOLV: 0.12).
+    /// The merger's cosine-distance cut in training (SOLV: 0.12; 0: no merging in training).
     pub merge_distance: f64,
     /// Weight of the motion-mask loss, with the decoder's background layer (0: none): the
     /// binary cross-entropy between each token's share of slots (1 less the background's
@@ -418,7 +418,7 @@ impl Built {
         };
         let tokens = self.model.backbone.tokens(images, Some(keep.clone()));
         let features = tokens.narrow(1, 1, n_keep);
-        let mode = MergeMode::Threshold { distance: config.merge_distance, skip: batch.skip.clone() };
+        let mode = if config.merge_distance > 0.0 { MergeMode::Threshold { distance: config.merge_distance, skip: batch.skip.clone() } } else { MergeMode::Off };
         let background = config.slots.background_layer.then(|| {
             let image = Tensor::<4>::from_data(TensorData::new(batch.background.clone(), [1, 3, h, w]), device);
             patchify(image, config.backbone.patch_size)

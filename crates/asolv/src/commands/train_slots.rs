@@ -108,6 +108,10 @@ pub struct TrainSlotsArgs {
     /// Slots of the spatial binder (sim-default: 8; at least the K = 4 the head merges to).
     #[arg(long)]
     pub slots: Option<usize>,
+    /// The merger's cosine-distance cut in training (SOLV: 0.12; 0: slots are never merged in
+    /// training, only by the head at K).
+    #[arg(long)]
+    pub merge_distance: Option<f64>,
     /// Global gradient-norm bound (SOLV: 1; ISA's pixel configurations: 0.05).
     #[arg(long)]
     pub grad_clip: Option<f32>,
@@ -161,6 +165,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.batch_size = args.batch_size.unwrap_or(config.batch_size);
     config.lr = args.lr.unwrap_or(config.lr);
     config.slots.num_slots = args.slots.unwrap_or(config.slots.num_slots);
+    config.merge_distance = args.merge_distance.unwrap_or(config.merge_distance);
     config.grad_clip = args.grad_clip.unwrap_or(config.grad_clip);
     config.warmup_fraction = args.warmup_fraction.unwrap_or(config.warmup_fraction);
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
