@@ -567,6 +567,6 @@ impl CueHead {
         let [b, n, _] = tokens.dims();
         let pixels = self.patch * self.patch;
         let c = self.channels();
-        linear(&self.linear, tokens.detach()).reshape([b, n, c, pixels]).mean_dim(3).reshape([b, n, c]).detach()
+        linear(&self.linear, tokens).reshape([b, n, c, pixels]).mean_dim(3).reshape([b, n, c]).detach()
     }
 }
