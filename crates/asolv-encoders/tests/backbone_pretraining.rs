@@ -6,7 +6,7 @@ use asolv_encoders::burn::module::Module;
 use asolv_encoders::burn::optim::GradientsParams;
 use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
 use asolv_encoders::dinov2::DinoV2Config;
-use asolv_encoders::training::backbone::{BackboneProgress, BackboneTrainConfig, CUE_HEAD_FILE, Cue, CueBuilt, CueFrames, CueHead, Supervision, cue_statistics, step_loss, train_backbone};
+use asolv_encoders::training::backbone::{AFFINITY_SCALE, BackboneProgress, BackboneTrainConfig, CUE_HEAD_FILE, Cue, CueBuilt, CueFrames, CueHead, Supervision, affinity_loss, cue_statistics, step_loss, train_backbone};
 use asolv_encoders::weights::transposed;
 use asolv_encoders::EncoderError;
 use asolv_formats::{HostData, StateDict};
@@ -25,6 +25,7 @@ fn tiny() -> BackboneTrainConfig {
         grad_clip: 1.0,
         seed: 9,
         checkpoint_every: 4,
+        affinity_weight: 0.0,
     }
 }
 
@@ -44,6 +45,14 @@ fn frames() -> CueFrames {
         maps.push(travel);
     }
     CueFrames { images, maps, background: Some(RgbImage::from_pixel(6, 4, Rgb([120, 120, 120]))), label: "square".into() }
+}
+
+/// [`frames`] with one mask per moving cue: the square's travel map serves as what moves.
+fn moving_frames() -> CueFrames {
+    let mut frames = frames();
+    frames.maps = frames.maps.iter().map(|m| [m.clone(), m.clone()].concat()).collect();
+    frames.background = None;
+    frames
 }
 
 fn progress_for(config: &BackboneTrainConfig, frames: &CueFrames) -> BackboneProgress {
@@ -117,10 +126,7 @@ fn foreground_cues_are_what_differs_from_the_background_and_its_colour() {
 #[test]
 fn moving_cues_are_the_simulators_mask_and_the_colour_under_it() {
     let config = BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], ..tiny() };
-    let mut frames = frames();
-    // One mask per moving cue: the square's travel map serves as what moves.
-    frames.maps = frames.maps.iter().map(|m| [m.clone(), m.clone()].concat()).collect();
-    frames.background = None;
+    let mut frames = moving_frames();
     let cues = frames.cues(&config, 0).unwrap();
     assert_eq!(cues.len(), 4 * 24, "the mask, then 3 chromaticity channels under it");
     let red = 3.0 * (200.0 / 255.0) / (280.0 / 255.0 + 0.01);
@@ -201,17 +207,60 @@ fn with_the_moving_cues_tokens_cluster_by_the_colour_of_what_moves_in_them() {
 
 #[test]
 fn every_gradient_matches_finite_differences() {
-    let config = tiny();
-    let frames = frames();
-    let progress = progress_for(&config, &frames);
+    check_gradients(&tiny(), &frames());
+}
+
+#[test]
+fn every_gradient_matches_finite_differences_with_the_feature_affinity_loss() {
+    check_gradients(&BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], affinity_weight: 2.0, ..tiny() }, &moving_frames());
+}
+
+#[test]
+fn features_should_correlate_as_the_colour_of_what_moves_in_their_tokens_agrees() {
+    let d = Device::flex();
+    let t2 = |v: Vec<f32>, shape: [usize; 2]| Tensor::<2>::from_data(TensorData::new(v, shape), &d);
+    // Tokens 0 and 1 alike (correlation 1), token 2 their opposite (-1).
+    let features = t2(vec![1.0, -1.0, 1.0, -1.0, -1.0, 1.0], [3, 2]);
+    // Values: 0 and 1 the same, 2 far (target exp(-3 / 0.09), nought): the four pairs with
+    // token 2 miss their target by 1.
+    let loss = |values: Vec<f32>| affinity_loss(features.clone(), t2(values, [3, 3])).into_scalar::<f32>();
+    let far = loss(vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+    assert!((far - 4.0 / 9.0).abs() < 1e-5, "{far}");
+    // Token 1 one AFFINITY_SCALE from token 0: their target is 1/e, missed by 1 - 1/e twice.
+    let near = loss(vec![0.0, 0.0, 0.0, AFFINITY_SCALE, 0.0, 0.0, 1.0, 1.0, 1.0]);
+    let expected = (4.0 + 2.0 * (1.0 - (-1.0f32).exp()).powi(2)) / 9.0;
+    assert!((near - expected).abs() < 1e-5, "{near} vs {expected}");
+    // Features alike within a thing and uncorrelated between things cost nothing.
+    let orthogonal = t2(vec![1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, 1.0, -1.0, -1.0], [3, 4]);
+    let aligned = affinity_loss(orthogonal, t2(vec![0.0; 6].into_iter().chain([2.0; 3]).collect(), [3, 3])).into_scalar::<f32>();
+    assert!(aligned < 1e-5, "{aligned}");
+}
+
+#[test]
+fn the_feature_affinity_loss_adds_to_the_cue_loss_and_needs_the_moving_cues() {
+    let frames = moving_frames();
+    let config = BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], ..tiny() };
+    let with = BackboneTrainConfig { affinity_weight: 1.0, ..config.clone() };
+    let built = CueBuilt::new(&config, None, &Device::flex()).unwrap();
+    let at = |c: &BackboneTrainConfig| step_loss(&built, &frames, &progress_for(c, &frames), 1, &Device::flex()).unwrap().into_scalar::<f32>();
+    let added = at(&with) - at(&config);
+    // A mean of squared differences between a correlation and a target in [0, 1].
+    assert!(added > 1e-4 && added <= 4.0, "{added}");
+    let dir = tempfile::tempdir().unwrap();
+    let err = train_backbone(&self::frames(), &BackboneTrainConfig { affinity_weight: 1.0, ..tiny() }, dir.path(), false, &Device::flex(), |_| {}).unwrap_err().to_string();
+    assert!(err.contains("needs the cues moving and moving_chromaticity"), "{err}");
+}
+
+fn check_gradients(config: &BackboneTrainConfig, frames: &CueFrames) {
+    let progress = progress_for(config, frames);
     let ad = Device::flex().autodiff();
-    let mut built = CueBuilt::new(&config, None, &ad).unwrap();
+    let mut built = CueBuilt::new(config, None, &ad).unwrap();
     built.model = built.model.freeze().set_require_grad(true);
-    let grads = GradientsParams::from_grads(step_loss(&built, &frames, &progress, 3, &ad).unwrap().backward(), &built.model);
+    let grads = GradientsParams::from_grads(step_loss(&built, frames, &progress, 3, &ad).unwrap().backward(), &built.model);
     let dict = built.combined();
     let loss_at = |d: &StateDict| -> f64 {
-        let b = CueBuilt::new(&config, Some(d), &Device::flex()).unwrap();
-        step_loss(&b, &frames, &progress, 3, &Device::flex()).unwrap().into_scalar::<f32>() as f64
+        let b = CueBuilt::new(config, Some(d), &Device::flex()).unwrap();
+        step_loss(&b, frames, &progress, 3, &Device::flex()).unwrap().into_scalar::<f32>() as f64
     };
     let mut checked = 0;
     for r in built.records() {

@@ -105,7 +105,8 @@ impl Cue {
 /// What supervised a backbone, as its weight file's metadata records it (`supervision`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Supervision {
-    /// How it was trained: "dense cue regression on simulator videos".
+    /// How it was trained: "dense cue regression on simulator videos", with "and feature
+    /// affinity by the colour of what moves" where [`affinity_loss`] went in.
     pub method: String,
     pub cues: Vec<Cue>,
     /// Whether any labels (object ids, masks) went in.
@@ -149,6 +150,11 @@ pub struct BackboneTrainConfig {
     pub grad_clip: f32,
     pub seed: u64,
     pub checkpoint_every: usize,
+    /// Weight of the feature-affinity loss ([`affinity_loss`]; 0: none). It needs the
+    /// [`Cue::Moving`] and [`Cue::MovingChromaticity`] cues, whose per-token colour of what
+    /// moves ([`moving_colour`]) sets which tokens' features should agree.
+    #[serde(default)]
+    pub affinity_weight: f64,
 }
 
 impl BackboneTrainConfig {
@@ -167,6 +173,7 @@ impl BackboneTrainConfig {
             grad_clip: 1.0,
             seed: 0,
             checkpoint_every: 100,
+            affinity_weight: 0.0,
         }
     }
 
@@ -184,6 +191,10 @@ impl BackboneTrainConfig {
             Some("no cues to learn".into())
         } else if self.batch_size == 0 || self.steps == 0 || self.checkpoint_every == 0 {
             Some("batch size, steps and checkpoint interval must be positive".into())
+        } else if !(self.affinity_weight >= 0.0) || !self.affinity_weight.is_finite() {
+            Some(format!("affinity weight {} must be finite and at least 0", self.affinity_weight))
+        } else if self.affinity_weight > 0.0 && !(self.cues.contains(&Cue::Moving) && self.cues.contains(&Cue::MovingChromaticity)) {
+            Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree)".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
             Some(format!("learning rate {} and gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.lr, self.grad_clip, self.warmup_fraction))
         } else {
@@ -267,11 +278,13 @@ pub struct CueModel {
 }
 
 impl CueModel {
-    /// Predicted cues per token, (B, N, C p^2), for normalised images (B, 3, H, W).
-    fn forward(&self, images: Tensor<4>) -> Tensor<3> {
+    /// Normalised images (B, 3, H, W) -> the patch tokens' features (B, N, D), pre-norm as SOLV
+    /// reads them, and their predicted cues (B, N, C p^2).
+    fn forward(&self, images: Tensor<4>) -> (Tensor<3>, Tensor<3>) {
         let tokens = self.backbone.tokens(images, None);
         let n = tokens.dims()[1];
-        linear(&self.head, tokens.narrow(1, 1, n - 1))
+        let patches = tokens.narrow(1, 1, n - 1);
+        (patches.clone(), linear(&self.head, patches))
     }
 }
 
@@ -385,9 +398,49 @@ pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgre
         }
     }
     let b = config.batch_size;
+    let p = config.backbone.patch_size;
     let images = Tensor::<4>::from_data(TensorData::new(pixels, [b, 3, h, w]), device);
-    let target = patchify(Tensor::<4>::from_data(TensorData::new(targets, [b, c, h, w]), device), config.backbone.patch_size);
-    Ok((built.model.forward(images) - target).powi_scalar(2).mean())
+    let target = patchify(Tensor::<4>::from_data(TensorData::new(targets, [b, c, h, w]), device), p);
+    let (features, predicted) = built.model.forward(images);
+    let loss = (predicted - target.clone()).powi_scalar(2).mean();
+    if config.affinity_weight == 0.0 {
+        return Ok(loss);
+    }
+    // The colour of what moves in each token, from its true cues; AFFINITY_TOKENS of the
+    // batch's tokens, drawn after the frames.
+    let [_, n, _] = target.dims();
+    let token_cues = target.reshape([b, n, c, p * p]).mean_dim(3).reshape([b, n, c]);
+    let values = moving_colour_of(&config.cues, &progress.cue_mean, &progress.cue_std, token_cues).expect("validated: the moving cues are there");
+    let picked: Vec<i64> = rand::seq::index::sample(&mut rng, b * n, AFFINITY_TOKENS.min(b * n)).into_iter().map(|i| i as i64).collect();
+    let picked = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(picked.clone(), [picked.len()]), device);
+    let d = features.dims()[2];
+    let features = features.reshape([b * n, d]).select(0, picked.clone());
+    let values = values.reshape([b * n, 3]).select(0, picked);
+    Ok(loss + affinity_loss(features, values) * config.affinity_weight)
+}
+
+/// Tokens drawn per step for the feature-affinity loss (its cost is their number squared).
+const AFFINITY_TOKENS: usize = 512;
+
+/// The distance between two tokens' values at which their target affinity is 1/e: within one
+/// object, chromaticity varies by a few hundredths under shading; between the stage (0), the
+/// robot's grey (1, 1, 1), the container's yellow and the cup's red it differs by 1 or more.
+pub const AFFINITY_SCALE: f32 = 0.3;
+
+/// The feature-affinity loss: features (M, D) of M tokens should correlate (Pearson, over
+/// their D channels) as their values (M, V) agree, exp(-|v_i - v_j|^2 / AFFINITY_SCALE^2):
+/// 1 for tokens of one thing, 0 between things. The mean squared error over all M^2 pairs.
+/// Cue regression only asks that the cues can be read off the features linearly; this asks
+/// that the features' own geometry separate what moves by its colour, as DINOv2's does its
+/// objects, so that slots reconstructing them take one object each.
+pub fn affinity_loss(features: Tensor<2>, values: Tensor<2>) -> Tensor<1> {
+    let [m, d] = features.dims();
+    let unit = super::standardised_tokens(features.reshape([1, m, d])).reshape([m, d]);
+    let correlation = unit.clone().matmul(unit.transpose()) / d as f32;
+    let squares = values.clone().powi_scalar(2).sum_dim(1); // (M, 1)
+    let distances = (squares.clone() + squares.transpose() - values.clone().matmul(values.transpose()) * 2.0).clamp_min(0.0);
+    let target = (distances / -(AFFINITY_SCALE * AFFINITY_SCALE)).exp().detach();
+    (correlation - target).powi_scalar(2).mean()
 }
 
 /// What the backbone run reports after each step.
@@ -458,7 +511,7 @@ pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Pa
 fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
     let config = &progress.config;
     let supervision = Supervision {
-        method: "dense cue regression on simulator videos".into(),
+        method: if config.affinity_weight > 0.0 { "dense cue regression and feature affinity by the colour of what moves, on simulator videos" } else { "dense cue regression on simulator videos" }.into(),
         cues: config.cues.clone(),
         labels: config.cues.iter().any(|c| c.uses_labels()),
         data: progress.data.clone(),
@@ -503,8 +556,30 @@ pub struct CueHead {
     patch: usize,
 }
 
-/// A token is moving, for [`CueHead::clustering_values`], when most of its pixels are.
+/// A token is moving, for [`moving_colour`], when most of its pixels are.
 const MOVING_MAJORITY: f32 = 0.5;
+
+/// The colour of what moves in each token: from its mean moving mask (B, N, 1) and mean moving
+/// chromaticity (B, N, 3), raw, the mean chromaticity of its moving pixels where most of them
+/// move, and 0 elsewhere (B, N, 3): an object's colour whether the token covers it wholly or at
+/// an edge, the static stage one value.
+pub fn moving_colour(moving: Tensor<3>, moving_chromaticity: Tensor<3>) -> Tensor<3> {
+    let majority = moving.clone().greater_equal_elem(MOVING_MAJORITY).float();
+    moving_chromaticity / moving.clamp_min(MOVING_MAJORITY) * majority
+}
+
+/// [`moving_colour`] of per-token cues (B, N, C) standardised by `mean` and `std`, in the
+/// channel order of `cues`; None unless `cues` has both moving cues.
+fn moving_colour_of(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3>) -> Option<Tensor<3>> {
+    let offset = |cue: Cue| cues.iter().position(|&c| c == cue).map(|at| cues[..at].iter().map(|c| c.channels()).sum::<usize>());
+    let (m, mc) = (offset(Cue::Moving)?, offset(Cue::MovingChromaticity)?);
+    let device = token_cues.device();
+    let raw = |from: usize, len: usize| {
+        let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v[from..from + len].to_vec(), [1, 1, len]), &device);
+        token_cues.clone().narrow(2, from, len) * row(std) + row(mean)
+    };
+    Some(moving_colour(raw(m, 1), raw(mc, 3)))
+}
 
 impl CueHead {
     /// The head in `dict` ([`CUE_HEAD_FILE`]) for `backbone` (whose digest its metadata must
@@ -535,30 +610,13 @@ impl CueHead {
         self.mean.len()
     }
 
-    /// The first channel of `cue` among the head's outputs, if it predicts it.
-    fn offset(&self, cue: Cue) -> Option<usize> {
-        let at = self.cues.iter().position(|&c| c == cue)?;
-        Some(self.cues[..at].iter().map(|c| c.channels()).sum())
-    }
-
     /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),
-    /// (B, N, V) for tokens (B, N, D). A head that predicts [`Cue::Moving`] and
-    /// [`Cue::MovingChromaticity`] gives the mean chromaticity of a token's moving pixels where
-    /// most of them move, and 0 elsewhere (3 values): an object's colour whether the token
-    /// covers it wholly or at an edge, the static stage one value. Otherwise each token's
-    /// standardised cues ([`Self::token_cues`]).
+    /// (B, N, V) for tokens (B, N, D): the colour of what moves in each ([`moving_colour`],
+    /// 3 values) where the head predicts [`Cue::Moving`] and [`Cue::MovingChromaticity`];
+    /// otherwise each token's standardised cues ([`Self::token_cues`]).
     pub fn clustering_values(&self, tokens: Tensor<3>) -> Tensor<3> {
         let cues = self.token_cues(tokens);
-        let (Some(m), Some(mc)) = (self.offset(Cue::Moving), self.offset(Cue::MovingChromaticity)) else { return cues };
-        let [b, n, _] = cues.dims();
-        let raw = |from: usize, len: usize| {
-            let device = cues.device();
-            let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v[from..from + len].to_vec(), [1, 1, len]), &device);
-            cues.clone().narrow(2, from, len) * row(&self.std) + row(&self.mean)
-        };
-        let moving = raw(m, 1);
-        let majority = moving.clone().greater_equal_elem(MOVING_MAJORITY).float();
-        (raw(mc, 3) / moving.clamp_min(MOVING_MAJORITY) * majority).reshape([b, n, 3])
+        moving_colour_of(&self.cues, &self.mean, &self.std, cues.clone()).unwrap_or(cues)
     }
 
     /// Tokens (B, N, D), pre-norm as the head was trained on -> each token's cues, the mean of

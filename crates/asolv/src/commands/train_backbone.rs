@@ -61,6 +61,10 @@ pub struct TrainBackboneArgs {
     pub batch_size: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity):
+    /// tokens' features correlate as the colour of what moves in them agrees (0: none).
+    #[arg(long, default_value_t = 0.0)]
+    pub affinity_weight: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(long)]
@@ -105,6 +109,7 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     config.steps = args.steps.unwrap_or(config.steps);
     config.batch_size = args.batch_size.unwrap_or(config.batch_size);
     config.lr = args.lr.unwrap_or(config.lr);
+    config.affinity_weight = args.affinity_weight;
     config.seed = args.seed;
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
     if args.frame_step == 0 || args.flow_frames == 0 || args.travel_frames == 0 {
