@@ -222,13 +222,16 @@ fn features_should_correlate_as_the_colour_of_what_moves_in_their_tokens_agrees(
     // Tokens 0 and 1 alike (correlation 1), token 2 their opposite (-1).
     let features = t2(vec![1.0, -1.0, 1.0, -1.0, -1.0, 1.0], [3, 2]);
     // Values: 0 and 1 the same, 2 far (target exp(-3 / 0.09), nought): the four pairs with
-    // token 2 miss their target by 1.
+    // token 2 miss their target by 1. Weights: 1/2 for tokens 0 and 1 (two alike), 1 for 2, so
+    // the errors weigh 4 x 1/2 of (1/2 + 1/2 + 1)^2.
     let loss = |values: Vec<f32>| affinity_loss(features.clone(), t2(values, [3, 3])).into_scalar::<f32>();
     let far = loss(vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
-    assert!((far - 4.0 / 9.0).abs() < 1e-5, "{far}");
-    // Token 1 one AFFINITY_SCALE from token 0: their target is 1/e, missed by 1 - 1/e twice.
+    assert!((far - 2.0 / 4.0).abs() < 1e-5, "{far}");
+    // Token 1 one AFFINITY_SCALE from token 0: their target is a = 1/e, missed by 1 - a twice,
+    // and tokens 0 and 1 weigh w = 1 / (1 + a) each.
     let near = loss(vec![0.0, 0.0, 0.0, AFFINITY_SCALE, 0.0, 0.0, 1.0, 1.0, 1.0]);
-    let expected = (4.0 + 2.0 * (1.0 - (-1.0f32).exp()).powi(2)) / 9.0;
+    let (a, w) = ((-1.0f32).exp(), 1.0 / (1.0 + (-1.0f32).exp()));
+    let expected = (2.0 * w * w * (1.0 - a).powi(2) + 4.0 * w) / (2.0 * w + 1.0).powi(2);
     assert!((near - expected).abs() < 1e-5, "{near} vs {expected}");
     // Features alike within a thing and uncorrelated between things cost nothing.
     let orthogonal = t2(vec![1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, 1.0, -1.0, -1.0], [3, 4]);

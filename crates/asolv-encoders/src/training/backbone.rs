@@ -420,7 +420,7 @@ pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgre
 }
 
 /// Tokens drawn per step for the feature-affinity loss (its cost is their number squared).
-const AFFINITY_TOKENS: usize = 512;
+const AFFINITY_TOKENS: usize = 1024;
 
 /// The distance between two tokens' values at which their target affinity is 1/e: within one
 /// object, chromaticity varies by a few hundredths under shading; between the stage (0), the
@@ -429,7 +429,11 @@ pub const AFFINITY_SCALE: f32 = 0.3;
 
 /// The feature-affinity loss: features (M, D) of M tokens should correlate (Pearson, over
 /// their D channels) as their values (M, V) agree, exp(-|v_i - v_j|^2 / AFFINITY_SCALE^2):
-/// 1 for tokens of one thing, 0 between things. The mean squared error over all M^2 pairs.
+/// 1 for tokens of one thing, 0 between things. The weighted mean squared error over all M^2
+/// pairs, each token weighted by the inverse of its affinities' sum (the number of tokens of
+/// its thing): every pair of things then weighs alike, so that a container of 5 tokens counts
+/// as much as a floor of 500, which an unweighted mean all but ignores.
+///
 /// Cue regression only asks that the cues can be read off the features linearly; this asks
 /// that the features' own geometry separate what moves by its colour, as DINOv2's does its
 /// objects, so that slots reconstructing them take one object each.
@@ -440,7 +444,9 @@ pub fn affinity_loss(features: Tensor<2>, values: Tensor<2>) -> Tensor<1> {
     let squares = values.clone().powi_scalar(2).sum_dim(1); // (M, 1)
     let distances = (squares.clone() + squares.transpose() - values.clone().matmul(values.transpose()) * 2.0).clamp_min(0.0);
     let target = (distances / -(AFFINITY_SCALE * AFFINITY_SCALE)).exp().detach();
-    (correlation - target).powi_scalar(2).mean()
+    let weight = target.clone().sum_dim(1).recip(); // (M, 1), at most 1: A_ii = 1
+    let pairs = weight.clone().matmul(weight.clone().transpose()); // (M, M)
+    ((correlation - target).powi_scalar(2) * pairs).sum() / weight.sum().powi_scalar(2)
 }
 
 /// What the backbone run reports after each step.
