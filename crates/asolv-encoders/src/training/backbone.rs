@@ -191,7 +191,7 @@ impl BackboneTrainConfig {
             Some("no cues to learn".into())
         } else if self.batch_size == 0 || self.steps == 0 || self.checkpoint_every == 0 {
             Some("batch size, steps and checkpoint interval must be positive".into())
-        } else if !(self.affinity_weight >= 0.0) || !self.affinity_weight.is_finite() {
+        } else if !self.affinity_weight.is_finite() || self.affinity_weight < 0.0 {
             Some(format!("affinity weight {} must be finite and at least 0", self.affinity_weight))
         } else if self.affinity_weight > 0.0 && !(self.cues.contains(&Cue::Moving) && self.cues.contains(&Cue::MovingChromaticity)) {
             Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree)".into())
