@@ -132,17 +132,34 @@ fn the_slot_models_gradients_with_clustering_on_the_backbones_predicted_cues_mat
     check_gradients(config, init, 60, 10);
 }
 
+#[test]
+fn the_slot_models_gradients_with_the_balanced_clustering_on_the_colour_of_what_moves_match_finite_differences() {
+    let config = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneCues, cluster_balanced: true, learned_slot_starts: false, ..tiny(Target::BackboneFeatures) };
+    let (init, _) = with_moving_cue_head(&config);
+    check_gradients(config, init, 60, 10);
+}
+
 /// A random backbone with a random 3-channel cue head made for it.
 fn with_cue_head(config: &TrainConfig) -> (ModelInit, StateDict) {
-    let backbone = Built::new(&TrainConfig { cluster_on: ClusterValues::Chromaticity, ..config.clone() }, &ModelInit::default(), &Device::flex()).unwrap().state_dicts().0;
-    let out = 3 * 2 * 2;
+    with_cue_head_of(config, &["chromaticity"], &[1.0, 1.0, 1.0], &[0.5, 0.5, 0.5])
+}
+
+/// The same with a head of the moving cues, its moving mask about half the time above 0.5.
+fn with_moving_cue_head(config: &TrainConfig) -> (ModelInit, StateDict) {
+    with_cue_head_of(config, &["moving", "moving_chromaticity"], &[0.5, 0.3, 0.3, 0.3], &[0.5, 0.3, 0.3, 0.3])
+}
+
+/// A random backbone with a random head for `cues` (channel statistics `mean` and `std`).
+fn with_cue_head_of(config: &TrainConfig, cues: &[&str], mean: &[f32], std: &[f32]) -> (ModelInit, StateDict) {
+    let backbone = Built::new(&TrainConfig { cluster_on: ClusterValues::Chromaticity, cluster_balanced: false, ..config.clone() }, &ModelInit::default(), &Device::flex()).unwrap().state_dicts().0;
+    let out = mean.len() * 2 * 2;
     let mut head = StateDict::default();
     head.insert("cue_head.weight", HostTensor::f32(vec![out, 16], (0..out * 16).map(|i| (i as f32 * 0.71).sin()).collect()));
     head.insert("cue_head.bias", HostTensor::f32(vec![out], (0..out).map(|i| (i as f32 * 0.3).cos()).collect()));
     head.info.insert("backbone_digest".into(), serde_json::json!(tensor_digest(&backbone)));
-    head.info.insert("cues".into(), serde_json::json!(["chromaticity"]));
-    head.info.insert("cue_mean".into(), serde_json::json!([1.0, 1.0, 1.0]));
-    head.info.insert("cue_std".into(), serde_json::json!([0.5, 0.5, 0.5]));
+    head.info.insert("cues".into(), serde_json::json!(cues));
+    head.info.insert("cue_mean".into(), serde_json::json!(mean));
+    head.info.insert("cue_std".into(), serde_json::json!(std));
     (ModelInit { backbone: Some(backbone.clone()), slots: None, cue_head: Some(head) }, backbone)
 }
 
@@ -156,6 +173,9 @@ fn clustering_on_cues_needs_the_cue_head_of_this_backbone() {
     init.backbone = Some(other);
     let err = Built::new(&config, &init, &Device::flex()).err().expect("refused").to_string();
     assert!(err.contains("another backbone"), "{err}");
+    let balanced = TrainConfig { cluster_balanced: true, ..config.clone() };
+    let err = Built::new(&balanced, &with_cue_head(&balanced).0, &Device::flex()).err().expect("refused").to_string();
+    assert!(err.contains("does not predict the cues moving and moving_chromaticity"), "{err}");
     let pixels = TrainConfig { target: Target::PixelPatches, slots: SlotConfig { target_dim: Target::PixelPatches.dim(2, 16), ..config.slots }, ..config };
     let err = Built::new(&pixels, &ModelInit::default(), &Device::flex()).err().expect("refused").to_string();
     assert!(err.contains("needs it frozen"), "{err}");

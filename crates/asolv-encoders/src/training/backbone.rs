@@ -427,6 +427,14 @@ const AFFINITY_TOKENS: usize = 1024;
 /// robot's grey (1, 1, 1), the container's yellow and the cup's red it differs by 1 or more.
 pub const AFFINITY_SCALE: f32 = 0.3;
 
+/// How alike tokens' values (B, M, V) are, pair by pair within each of the B sets:
+/// exp(-|v_i - v_j|^2 / AFFINITY_SCALE^2), (B, M, M), no gradient.
+pub fn value_affinity(values: Tensor<3>) -> Tensor<3> {
+    let squares = values.clone().powi_scalar(2).sum_dim(2); // (B, M, 1)
+    let distances = (squares.clone() + squares.swap_dims(1, 2) - values.clone().matmul(values.swap_dims(1, 2)) * 2.0).clamp_min(0.0);
+    (distances / -(AFFINITY_SCALE * AFFINITY_SCALE)).exp().detach()
+}
+
 /// The feature-affinity loss: features (M, D) of M tokens should correlate (Pearson, over
 /// their D channels) as their values (M, V) agree, exp(-|v_i - v_j|^2 / AFFINITY_SCALE^2):
 /// 1 for tokens of one thing, 0 between things. The weighted mean squared error over all M^2
@@ -441,9 +449,7 @@ pub fn affinity_loss(features: Tensor<2>, values: Tensor<2>) -> Tensor<1> {
     let [m, d] = features.dims();
     let unit = super::standardised_tokens(features.reshape([1, m, d])).reshape([m, d]);
     let correlation = unit.clone().matmul(unit.transpose()) / d as f32;
-    let squares = values.clone().powi_scalar(2).sum_dim(1); // (M, 1)
-    let distances = (squares.clone() + squares.transpose() - values.clone().matmul(values.transpose()) * 2.0).clamp_min(0.0);
-    let target = (distances / -(AFFINITY_SCALE * AFFINITY_SCALE)).exp().detach();
+    let target = value_affinity(values.unsqueeze_dim::<3>(0)).reshape([m, m]);
     let weight = target.clone().sum_dim(1).recip(); // (M, 1), at most 1: A_ii = 1
     let pairs = weight.clone().matmul(weight.clone().transpose()); // (M, M)
     ((correlation - target).powi_scalar(2) * pairs).sum() / weight.sum().powi_scalar(2)
@@ -614,6 +620,11 @@ impl CueHead {
 
     fn channels(&self) -> usize {
         self.mean.len()
+    }
+
+    /// Whether its clustering values are colours (it predicts both moving cues).
+    pub fn gives_colours(&self) -> bool {
+        self.cues.contains(&Cue::Moving) && self.cues.contains(&Cue::MovingChromaticity)
     }
 
     /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),

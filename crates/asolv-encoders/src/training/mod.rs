@@ -127,7 +127,8 @@ pub struct TrainConfig {
     pub grad_clip: f32,
     /// Fraction of each frame's tokens kept before the ViT blocks (SOLV: 0.5).
     pub token_keep: f64,
-    /// The merger's cosine-distance cut in training (SOLV: 0.12; 0: no merging in training).
+    /// The merger's cosine-distance cut in training (SOLV: 0.12; 0: no merging in training;
+    /// negative is refused).
     pub merge_distance: f64,
     /// Weight of the motion-mask loss, with the decoder's background layer (0: none): the
     /// binary cross-entropy between each token's share of slots (1 less the background's
@@ -151,6 +152,14 @@ pub struct TrainConfig {
     /// carry more than colour (e.g. motion).
     #[serde(default)]
     pub cluster_on: ClusterValues,
+    /// Whether the clustering loss weighs each token by the inverse of how many of its frame's
+    /// tokens share its values ([`balancing_weights`]), so that every thing in a frame counts
+    /// alike. It needs clustering on the colour of what moves ([`ClusterValues::BackboneCues`]
+    /// from a cue head with the moving cues), on whose scale [`backbone::AFFINITY_SCALE`] is
+    /// set (a patch of 64 pixels' chromaticities is not: within one object it differs by
+    /// more than that).
+    #[serde(default)]
+    pub cluster_balanced: bool,
     /// Weight of the slot-value loss (0: none; needs the clustering loss's values): each
     /// middle-frame slot of the spatial binder carries in its first V channels the clustering
     /// values of the tokens it is assigned ([`slot_value_loss`]). Without it the
@@ -188,6 +197,7 @@ impl TrainConfig {
             motion_mask_weight: 0.0,
             cluster_weight: 0.0,
             cluster_on: ClusterValues::Chromaticity,
+            cluster_balanced: false,
             slot_value_weight: 0.0,
             seed: 0,
             checkpoint_every: 500,
@@ -274,6 +284,10 @@ impl TrainConfig {
             Some(format!("gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.grad_clip, self.warmup_fraction))
         } else if s.background_layer && self.target != Target::PixelPatches {
             Some(format!("the decoder's background layer paints the videos' median frame, so it needs the pixel_patches target, not {:?}", self.target))
+        } else if self.cluster_balanced && (self.cluster_weight == 0.0 || self.cluster_on != ClusterValues::BackboneCues) {
+            Some(format!("a balanced clustering loss needs clustering (weight {}) on the backbone's cues (the colour of what moves), not on {:?}", self.cluster_weight, self.cluster_on))
+        } else if self.merge_distance.is_nan() || self.merge_distance < 0.0 {
+            Some(format!("merge distance {} must be at least 0 (0: no merging in training)", self.merge_distance))
         } else if !(self.cluster_weight >= 0.0) {
             Some(format!("clustering weight {} must be at least 0", self.cluster_weight))
         } else if !(self.slot_value_weight >= 0.0) || (self.slot_value_weight > 0.0 && self.cluster_weight == 0.0) {
@@ -337,6 +351,9 @@ impl Built {
             }
             _ => None,
         };
+        if config.cluster_balanced && cue_head.as_ref().is_some_and(|h| !h.gives_colours()) {
+            return Err(EncoderError::Config("a balanced clustering loss needs colours: this cue head does not predict the cues moving and moving_chromaticity".into()));
+        }
         let slots = init.slots.as_ref().map(|d| d.clone().strip_prefix("module."));
         let mut l = match &slots {
             Some(d) => ParamLoader::from_dict(d, device),
@@ -434,7 +451,8 @@ impl Built {
                 let slots_mid = out.spatial_slots.clone().reshape([b, f, s, config.slots.slot_dim]).narrow(1, f / 2, 1).reshape([b, s, config.slots.slot_dim]);
                 loss = loss + slot_value_loss(slots_mid, out.spatial_assign_mid.clone(), kept.clone()) * config.slot_value_weight;
             }
-            loss = loss + clustering_loss(out.spatial_assign_mid, kept) * config.cluster_weight;
+            let weights = config.cluster_balanced.then(|| balancing_weights(kept.clone()));
+            loss = loss + clustering_loss(out.spatial_assign_mid, kept, weights) * config.cluster_weight;
         }
         if config.motion_mask_weight > 0.0 {
             let moving = Tensor::<2>::from_data(TensorData::new(batch.moving.clone(), [b, config.slots.tokens()]), device);
@@ -561,11 +579,29 @@ fn motion_mask_loss(masks: Tensor<3>, moving: Tensor<2>) -> Tensor<1> {
 
 /// Soft k-means cost of tokens' values (B, N', D) under an assignment to slots (B, S, N')
 /// that sums to 1 over slots: each slot's centroid is its assignment-weighted mean, each
-/// token's estimate its assignment-weighted mix of centroids; the mean squared error.
-pub fn clustering_loss(assign: Tensor<3>, values: Tensor<3>) -> Tensor<1> {
-    let centroids = assign.clone().matmul(values.clone()) / (assign.clone().sum_dim(2) + 1e-6); // (B, S, D)
+/// token's estimate its assignment-weighted mix of centroids; the mean squared error. With
+/// `weights` (B, N', 1), each token counts by its weight, in the centroids and in the mean.
+pub fn clustering_loss(assign: Tensor<3>, values: Tensor<3>, weights: Option<Tensor<3>>) -> Tensor<1> {
+    let d = values.dims()[2];
+    let weighted = match &weights {
+        Some(w) => assign.clone() * w.clone().swap_dims(1, 2),
+        None => assign.clone(),
+    };
+    let centroids = weighted.clone().matmul(values.clone()) / (weighted.sum_dim(2) + 1e-6); // (B, S, D)
     let estimate = assign.swap_dims(1, 2).matmul(centroids); // (B, N', D)
-    (values - estimate).powi_scalar(2).mean()
+    let errors = (values - estimate).powi_scalar(2);
+    match weights {
+        Some(w) => (errors * w.clone()).sum() / (w.sum() * d as f32),
+        None => errors.mean(),
+    }
+}
+
+/// Per token of each frame (values (B, N', V)), the inverse of how many of the frame's tokens
+/// share its values ([`backbone::value_affinity`] summed): (B, N', 1). Under these weights
+/// each thing in a frame counts alike in the clustering loss, a container of 5 tokens as much
+/// as a floor of 500, where the plain mean lets a slot take both at the cost of 5 tokens.
+pub fn balancing_weights(values: Tensor<3>) -> Tensor<3> {
+    backbone::value_affinity(values).sum_dim(2).recip()
 }
 
 /// The slot-value loss: slots (B, S, D) whose first V channels should hold the values (B, N',
@@ -774,7 +810,7 @@ mod tests {
     fn the_clustering_loss_is_the_soft_k_means_cost() {
         // Four tokens with values 0, 0, 2, 4 (one feature) and two slots.
         let values = tensor3(vec![0.0, 0.0, 2.0, 4.0], [1, 4, 1]);
-        let cost = |assign: Vec<f32>| clustering_loss(tensor3(assign, [1, 2, 4]), values.clone()).into_scalar::<f32>();
+        let cost = |assign: Vec<f32>| clustering_loss(tensor3(assign, [1, 2, 4]), values.clone(), None).into_scalar::<f32>();
         // Tokens {0, 1} and {2, 4}: centroids 0 and 3, squared errors 0, 0, 1, 1.
         assert!((cost(vec![1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]) - 0.5).abs() < 1e-5);
         // One cluster of all: centroid 1.5, errors 2.25, 2.25, 0.25, 6.25.
@@ -783,6 +819,27 @@ mod tests {
         assert!((cost(vec![0.5; 8]) - 2.75).abs() < 1e-5);
         // Tokens {0, 1, 2} and {4}: centroids 2/3 and 4, errors 4/9, 4/9, 16/9, 0.
         assert!((cost(vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]) - 2.0 / 3.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_balanced_clustering_loss_counts_every_thing_in_a_frame_alike() {
+        // Three tokens of value 0 and one of 2 (far apart on the affinity's scale): weights
+        // 1/3, 1/3, 1/3 and 1.
+        let values = tensor3(vec![0.0, 0.0, 0.0, 2.0], [1, 4, 1]);
+        let weights = balancing_weights(values.clone());
+        let w: Vec<f32> = weights.clone().try_into_vec_as::<f32>().unwrap();
+        assert!(w.iter().zip([1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0, 1.0]).all(|(g, e)| (g - e).abs() < 1e-5), "{w:?}");
+        // One slot takes all: the centroid is the weighted mean 1; errors 1 for each token,
+        // weighted 1/3 x 3 + 1, over a total weight of 2: 1 (the plain mean: centroid 1/2,
+        // (3/4 + 9/4) / 4 = 3/4).
+        let one = tensor3(vec![1.0; 4].into_iter().chain([0.0; 4]).collect(), [1, 2, 4]);
+        let balanced: f32 = clustering_loss(one.clone(), values.clone(), Some(weights.clone())).into_scalar();
+        assert!((balanced - 1.0).abs() < 1e-5, "{balanced}");
+        let plain: f32 = clustering_loss(one, values.clone(), None).into_scalar();
+        assert!((plain - 0.75).abs() < 1e-5, "{plain}");
+        // The lone token in a slot of its own: no error either way.
+        let apart = tensor3(vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], [1, 2, 4]);
+        assert!(clustering_loss(apart, values, Some(weights)).into_scalar::<f32>() < 1e-6);
     }
 
     #[test]
@@ -811,6 +868,25 @@ mod tests {
         let half = tensor3(vec![1.0, 1.0, 0.5, 0.0, 0.0, 0.5], [1, 2, 3]);
         let loss: f32 = slot_value_loss(slots, half, values).into_scalar();
         assert!((loss - (2.25 + 0.25 + 0.5 * 6.25 + 0.5 * 1.0) / 3.0).abs() < 1e-5, "{loss}");
+    }
+
+    #[test]
+    fn a_balanced_clustering_loss_needs_clustering_on_colours() {
+        let base = TrainConfig { target: Target::BackboneFeatures, ..TrainConfig::sim_default() };
+        let base = TrainConfig { slots: SlotConfig { target_dim: base.backbone.embed_dim, ..base.slots.clone() }, ..base };
+        for on in [ClusterValues::BackboneFeatures, ClusterValues::Chromaticity] {
+            let err = TrainConfig { cluster_balanced: true, cluster_on: on, ..base.clone() }.validate().unwrap_err().to_string();
+            assert!(err.contains(&format!("needs clustering (weight 1) on the backbone's cues (the colour of what moves), not on {on:?}")), "{err}");
+        }
+        TrainConfig { cluster_balanced: true, cluster_on: ClusterValues::BackboneCues, ..base }.validate().unwrap();
+    }
+
+    #[test]
+    fn a_negative_merge_distance_is_refused() {
+        let config = TrainConfig { merge_distance: -0.1, ..TrainConfig::sim_default() };
+        let err = config.validate().unwrap_err().to_string();
+        assert!(err.contains("merge distance -0.1 must be at least 0"), "{err}");
+        TrainConfig { merge_distance: 0.0, ..TrainConfig::sim_default() }.validate().unwrap();
     }
 
     #[test]
