@@ -873,7 +873,7 @@ mod tests {
     #[test]
     fn a_balanced_clustering_loss_needs_clustering_on_colours() {
         let base = TrainConfig { target: Target::BackboneFeatures, ..TrainConfig::sim_default() };
-        let base = TrainConfig { slots: SlotConfig { target_dim: base.backbone.embed_dim, ..base.slots.clone() }, ..base };
+        let base = TrainConfig { slots: SlotConfig { target_dim: base.backbone.embed_dim, ..base.slots }, ..base };
         for on in [ClusterValues::BackboneFeatures, ClusterValues::Chromaticity] {
             let err = TrainConfig { cluster_balanced: true, cluster_on: on, ..base.clone() }.validate().unwrap_err().to_string();
             assert!(err.contains(&format!("needs clustering (weight 1) on the backbone's cues (the colour of what moves), not on {on:?}")), "{err}");
