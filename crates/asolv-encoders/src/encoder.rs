@@ -332,7 +332,7 @@ mod tests {
     fn a_binder_segmentation_is_the_binders_assignment_merged_and_leaves_the_encoding_alone() {
         let device = Device::flex();
         let backbone = DinoV2Config { embed_dim: 32, depth: 1, num_heads: 2, patch_size: 8, pos_grid: 4, ..DinoV2Config::vit_s14() };
-        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Binder, pixels: Default::default() };
+        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Binder, pixels: Default::default(), seeded_starts: false };
         let config = AsolvConfig { backbone, slots, head: HeadConfig { k: 3, ..Default::default() } };
         let binder = AsolvEncoder::random(config, 1, &device).unwrap();
         let decoder = AsolvEncoder::random(AsolvConfig { slots: SlotConfig { segmentation: Segmentation::Decoder, ..slots }, ..config }, 1, &device).unwrap();
@@ -353,7 +353,7 @@ mod tests {
     fn the_slot_model_alone_on_the_backbones_features_gives_the_encoders_output_and_checks_its_input() {
         let device = Device::flex();
         let backbone = DinoV2Config { embed_dim: 32, depth: 1, num_heads: 2, patch_size: 8, pos_grid: 4, ..DinoV2Config::vit_s14() };
-        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Decoder, pixels: Default::default() };
+        let slots = SlotConfig { num_slots: 6, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 32, context_frames: 0, decoder_hidden: 16, target_dim: 192, background_layer: false, segmentation: Segmentation::Decoder, pixels: Default::default(), seeded_starts: false };
         let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig { k: 3, ..Default::default() } }, 2, &device).unwrap();
         let n = 2 * 3 * 24 * 32;
         let images = Tensor::<4>::from_data(TensorData::new((0..n).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect::<Vec<f32>>(), [2, 3, 24, 32]), &device);

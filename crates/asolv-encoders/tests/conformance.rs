@@ -184,6 +184,7 @@ fn asolv_head_matches_reference_labels_and_representations() {
             background_layer: false,
             segmentation: Default::default(),
             pixels: Default::default(),
+            seeded_starts: false,
         };
         let weights = fx.sub("weights.s_bind.");
         let mut l = ParamLoader::from_dict(&weights, &device);

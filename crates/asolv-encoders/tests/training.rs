@@ -30,6 +30,7 @@ fn tiny(target: Target) -> TrainConfig {
         background_layer: false,
         segmentation: Default::default(),
         pixels: Default::default(),
+        seeded_starts: false,
     };
     TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, cluster_weight: 0.0, ..TrainConfig::sim_default() }
 }
@@ -139,6 +140,14 @@ fn the_slot_models_gradients_with_the_balanced_clustering_on_the_colour_of_what_
     check_gradients(config, init, 60, 10);
 }
 
+#[test]
+fn the_slot_models_gradients_with_seeded_slot_starts_match_finite_differences() {
+    let base = TrainConfig { cluster_weight: 0.5, cluster_on: ClusterValues::BackboneCues, ..tiny(Target::BackboneFeatures) };
+    let config = TrainConfig { slots: SlotConfig { seeded_starts: true, ..base.slots }, ..base };
+    let (init, _) = with_moving_cue_head(&config);
+    check_gradients(config, init, 60, 10);
+}
+
 /// A random backbone with a random 3-channel cue head made for it.
 fn with_cue_head(config: &TrainConfig) -> (ModelInit, StateDict) {
     with_cue_head_of(config, &["chromaticity"], &[1.0, 1.0, 1.0], &[0.5, 0.5, 0.5])
@@ -210,6 +219,11 @@ fn check_gradients(config: TrainConfig, init: ModelInit, min_checked: usize, min
         }
         // Centred starts overwrite the starts' positions and spreads on loading: not trained.
         if !config.learned_slot_starts && matches!(r.name.as_str(), "s_bind.S_s" | "s_bind.S_p") {
+            continue;
+        }
+        // Seeded starts take the place of the learned ones, which then do nothing.
+        if config.slots.seeded_starts && matches!(r.name.as_str(), "s_bind.slots" | "s_bind.S_s" | "s_bind.S_p") {
+            assert!(g.is_none() || g.as_ref().unwrap().iter().all(|&x| x == 0.0), "{} should not affect the loss", r.name);
             continue;
         }
         let g = g.unwrap_or_else(|| panic!("{} got no gradient", r.name));

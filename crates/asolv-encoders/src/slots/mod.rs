@@ -7,6 +7,7 @@ pub mod solv;
 pub mod spatial;
 pub mod temporal;
 
+use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 /// The slot model's sizes, as SOLV's `args` (`num_slots`, `slot_dim`, `slot_att_iter`,
@@ -39,6 +40,11 @@ pub struct SlotConfig {
     /// How each pixel's slot is read from the segmentation's per-token masks.
     #[serde(default)]
     pub pixels: PixelReadout,
+    /// Whether the spatial binder starts each frame's slots at tokens of that frame, chosen
+    /// far apart in feature space ([`spatial::farthest_tokens`]), instead of at SOLV's learned
+    /// starts (asolv's; not in SOLV).
+    #[serde(default)]
+    pub seeded_starts: bool,
 }
 
 /// Which masks segment a frame into its (merged) slots.
@@ -67,6 +73,15 @@ pub enum PixelReadout {
     /// on tokens (see [`crate::masks::assign_pixels`]). Token masks cannot follow an edge that
     /// crosses a token; the pixels' own colour can.
     Chromaticity,
+}
+
+/// Tokens (B, N, D) each standardised over its D channels (zero mean, unit variance), so that
+/// distances weigh every channel alike whatever the features' scale.
+pub(crate) fn standardised_tokens(tokens: Tensor<3>) -> Tensor<3> {
+    let mean = tokens.clone().mean_dim(2);
+    let centred = tokens - mean;
+    let std = (centred.clone().powi_scalar(2).mean_dim(2) + 1e-6).sqrt();
+    centred / std
 }
 
 /// A variant by its configuration name (command-line options take the names the JSON has).
@@ -103,6 +118,7 @@ impl SlotConfig {
             background_layer: false,
             segmentation: Segmentation::Decoder,
             pixels: PixelReadout::Upsampled,
+            seeded_starts: false,
         }
     }
 
@@ -157,6 +173,7 @@ impl SlotConfig {
             background_layer: false,
             segmentation: Segmentation::Decoder,
             pixels: PixelReadout::Upsampled,
+            seeded_starts: false,
         })
     }
 }
@@ -190,7 +207,7 @@ impl SlotConfig {
             return Err(format!("grid {grid:?} does not hold abs_grid's {grid_rows} positions"));
         }
         let [_, num_slots, slot_dim] = slots[..] else { return Err(format!("s_bind.slots has shape {slots:?}")) };
-        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim, background_layer: dict.get("dec.background_logit").is_some(), segmentation: Segmentation::Decoder, pixels: PixelReadout::Upsampled })
+        Ok(SlotConfig { num_slots, slot_dim, iters: 3, grid, input_dim, context_frames: window / 2, decoder_hidden: hidden, target_dim, background_layer: dict.get("dec.background_logit").is_some(), segmentation: Segmentation::Decoder, pixels: PixelReadout::Upsampled, seeded_starts: false })
     }
 }
 

@@ -223,7 +223,7 @@ mod tests {
     #[test]
     fn single_frame_segmentation_is_solvs_forward_on_a_window_without_neighbours() {
         let device = burn::tensor::Device::flex();
-        let c = SlotConfig { num_slots: 4, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 1, decoder_hidden: 16, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default() };
+        let c = SlotConfig { num_slots: 4, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 1, decoder_hidden: 16, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default(), seeded_starts: false };
         let model = Solv::load(&mut ParamLoader::random(3, &device), &c);
         let (b, n, f) = (2, c.tokens(), c.window());
         // Windows of 3 frames whose outer frames are missing (zero features, masked).
@@ -252,7 +252,7 @@ mod tests {
     #[test]
     fn the_background_layer_competes_with_the_slots_and_paints_the_background() {
         let device = burn::tensor::Device::flex();
-        let c = SlotConfig { num_slots: 3, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 16, target_dim: 6, background_layer: true, segmentation: Default::default(), pixels: Default::default() };
+        let c = SlotConfig { num_slots: 3, slot_dim: 16, iters: 2, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 16, target_dim: 6, background_layer: true, segmentation: Default::default(), pixels: Default::default(), seeded_starts: false };
         let mut l = ParamLoader::random(4, &device);
         let dict = crate::weights::export_state_dict(&Solv::load(&mut l, &c), l.records());
         assert_eq!(dict.get("dec.background_logit").map(|t| t.shape.clone()), Some(vec![1, c.tokens()]));

@@ -103,6 +103,8 @@ pub struct SpatialBinder {
     final_layer: Linear,
     iters: usize,
     slot_dim: usize,
+    /// [`SlotConfig::seeded_starts`].
+    seeded: bool,
 }
 
 /// One pass over one batch of frames.
@@ -124,12 +126,14 @@ impl SpatialBinder {
         let s = c.num_slots;
         let n = c.tokens();
         let bound = (6.0 / (s + d) as f32).sqrt(); // xavier_uniform_ on (1, S, D)
+        // Seeded starts replace the learned ones, which then stay as loaded, untrained.
+        let learned = !c.seeded_starts;
         SpatialBinder {
             // SOLV's abs_grid is a parameter with requires_grad=False: saved, never trained.
             abs_grid: l.param("abs_grid", [1, 1, n, 2], Init::Values(abs_grid_values(c.grid.0, c.grid.1))).set_require_grad(false),
-            slots: l.param("slots", [1, s, d], Init::Uniform(bound)),
-            s_s: l.param("S_s", [1, s, 1, 2], Init::Normal(0.02)),
-            s_p: l.param("S_p", [1, s, 1, 2], Init::Normal(0.02)),
+            slots: l.param("slots", [1, s, d], Init::Uniform(bound)).set_require_grad(learned),
+            s_s: l.param("S_s", [1, s, 1, 2], Init::Normal(0.02)).set_require_grad(learned),
+            s_p: l.param("S_p", [1, s, 1, 2], Init::Normal(0.02)).set_require_grad(learned),
             h: l.linear("h", 2, d, true),
             q: l.linear("Q", d, d, false),
             k: l.linear("K", d, d, false),
@@ -147,6 +151,7 @@ impl SpatialBinder {
             final_layer: l.linear("final_layer", d, d, true),
             iters: c.iters,
             slot_dim: d,
+            seeded: c.seeded_starts,
         }
     }
 
@@ -184,14 +189,36 @@ impl SpatialBinder {
         self.abs_grid.val()
     }
 
+    /// Each frame's starting slots: (B, S, D_slot), positions and spreads (B, S, 1, 2). SOLV's
+    /// are learned, one set for every frame. Seeded, slot `k` starts as the embedded features
+    /// `x` (B, N', D_slot) of the frame's `k`-th farthest token ([`farthest_tokens`] of its
+    /// `inputs`), at that token's grid position with the whole grid's spread: every slot then
+    /// begins on something different in the frame, a small object included, where learned
+    /// starts share the frame by position and leave small objects inside larger slots.
+    fn starts(&self, inputs: Option<Tensor<3>>, x: Tensor<3>, grid: Tensor<4>) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
+        let [b, n, d] = x.dims();
+        let s = self.slots.dims()[1];
+        let Some(inputs) = inputs else {
+            return (self.slots.val().expand([b, s, d]), self.s_p.val().expand([b, s, 1, 2]), self.s_s.val().expand([b, s, 1, 2]));
+        };
+        let seeds = farthest_tokens(super::standardised_tokens(inputs.detach()), s).unsqueeze_dim::<3>(2); // (B, S, 1)
+        let slots = x.gather(1, seeds.clone().expand([b, s, d]));
+        let s_p = grid.clone().reshape([b, n, 2]).gather(1, seeds.expand([b, s, 2])).reshape([b, s, 1, 2]);
+        let everywhere = Tensor::<4>::ones([b, 1, 1, n], &grid.device()) / n as f32;
+        let (_, spread) = position_and_spread(everywhere, grid);
+        (slots, s_p, spread.expand([b, s, 1, 2]))
+    }
+
     /// inputs: (B, N', D_in) backbone tokens; token_indices: (B, N') their grid positions
     /// (None = all N tokens in order). Returns slots (B, S, D_slot) and attention (B, S, N').
     pub fn forward(&self, inputs: Tensor<3>, token_indices: Option<Tensor<2, Int>>) -> SpatialOutput {
         let [b, n, _] = inputs.dims();
         let d = self.slot_dim;
         let s = self.slots.dims()[1];
+        let seed_inputs = self.seeded.then(|| inputs.clone());
         let x = self.init_fc1.forward(self.init_ln0.forward(inputs));
-        let x = self.init_ln4.forward(self.init_fc3.forward(relu(x))).unsqueeze_dim::<4>(1); // (B, 1, N', D)
+        let embedded = self.init_ln4.forward(self.init_fc3.forward(relu(x))); // (B, N', D)
+        let x = embedded.clone().unsqueeze_dim::<4>(1); // (B, 1, N', D)
         // SOLV computes keys f(K x + g(rel)) and values f(V x + g(rel)) for every slot and
         // token, f = f2 . relu . f0. Everything but the relu is affine, which gives the same
         // result in far fewer operations:
@@ -212,9 +239,7 @@ impl SpatialBinder {
         let b2 = self.f2.bias.as_ref().expect("f.2 has a bias").val();
         let grid = self.token_grid(b, token_indices); // (B, 1, N', 2)
 
-        let mut slots = self.slots.val().expand([b, s, d]);
-        let mut s_p = self.s_p.val().expand([b, s, 1, 2]);
-        let mut s_s = self.s_s.val().expand([b, s, 1, 2]);
+        let (mut slots, mut s_p, mut s_s) = self.starts(seed_inputs, embedded, grid.clone());
         let mut last = None;
         for t in 0..=self.iters {
             let prev = slots.clone();
@@ -244,15 +269,69 @@ impl SpatialBinder {
     }
 }
 
+/// Per frame of tokens (B, N, D), `count` of them chosen one after another, each the farthest
+/// (squared distance) from those chosen before, the first the farthest from the frame's mean:
+/// (B, count) token indices. Deterministic (farthest-point sampling, the greedy half of
+/// k-means++ seeding): the far tokens of a frame are its distinct things, however few tokens
+/// each covers.
+pub fn farthest_tokens(tokens: Tensor<3>, count: usize) -> Tensor<2, Int> {
+    let [b, n, d] = tokens.dims();
+    let distance_to = |point: Tensor<3>| (tokens.clone() - point).powi_scalar(2).sum_dim(2).reshape([b, n]);
+    let mut nearest = distance_to(tokens.clone().mean_dim(1));
+    let mut chosen = Vec::with_capacity(count);
+    for k in 0..count {
+        let pick = nearest.clone().argmax(1); // (B, 1)
+        let point = tokens.clone().gather(1, pick.clone().unsqueeze_dim::<3>(2).expand([b, 1, d]));
+        let distance = distance_to(point);
+        nearest = if k == 0 { distance } else { nearest.min_pair(distance) };
+        chosen.push(pick);
+    }
+    Tensor::cat(chosen, 1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::slots::SlotConfig;
 
     #[test]
+    fn farthest_tokens_are_chosen_one_after_another_farthest_from_those_before() {
+        let device = burn::tensor::Device::flex();
+        // One frame of five 1-d tokens: 0, 0, 1, 10, 9 (mean 4). Farthest from the mean: 10
+        // (token 3); then from 10: 0 (token 0, the first of two); then from {10, 0}: 1 or 9
+        // both at 1, the first (token 2); then 9 (token 4, at 1 from 10).
+        let tokens = Tensor::<3>::from_data(burn::tensor::TensorData::new(vec![0.0f32, 0.0, 1.0, 10.0, 9.0], [1, 5, 1]), &device);
+        let picked: Vec<i64> = farthest_tokens(tokens, 4).try_into_vec_as::<i64>().unwrap();
+        assert_eq!(picked, vec![3, 0, 2, 4]);
+    }
+
+    #[test]
+    fn seeded_slots_start_as_the_farthest_tokens_at_their_positions() {
+        let device = burn::tensor::Device::flex();
+        let c = SlotConfig { num_slots: 2, slot_dim: 8, iters: 1, grid: (2, 2), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default(), seeded_starts: true };
+        let binder = SpatialBinder::load(&mut ParamLoader::random(1, &device), &c);
+        assert!(!binder.slots.is_require_grad() && !binder.s_p.is_require_grad() && !binder.s_s.is_require_grad(), "the learned starts are not trained");
+        // Four tokens of +-1 (already standardised), at squared distances 8.5, 4.5, 4.5, 4.5
+        // from their mean and 0, 16, 16, 24 from token 0: the seeds are tokens 0 and 3.
+        let inputs: Vec<f32> = [[1, 1, -1, 1, 1, -1, -1, -1], [1, -1, 1, -1, 1, -1, -1, 1], [1, 1, -1, -1, -1, -1, 1, 1], [1, -1, 1, -1, -1, -1, 1, 1]].iter().flatten().map(|&v| v as f32).collect();
+        let inputs = Tensor::<3>::from_data(burn::tensor::TensorData::new(inputs, [1, 4, 8]), &device);
+        let x = Tensor::<3>::from_data(burn::tensor::TensorData::new((0..32).map(|i| i as f32).collect::<Vec<f32>>(), [1, 4, 8]), &device);
+        let (slots, s_p, s_s) = binder.starts(Some(inputs), x, binder.token_grid(1, None));
+        let slots: Vec<f32> = slots.try_into_vec_as::<f32>().unwrap();
+        assert_eq!(slots[..8], (0..8).map(|i| i as f32).collect::<Vec<_>>()[..], "slot 0 is token 0's embedding");
+        assert_eq!(slots[8..], (24..32).map(|i| i as f32).collect::<Vec<_>>()[..], "slot 1 is token 3's");
+        // abs_grid puts token 0 at (x, y) = (-1, -1) and token 3 at (1, 1); the grid's spread
+        // is 1 along each.
+        let s_p: Vec<f32> = s_p.try_into_vec_as::<f32>().unwrap();
+        assert_eq!(s_p, vec![-1.0, -1.0, 1.0, 1.0]);
+        let s_s: Vec<f32> = s_s.try_into_vec_as::<f32>().unwrap();
+        assert!(s_s.iter().all(|v| (v - 1.0).abs() < 1e-6), "the whole grid's spread: {s_s:?}");
+    }
+
+    #[test]
     fn a_centred_start_places_every_slot_at_the_grid_centre_with_its_spread_untrained() {
         let device = burn::tensor::Device::flex();
-        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default() };
+        let c = SlotConfig { num_slots: 3, slot_dim: 8, iters: 1, grid: (3, 4), input_dim: 8, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default(), seeded_starts: false };
         let binder = SpatialBinder::load(&mut ParamLoader::random(1, &device), &c).with_centred_start();
         let s_p: Vec<f32> = binder.s_p.val().try_into_vec_as::<f32>().unwrap();
         let s_s: Vec<f32> = binder.s_s.val().try_into_vec_as::<f32>().unwrap();

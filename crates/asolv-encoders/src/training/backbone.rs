@@ -447,7 +447,7 @@ pub fn value_affinity(values: Tensor<3>) -> Tensor<3> {
 /// objects, so that slots reconstructing them take one object each.
 pub fn affinity_loss(features: Tensor<2>, values: Tensor<2>) -> Tensor<1> {
     let [m, d] = features.dims();
-    let unit = super::standardised_tokens(features.reshape([1, m, d])).reshape([m, d]);
+    let unit = crate::slots::standardised_tokens(features.reshape([1, m, d])).reshape([m, d]);
     let correlation = unit.clone().matmul(unit.transpose()) / d as f32;
     let target = value_affinity(values.unsqueeze_dim::<3>(0)).reshape([m, m]);
     let weight = target.clone().sum_dim(1).recip(); // (M, 1), at most 1: A_ii = 1

@@ -45,7 +45,7 @@ use serde::{Deserialize, Serialize};
 use crate::EncoderError;
 use crate::dinov2::{DinoV2, DinoV2Config, patchify};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, normalised};
-use crate::slots::{PixelReadout, Segmentation, SlotConfig};
+use crate::slots::{PixelReadout, Segmentation, SlotConfig, standardised_tokens};
 use crate::slots::solv::{MergeMode, Solv, reconstruction_loss};
 use crate::weights::{ParamLoader, ParamRecord, export_state_dict};
 use schedule::{clip_global_norm, learning_rate, merge_skip_probability};
@@ -226,6 +226,7 @@ impl TrainConfig {
             background_layer: false,
             segmentation: Default::default(),
             pixels: Default::default(),
+            seeded_starts: false,
         };
         let mut config = TrainConfig {
             backbone,
@@ -548,15 +549,6 @@ impl Batch {
 
 fn yes() -> bool {
     true
-}
-
-/// Tokens (B, N, D) each standardised over its D channels (zero mean, unit variance), so that
-/// clustering weighs every channel alike whatever the features' scale.
-fn standardised_tokens(tokens: Tensor<3>) -> Tensor<3> {
-    let mean = tokens.clone().mean_dim(2);
-    let centred = tokens - mean;
-    let std = (centred.clone().powi_scalar(2).mean_dim(2) + 1e-6).sqrt();
-    centred / std
 }
 
 /// ImageNet-normalised frames (B, 3, H, W) -> each pixel's chromaticity, its colour over its

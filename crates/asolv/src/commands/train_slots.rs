@@ -68,8 +68,12 @@ pub struct TrainSlotsArgs {
     #[arg(long)]
     pub target: Option<String>,
     /// Start every slot at the frame's centre instead of at learned positions (see docs/training.md).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "seeded_slot_starts")]
     pub centred_slot_starts: bool,
+    /// Start each frame's slots at its tokens farthest apart in feature space, each slot as its
+    /// token's embedding, instead of at learned starts (see docs/training.md).
+    #[arg(long)]
+    pub seeded_slot_starts: bool,
     /// Give the decoder a background layer behind the slots that paints the videos' median
     /// frame (pixel_patches target; a fixed camera's videos): slots are left to what moves or
     /// differs between videos.
@@ -164,6 +168,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     }
     config.seed = args.seed;
     config.learned_slot_starts &= !args.centred_slot_starts;
+    config.slots.seeded_starts |= args.seeded_slot_starts;
     config.backbone.depth = args.backbone_depth.unwrap_or(config.backbone.depth);
     config.epochs = args.epochs.unwrap_or(config.epochs);
     config.steps_per_epoch = args.steps_per_epoch.unwrap_or(config.steps_per_epoch);
