@@ -134,19 +134,20 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     let (bb, slots) = (dir.path().join("bb"), dir.path().join("slots"));
     let o = asolv(&[
         "train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--cues", "chromaticity,flow,travel,depth,moving,moving_chromaticity", "--steps", "2", "--batch-size", "2",
-        "--out", bb.to_str().unwrap(), "--json",
+        "--affinity-weight", "0.5", "--out", bb.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(report["steps"], 2);
     let cues = serde_json::json!(["chromaticity", "flow", "travel", "depth", "moving", "moving_chromaticity"]);
     assert_eq!(report["config"]["cues"], cues);
+    assert_eq!(report["config"]["affinity_weight"], 0.5);
     assert!(report["final_loss"].as_f64().unwrap().is_finite());
     let backbone = bb.join("backbone.safetensors");
     let o = asolv(&[
         "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "2",
-        "--batch-size", "2", "--cluster-weight", "1", "--cluster-on", "backbone_cues", "--slot-value-weight", "0.5", "--merge-distance", "0", "--out",
-        slots.to_str().unwrap(), "--json",
+        "--batch-size", "2", "--cluster-weight", "1", "--cluster-on", "backbone_cues", "--slot-value-weight", "0.5", "--merge-distance", "0", "--cluster-balanced",
+        "--seeded-slot-starts", "--out", slots.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -157,6 +158,8 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     assert_eq!(config["cluster_on"], "backbone_cues", "clustered by the cues its head (beside the backbone) predicts");
     assert_eq!((config["slot_value_weight"].as_f64(), config["merge_distance"].as_f64()), (Some(0.5), Some(0.0)));
     assert_eq!(config["backbone_supervision"]["labels"], false);
+    assert!(config["backbone_supervision"]["method"].as_str().unwrap().contains("feature affinity"), "{}", config["backbone_supervision"]);
+    assert_eq!((config["cluster_balanced"].as_bool(), config["slots"]["seeded_starts"].as_bool()), (Some(true), Some(true)));
     // The slot file names its backbone: on the one it was trained on it segments, on another
     // it is refused.
     let seg = |backbone: &std::path::Path| {
