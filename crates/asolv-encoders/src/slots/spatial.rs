@@ -74,6 +74,13 @@ pub(crate) fn position_and_spread(attn: Tensor<4>, grid: Tensor<4>) -> (Tensor<4
     (s_p, s_s)
 }
 
+/// The spread of a slot that attends to every token of `grid` (B, 1, N, 2) alike: (B, 1, 1, 2).
+fn whole_spread(grid: Tensor<4>) -> Tensor<4> {
+    let [b, _, n, _] = grid.dims();
+    let uniform = Tensor::<4>::ones([b, 1, 1, n], &grid.device()) / n as f32;
+    position_and_spread(uniform, grid).1
+}
+
 /// Grid positions relative to each slot, in units of `sigma * S_s`: `(grid - S_p) / (S_s * 5)`.
 pub(crate) fn relative(grid: Tensor<4>, s_p: Tensor<4>, s_s: Tensor<4>) -> Tensor<4> {
     (grid - s_p) / (s_s * SIGMA)
@@ -160,12 +167,7 @@ impl SpatialBinder {
     /// positions follow from it. (Learned starting positions, under a fixed camera, let each
     /// slot claim a region of the frame whatever is in it; asolv's from-scratch default.)
     pub fn with_centred_start(mut self) -> Self {
-        // The spread of a slot that attends to every token alike.
-        let grid = self.abs_grid.val(); // (1, 1, N, 2)
-        let n = grid.dims()[2];
-        let uniform = Tensor::<4>::ones([1, 1, 1, n], &grid.device()) / n as f32;
-        let (_, spread) = position_and_spread(uniform, grid); // (1, 1, 1, 2)
-        let spreads = spread.repeat_dim(1, self.s_s.dims()[1]);
+        let spreads = whole_spread(self.abs_grid.val()).repeat_dim(1, self.s_s.dims()[1]); // (1, S, 1, 2)
         self.s_s = Param::initialized(self.s_s.id, spreads).set_require_grad(false);
         self.s_p = Param::initialized(self.s_p.id, self.s_p.val().zeros_like()).set_require_grad(false);
         self
@@ -204,9 +206,7 @@ impl SpatialBinder {
         let seeds = farthest_tokens(super::standardised_tokens(inputs.detach()), s).unsqueeze_dim::<3>(2); // (B, S, 1)
         let slots = x.gather(1, seeds.clone().expand([b, s, d]));
         let s_p = grid.clone().reshape([b, n, 2]).gather(1, seeds.expand([b, s, 2])).reshape([b, s, 1, 2]);
-        let everywhere = Tensor::<4>::ones([b, 1, 1, n], &grid.device()) / n as f32;
-        let (_, spread) = position_and_spread(everywhere, grid);
-        (slots, s_p, spread.expand([b, s, 1, 2]))
+        (slots, s_p, whole_spread(grid).expand([b, s, 1, 2]))
     }
 
     /// inputs: (B, N', D_in) backbone tokens; token_indices: (B, N') their grid positions

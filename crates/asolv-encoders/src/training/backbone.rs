@@ -193,7 +193,7 @@ impl BackboneTrainConfig {
             Some("batch size, steps and checkpoint interval must be positive".into())
         } else if !self.affinity_weight.is_finite() || self.affinity_weight < 0.0 {
             Some(format!("affinity weight {} must be finite and at least 0", self.affinity_weight))
-        } else if self.affinity_weight > 0.0 && !(self.cues.contains(&Cue::Moving) && self.cues.contains(&Cue::MovingChromaticity)) {
+        } else if self.affinity_weight > 0.0 && !has_moving_cues(&self.cues) {
             Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree)".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
             Some(format!("learning rate {} and gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.lr, self.grad_clip, self.warmup_fraction))
@@ -411,8 +411,9 @@ pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgre
     let [_, n, _] = target.dims();
     let token_cues = target.reshape([b, n, c, p * p]).mean_dim(3).reshape([b, n, c]);
     let values = moving_colour_of(&config.cues, &progress.cue_mean, &progress.cue_std, token_cues).expect("validated: the moving cues are there");
-    let picked: Vec<i64> = rand::seq::index::sample(&mut rng, b * n, AFFINITY_TOKENS.min(b * n)).into_iter().map(|i| i as i64).collect();
-    let picked = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(picked.clone(), [picked.len()]), device);
+    let count = AFFINITY_TOKENS.min(b * n);
+    let picked: Vec<i64> = rand::seq::index::sample(&mut rng, b * n, count).into_iter().map(|i| i as i64).collect();
+    let picked = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(picked, [count]), device);
     let d = features.dims()[2];
     let features = features.reshape([b * n, d]).select(0, picked.clone());
     let values = values.reshape([b * n, 3]).select(0, picked);
@@ -580,6 +581,11 @@ pub fn moving_colour(moving: Tensor<3>, moving_chromaticity: Tensor<3>) -> Tenso
     moving_chromaticity / moving.clamp_min(MOVING_MAJORITY) * majority
 }
 
+/// Whether `cues` has both moving cues, which [`moving_colour`] is made from.
+fn has_moving_cues(cues: &[Cue]) -> bool {
+    cues.contains(&Cue::Moving) && cues.contains(&Cue::MovingChromaticity)
+}
+
 /// [`moving_colour`] of per-token cues (B, N, C) standardised by `mean` and `std`, in the
 /// channel order of `cues`; None unless `cues` has both moving cues.
 fn moving_colour_of(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3>) -> Option<Tensor<3>> {
@@ -624,7 +630,7 @@ impl CueHead {
 
     /// Whether its clustering values are colours (it predicts both moving cues).
     pub fn gives_colours(&self) -> bool {
-        self.cues.contains(&Cue::Moving) && self.cues.contains(&Cue::MovingChromaticity)
+        has_moving_cues(&self.cues)
     }
 
     /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),
