@@ -1,15 +1,19 @@
 //! asolv's embedded default encoder. No DINOv2 or SOLV weights can be downloaded where asolv is
-//! built and tested, so asolv trains its own: SOLV's slot model, merger and the what/where head
-//! on a small ViT/8 trained from scratch on pixel patches of simulator videos
-//! ([`crate::training::TrainConfig::sim_default`]). Its weights are shipped in the repository
+//! built and tested, so asolv trains its own, by the paper's recipe: a backbone pretrained on
+//! simulator videos, without labels, plays DINOv2's part (a 2-block, 128-wide ViT/8 at 192x256,
+//! [`crate::training::backbone::BackboneTrainConfig::sim_default`]), and SOLV's slot model,
+//! merger and what/where head learn on its frozen features
+//! ([`crate::training::TrainConfig::sim_default`]). The weights are shipped in the repository
 //! (`crates/asolv-encoders/default/`) and compiled into the binary, so every command that needs
 //! an encoder has one on a fresh machine. They are reproduced from scratch by
 //!
 //! ```text
-//! asolv train-slots --preset sim-default --sim-episodes 40 --out crates/asolv-encoders/default
+//! asolv train-backbone --out bb
+//! asolv train-slots --backbone-weights bb/backbone.safetensors --sim-episodes 40 --out crates/asolv-encoders/default
 //! ```
 //!
-//! (`default/train.json` records the run that made the shipped files.)
+//! (`default/train.json` records the run that made the shipped slot model, `default/backbone.json`
+//! the backbone's.)
 
 use crate::EncoderError;
 use crate::training::backbone::Supervision;

@@ -32,7 +32,7 @@ fn tiny(target: Target) -> TrainConfig {
         pixels: Default::default(),
         seeded_starts: false,
     };
-    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, cluster_weight: 0.0, ..TrainConfig::sim_default() }
+    TrainConfig { backbone, slots, target, backbone_positions: true, decoder_positions: true, learned_slot_starts: true, batch_size: 2, epochs: 3, steps_per_epoch: 4, checkpoint_every: 2, seed: 5, lr: 3e-3, cluster_weight: 0.0, ..TrainConfig::sim_scratch() }
 }
 
 /// Squares of two colours moving across a grey 8x12 background, 1 m from the camera where the
@@ -119,13 +119,14 @@ fn the_slot_models_gradients_on_a_frozen_backbone_with_feature_clustering_match_
 
 #[test]
 fn the_slot_models_gradients_with_clustering_on_the_backbones_predicted_cues_match_finite_differences() {
-    // With the slot-value loss too, which reads the same values, on centred slot starts (as it
-    // is trained): through a learned start's spread near 0 (S_s ~ N(0, 0.02)) the slots curve too
+    // With the slot-value loss too, which reads the same values (carried 3 times as large), on
+    // centred slot starts (as it is trained): through a learned start's spread near 0 (S_s ~ N(0, 0.02)) the slots curve too
     // sharply for finite differences.
     let config = TrainConfig {
         cluster_weight: 0.5,
         cluster_on: ClusterValues::BackboneCues,
         slot_value_weight: 0.5,
+        slot_value_scale: 3.0,
         learned_slot_starts: false,
         ..tiny(Target::BackboneFeatures)
     };

@@ -103,7 +103,7 @@ fn train_slots_trains_on_frame_folders_resumes_and_gives_an_encoder() {
     }
     let (videos, out) = (dir.path().join("videos"), dir.path().join("trained"));
     let train = |extra: &[&str]| {
-        let mut args = vec!["train-slots", "--videos", videos.to_str().unwrap(), "--epochs", "2", "--steps-per-epoch", "1", "--batch-size", "2", "--out", out.to_str().unwrap(), "--json"];
+        let mut args = vec!["train-slots", "--preset", "sim-scratch", "--videos", videos.to_str().unwrap(), "--epochs", "2", "--steps-per-epoch", "1", "--batch-size", "2", "--out", out.to_str().unwrap(), "--json"];
         args.extend_from_slice(extra);
         asolv(&args)
     };
@@ -146,20 +146,21 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     let backbone = bb.join("backbone.safetensors");
     let o = asolv(&[
         "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "2",
-        "--batch-size", "2", "--cluster-weight", "1", "--cluster-on", "backbone_cues", "--slot-value-weight", "0.5", "--merge-distance", "0", "--cluster-balanced",
-        "--seeded-slot-starts", "--out", slots.to_str().unwrap(), "--json",
+        "--batch-size", "2", "--slot-value-weight", "0.5", "--slot-value-scale", "4", "--merge-distance", "0", "--cluster-balanced", "--out", slots.to_str().unwrap(),
+        "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let config = &report["config"];
     assert_eq!(config["target"], "backbone_features", "SOLV's target on a pretrained backbone");
     assert_eq!(config["slots"]["grid"], serde_json::json!([24, 32]), "the backbone's token grid at its 192x256 input");
+    assert_eq!(report["frame_size"], serde_json::json!([192, 256]), "videos rendered at the backbone's input, not upsampled to it");
     assert_eq!(config["backbone_supervision"]["cues"], cues);
     assert_eq!(config["cluster_on"], "backbone_cues", "clustered by the cues its head (beside the backbone) predicts");
-    assert_eq!((config["slot_value_weight"].as_f64(), config["merge_distance"].as_f64()), (Some(0.5), Some(0.0)));
+    assert_eq!((config["slot_value_weight"].as_f64(), config["slot_value_scale"].as_f64(), config["merge_distance"].as_f64()), (Some(0.5), Some(4.0), Some(0.0)));
     assert_eq!(config["backbone_supervision"]["labels"], false);
     assert!(config["backbone_supervision"]["method"].as_str().unwrap().contains("feature affinity"), "{}", config["backbone_supervision"]);
-    assert_eq!((config["cluster_balanced"].as_bool(), config["slots"]["seeded_starts"].as_bool()), (Some(true), Some(true)));
+    assert_eq!((config["cluster_balanced"].as_bool(), config["slots"]["seeded_starts"].as_bool()), (Some(true), Some(true)), "seeded: the preset's");
     // The slot file names its backbone: on the one it was trained on it segments, on another
     // it is refused.
     let seg = |backbone: &std::path::Path| {
@@ -214,6 +215,11 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("has no `supervision` metadata"), "{err}");
+    // The sim-default preset needs such a backbone, and says where to get one.
+    let o = asolv(&["train-slots", "--sim-episodes", "1", "--out", dir.path().join("s3").to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("asolv train-backbone") && err.contains("--backbone-weights") && err.contains("sim-scratch"), "{err}");
     let o = asolv(&["train-backbone", "--cues", "chromaticity,edges", "--out", dir.path().join("e").to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown cue \"edges\""));
 }
@@ -224,7 +230,7 @@ fn train_slots_renders_depth_and_the_background_for_the_targets_that_need_them()
     for (target, starts) in [("pixel_patches_and_depth", None), ("foreground_patches", Some("--centred-slot-starts"))] {
         let out = dir.path().join(target);
         let mut args = vec![
-            "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--target", target, "--epochs", "1", "--steps-per-epoch", "2",
+            "train-slots", "--preset", "sim-scratch", "--sim-episodes", "1", "--frame-step", "50", "--target", target, "--epochs", "1", "--steps-per-epoch", "2",
             "--batch-size", "2", "--out", out.to_str().unwrap(), "--json",
         ];
         args.extend(starts);
@@ -239,7 +245,7 @@ fn train_slots_renders_depth_and_the_background_for_the_targets_that_need_them()
     // Recorded videos have neither depth nor, in general, a fixed camera.
     frames(&dir.path().join("videos/video_0"), 3);
     for target in ["pixel_patches_and_depth", "foreground_patches"] {
-        let o = asolv(&["train-slots", "--videos", dir.path().join("videos").to_str().unwrap(), "--target", target, "--out", dir.path().join("v").to_str().unwrap()]);
+        let o = asolv(&["train-slots", "--preset", "sim-scratch", "--videos", dir.path().join("videos").to_str().unwrap(), "--target", target, "--out", dir.path().join("v").to_str().unwrap()]);
         assert!(!o.status.success());
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains("depth maps") || err.contains("background"), "{target}: {err}");
@@ -253,7 +259,7 @@ fn train_slots_clusters_by_chromaticity_and_paints_a_background_on_request() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("c");
     let o = asolv(&[
-        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "2",
+        "train-slots", "--preset", "sim-scratch", "--sim-episodes", "1", "--frame-step", "50", "--epochs", "1", "--steps-per-epoch", "2", "--batch-size", "2",
         "--patch-size", "4", "--cluster-weight", "1", "--background-layer", "--motion-mask-weight", "0.5", "--out", out.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -288,7 +294,7 @@ fn train_slots_clusters_by_chromaticity_and_paints_a_background_on_request() {
     // Without the clustering loss, SOLV's decoder masks, upsampled.
     let plain = dir.path().join("p");
     let o = asolv(&[
-        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--epochs", "1", "--steps-per-epoch", "1", "--batch-size", "2", "--cluster-weight", "0",
+        "train-slots", "--preset", "sim-scratch", "--sim-episodes", "1", "--frame-step", "50", "--epochs", "1", "--steps-per-epoch", "1", "--batch-size", "2", "--cluster-weight", "0",
         "--out", plain.to_str().unwrap(), "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -297,7 +303,7 @@ fn train_slots_clusters_by_chromaticity_and_paints_a_background_on_request() {
 
     let bad = dir.path().join("bad");
     for (extra, expected) in [(["--patch-size", "5"], "must divide"), (["--motion-mask-weight", "1"], "only with the decoder's background layer")] {
-        let mut args = vec!["train-slots", "--sim-episodes", "1", "--frame-step", "50", "--out", bad.to_str().unwrap()];
+        let mut args = vec!["train-slots", "--preset", "sim-scratch", "--sim-episodes", "1", "--frame-step", "50", "--out", bad.to_str().unwrap()];
         args.extend(extra);
         let o = asolv(&args);
         assert!(!o.status.success());

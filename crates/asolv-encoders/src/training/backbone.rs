@@ -159,21 +159,23 @@ pub struct BackboneTrainConfig {
 
 impl BackboneTrainConfig {
     /// asolv's stand-in for DINOv2: a 2-block, 128-wide ViT/8 at 192 x 256 (a 24 x 32 token
-    /// grid, on which the container covers about 5 tokens and the cup 2), with positions.
+    /// grid, on which the container covers about 5 tokens and the cup 2), with positions,
+    /// trained to predict what moves and its colour, its features' affinities following that
+    /// colour (the embedded default's backbone; docs/experiments.md has the others tried).
     pub fn sim_default() -> Self {
         BackboneTrainConfig {
             backbone: DinoV2Config { embed_dim: 128, depth: 2, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() },
             input: (192, 256),
             positions: true,
-            cues: vec![Cue::Chromaticity, Cue::Flow, Cue::Travel],
-            batch_size: 16,
-            steps: 1500,
+            cues: vec![Cue::Moving, Cue::MovingChromaticity],
+            batch_size: 8,
+            steps: 1200,
             lr: 1e-3,
             warmup_fraction: 0.05,
             grad_clip: 1.0,
             seed: 0,
             checkpoint_every: 100,
-            affinity_weight: 0.0,
+            affinity_weight: 1.0,
         }
     }
 

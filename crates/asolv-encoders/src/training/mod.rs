@@ -168,6 +168,12 @@ pub struct TrainConfig {
     /// vectors, cannot.
     #[serde(default)]
     pub slot_value_weight: f64,
+    /// How many times the values the slots carry under the slot-value loss (the loss itself
+    /// divided by its square, so that its pull on the assignment is the scale's alone). The
+    /// merger compares whole slot vectors, in which 3 colour channels of about 0.3 apart weigh
+    /// little beside the other 125; carried larger, they tell the merger the objects apart.
+    #[serde(default = "unit_scale")]
+    pub slot_value_scale: f64,
     pub seed: u64,
     pub checkpoint_every: usize,
     /// What supervised a pretrained backbone (from its file's metadata); None when the backbone
@@ -175,6 +181,13 @@ pub struct TrainConfig {
     #[serde(default)]
     pub backbone_supervision: Option<backbone::Supervision>,
 }
+
+/// How many times the colour of what moves the default's slots carry (measured:
+/// docs/experiments.md).
+pub const SLOT_VALUE_SCALE: f64 = 1.0;
+
+/// Epochs of 100 steps the default's slot model trains (measured: docs/experiments.md).
+const SIM_DEFAULT_EPOCHS: usize = 5;
 
 impl TrainConfig {
     /// SOLV's YouTube-VIS recipe on DINOv2 ViT-B/14 features at 336x504.
@@ -199,20 +212,22 @@ impl TrainConfig {
             cluster_on: ClusterValues::Chromaticity,
             cluster_balanced: false,
             slot_value_weight: 0.0,
+            slot_value_scale: 1.0,
             seed: 0,
             checkpoint_every: 500,
             backbone_supervision: None,
         }
     }
 
-    /// asolv's embedded default: a 2-block, 128-wide ViT/8 at 96x128 trained from scratch with
-    /// SOLV's slot model (8 slots of 128, so the head still gives 4 x (128 + 100) = 912) on
-    /// pixel patches of simulator videos, sized to train in under half an hour on 2 cores:
-    /// single-frame windows, a 128-wide decoder, and neither the backbone's nor the decoder's
-    /// absolute position codes (both zero and untrained), without which slots partition the
-    /// static scene by position rather than by content; and the chromaticity clustering loss
-    /// (weight 1), which makes the segments follow colour.
-    pub fn sim_default() -> Self {
+    /// asolv's first embedded default (to 0.2): a 2-block, 128-wide ViT/8 at 96x128 trained from
+    /// scratch with SOLV's slot model (8 slots of 128, so the head still gives 4 x (128 + 100) =
+    /// 912) on pixel patches of simulator videos, sized to train in under half an hour on 2
+    /// cores: single-frame windows, a 128-wide decoder, and neither the backbone's nor the
+    /// decoder's absolute position codes (both zero and untrained), without which slots
+    /// partition the static scene by position rather than by content; and the chromaticity
+    /// clustering loss (weight 1), which makes the segments follow colour (not objects: the
+    /// robot with the table, the cup and the container with the floor).
+    pub fn sim_scratch() -> Self {
         let backbone = DinoV2Config { embed_dim: 128, depth: 2, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() };
         let slots = SlotConfig {
             num_slots: 8,
@@ -240,6 +255,34 @@ impl TrainConfig {
             ..Self::solv(100)
         };
         config.set_cluster_weight(1.0);
+        config
+    }
+
+    /// asolv's embedded default, SOLV's recipe on a stand-in for DINOv2: the slot model of
+    /// [`Self::sim_scratch`] on the frozen features of a backbone pretrained by `asolv
+    /// train-backbone` ([`backbone::BackboneTrainConfig::sim_default`]: a 2-block, 128-wide
+    /// ViT/8 at 192x256, a 24x32 token grid), which it reconstructs (SOLV's target). On top of
+    /// SOLV's objective, which alone gives one segment or position stripes here: the clustering
+    /// loss on the colour of what moves that the backbone's cue head predicts, the slot-value
+    /// loss (each slot carries that colour, [`SLOT_VALUE_SCALE`] times, so the merger tells
+    /// objects apart by it) and slots seeded at each frame's most distinct tokens
+    /// ([`SlotConfig::seeded_starts`]). The file's metadata fills in the backbone
+    /// (`use_pretrained_backbone` in the CLI), including what supervised it.
+    pub fn sim_default() -> Self {
+        let pretrained = backbone::BackboneTrainConfig::sim_default();
+        let (p, d) = (pretrained.backbone.patch_size, pretrained.backbone.embed_dim);
+        let mut config = Self::sim_scratch();
+        config.slots.grid = (pretrained.input.0 / p, pretrained.input.1 / p);
+        config.slots.input_dim = d;
+        config.slots.target_dim = d;
+        config.slots.seeded_starts = true;
+        config.backbone = pretrained.backbone;
+        config.target = Target::BackboneFeatures;
+        config.backbone_positions = true;
+        config.cluster_on = ClusterValues::BackboneCues;
+        config.slot_value_weight = 1.0;
+        config.slot_value_scale = SLOT_VALUE_SCALE;
+        config.epochs = SIM_DEFAULT_EPOCHS;
         config
     }
 
@@ -293,6 +336,8 @@ impl TrainConfig {
             Some(format!("clustering weight {} must be at least 0", self.cluster_weight))
         } else if !(self.slot_value_weight >= 0.0) || (self.slot_value_weight > 0.0 && self.cluster_weight == 0.0) {
             Some(format!("slot-value weight {} must be at least 0, and above 0 only with the clustering loss, whose values it reads", self.slot_value_weight))
+        } else if !(self.slot_value_scale > 0.0 && self.slot_value_scale.is_finite()) {
+            Some(format!("slot-value scale {} must be a finite number above 0", self.slot_value_scale))
         } else if matches!(self.cluster_on, ClusterValues::BackboneFeatures | ClusterValues::BackboneCues) && self.target != Target::BackboneFeatures {
             Some(format!("clustering on the backbone's {:?} needs it frozen (target backbone_features), not {:?}", self.cluster_on, self.target))
         } else if !(self.motion_mask_weight >= 0.0) || (self.motion_mask_weight > 0.0 && !s.background_layer) {
@@ -450,7 +495,8 @@ impl Built {
             if config.slot_value_weight > 0.0 {
                 let s = config.slots.num_slots;
                 let slots_mid = out.spatial_slots.clone().reshape([b, f, s, config.slots.slot_dim]).narrow(1, f / 2, 1).reshape([b, s, config.slots.slot_dim]);
-                loss = loss + slot_value_loss(slots_mid, out.spatial_assign_mid.clone(), kept.clone()) * config.slot_value_weight;
+                let c = config.slot_value_scale;
+                loss = loss + slot_value_loss(slots_mid, out.spatial_assign_mid.clone(), kept.clone() * c) * (config.slot_value_weight / (c * c));
             }
             let weights = config.cluster_balanced.then(|| balancing_weights(kept.clone()));
             loss = loss + clustering_loss(out.spatial_assign_mid, kept, weights) * config.cluster_weight;
@@ -549,6 +595,10 @@ impl Batch {
 
 fn yes() -> bool {
     true
+}
+
+fn unit_scale() -> f64 {
+    1.0
 }
 
 /// ImageNet-normalised frames (B, 3, H, W) -> each pixel's chromaticity, its colour over its
@@ -863,9 +913,19 @@ mod tests {
     }
 
     #[test]
+    fn a_slot_value_scale_must_be_finite_and_positive() {
+        let base = TrainConfig::sim_default();
+        base.validate().unwrap();
+        for scale in [0.0, -2.0, f64::NAN, f64::INFINITY] {
+            let err = TrainConfig { slot_value_scale: scale, ..base.clone() }.validate().unwrap_err().to_string();
+            assert!(err.contains("slot-value scale") && err.contains("above 0"), "{err}");
+        }
+        TrainConfig { slot_value_scale: 10.0, ..base }.validate().unwrap();
+    }
+
+    #[test]
     fn a_balanced_clustering_loss_needs_clustering_on_colours() {
-        let base = TrainConfig { target: Target::BackboneFeatures, ..TrainConfig::sim_default() };
-        let base = TrainConfig { slots: SlotConfig { target_dim: base.backbone.embed_dim, ..base.slots }, ..base };
+        let base = TrainConfig::sim_default();
         for on in [ClusterValues::BackboneFeatures, ClusterValues::Chromaticity] {
             let err = TrainConfig { cluster_balanced: true, cluster_on: on, ..base.clone() }.validate().unwrap_err().to_string();
             assert!(err.contains(&format!("needs clustering (weight 1) on the backbone's cues (the colour of what moves), not on {on:?}")), "{err}");
@@ -883,7 +943,7 @@ mod tests {
 
     #[test]
     fn clustering_backbone_features_needs_a_frozen_backbone() {
-        let mut config = TrainConfig::sim_default();
+        let mut config = TrainConfig::sim_scratch();
         config.cluster_on = ClusterValues::BackboneFeatures;
         let err = config.validate().unwrap_err().to_string();
         assert!(err.contains("needs it frozen (target backbone_features)"), "{err}");

@@ -97,9 +97,9 @@ fn configs() -> Vec<BenchConfig> {
     let vits = [("vits14", 224, 224, 8), ("vitb14", 336, 504, 1), ("vitb14", 336, 504, 8)];
     let vit_rows = vits.into_iter().flat_map(|(backbone, h, w, b)| ["backbone", "slots", "encoder"].map(|model| c(model, backbone, h, w, b)));
     vit_rows.chain([
-        // The embedded default (a 2-block, 128-wide ViT/8 at 96x128 and the slot model on its
-        // 12x16 tokens), at the batch evaluation encodes: the cost of every A-SOLV row here.
-        c("encoder", "default", 96, 128, 32),
+        // The embedded default (a 2-block, 128-wide ViT/8 at 192x256 and the slot model on its
+        // 24x32 tokens), at the batch evaluation encodes: the cost of every A-SOLV row here.
+        c("encoder", "default", 192, 256, 32),
         c("baseline", "resnet50", 224, 224, 8),
         c("baseline", "byol", 224, 224, 8),
         c("baseline", "clip", 224, 224, 8),

@@ -84,8 +84,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     report.settings["demo"] = serde_json::json!({
         "successes": args.successes, "failures": args.failures,
         "note": "smaller than the paper's protocol (103 trajectories, 5 agents x 100 rollouts, 80 epochs, every step observed) to run on 2 CPU cores; \
-                 the A-SOLV row's encoder is asolv's embedded default (a 2-block ViT/8 at 96x128 and SOLV's slot model, trained by \
-                 `asolv train-slots --preset sim-default` on simulator videos), not DINOv2 + SOLV",
+                 the A-SOLV row's encoder is asolv's embedded default (a 2-block ViT/8 at 192x256 pretrained by `asolv train-backbone` \
+                 on simulator videos to predict what moves and its colour, no labels, and SOLV's slot model on its frozen features, \
+                 trained by `asolv train-slots --preset sim-default`), not DINOv2 + SOLV",
     });
     table::write_reports(&args.out, &report)?;
     if args.json {

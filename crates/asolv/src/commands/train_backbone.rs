@@ -47,7 +47,7 @@ pub struct TrainBackboneArgs {
     pub scene: String,
     /// The cues to predict, comma-separated: chromaticity, flow, travel, depth, foreground,
     /// foreground_chromaticity, moving, moving_chromaticity.
-    #[arg(long, value_delimiter = ',', default_value = "chromaticity,flow,travel")]
+    #[arg(long, value_delimiter = ',', default_value = "moving,moving_chromaticity")]
     pub cues: Vec<String>,
     /// Transformer blocks (default 2).
     #[arg(long)]
@@ -63,7 +63,7 @@ pub struct TrainBackboneArgs {
     pub lr: Option<f64>,
     /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity):
     /// tokens' features correlate as the colour of what moves in them agrees (0: none).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 1.0)]
     pub affinity_weight: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -26,8 +26,11 @@ use rand::{Rng, SeedableRng};
 
 #[derive(Args, Debug)]
 pub struct TrainSlotsArgs {
-    /// sim-default (asolv's embedded default: small ViT from scratch on pixel patches) or solv
-    /// (SOLV's recipe on frozen DINOv2 ViT-B/14 features; needs --backbone-weights).
+    /// sim-default (asolv's embedded default: SOLV's slot model on the frozen features of a
+    /// backbone pretrained by `asolv train-backbone`, given by --backbone-weights), sim-scratch
+    /// (the first default: a small ViT from scratch on pixel patches, whose slots follow
+    /// colour) or solv (SOLV's recipe on frozen DINOv2 ViT-B/14 features; needs
+    /// --backbone-weights).
     #[arg(long, default_value = "sim-default")]
     pub preset: String,
     /// Frame folders: one sub-folder of JPEG/PNG frames per video (YouTube-VIS layout).
@@ -55,10 +58,10 @@ pub struct TrainSlotsArgs {
     /// Fine-tune from this SOLV checkpoint (model only; fresh optimizer), as the paper does.
     #[arg(long)]
     pub init: Option<PathBuf>,
-    /// Transformer blocks of the from-scratch backbone (sim-default: 2; 0 = patch embedding only).
+    /// Transformer blocks of the from-scratch backbone (sim-scratch: 2; 0 = patch embedding only).
     #[arg(long)]
     pub backbone_depth: Option<usize>,
-    /// Patch size of the from-scratch backbone, at the preset's input size (sim-default: 8,
+    /// Patch size of the from-scratch backbone, at the preset's input size (sim-scratch: 8,
     /// a 12 x 16 token grid at 96 x 128).
     #[arg(long)]
     pub patch_size: Option<usize>,
@@ -67,7 +70,8 @@ pub struct TrainSlotsArgs {
     /// backbone_features.
     #[arg(long)]
     pub target: Option<String>,
-    /// Start every slot at the frame's centre instead of at learned positions (see docs/training.md).
+    /// Start every slot at the frame's centre instead of at learned positions, or at seeded ones
+    /// (see docs/training.md).
     #[arg(long, conflicts_with = "seeded_slot_starts")]
     pub centred_slot_starts: bool,
     /// Start each frame's slots at its tokens farthest apart in feature space, each slot as its
@@ -101,20 +105,24 @@ pub struct TrainSlotsArgs {
     /// value of its tokens (needs --cluster-weight above 0; see docs/training.md).
     #[arg(long)]
     pub slot_value_weight: Option<f64>,
+    /// How many times its tokens' values a slot carries under the slot-value loss, so that the
+    /// merger's distances between slots follow them [default: 1].
+    #[arg(long)]
+    pub slot_value_scale: Option<f64>,
     /// The cue head for --cluster-on backbone_cues [default: cue_head.safetensors beside
     /// --backbone-weights].
     #[arg(long)]
     pub cue_head: Option<PathBuf>,
     #[arg(long)]
     pub epochs: Option<usize>,
-    /// Optimizer steps per epoch (default: the preset's for sim-default; frames / batch for solv).
+    /// Optimizer steps per epoch (default: the preset's for sim-default and sim-scratch; frames / batch for solv).
     #[arg(long)]
     pub steps_per_epoch: Option<usize>,
     #[arg(long)]
     pub batch_size: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Slots of the spatial binder (sim-default: 8; at least the K = 4 the head merges to).
+    /// Slots of the spatial binder (sim presets: 8; at least the K = 4 the head merges to).
     #[arg(long)]
     pub slots: Option<usize>,
     /// The merger's cosine-distance cut in training (SOLV: 0.12; 0: slots are never merged in
@@ -144,8 +152,9 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     let started = Instant::now();
     let mut config = match args.preset.as_str() {
         "sim-default" => TrainConfig::sim_default(),
+        "sim-scratch" => TrainConfig::sim_scratch(),
         "solv" => TrainConfig::solv(1),
-        other => bail!("unknown preset {other:?}: sim-default or solv"),
+        other => bail!("unknown preset {other:?}: sim-default, sim-scratch or solv"),
     };
     if let Some(target) = &args.target {
         config.target = serde_json::from_value(serde_json::json!(target)).map_err(|_| anyhow::anyhow!("unknown target {target:?}: pixel_patches, pixel_patches_and_depth, foreground_patches or backbone_features"))?;
@@ -161,13 +170,9 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         config.slots.target_dim = config.target.dim(p, config.backbone.embed_dim);
     }
     config.slots.background_layer |= args.background_layer;
-    let source = videos(args, &config)?;
-    let frames = source.total_frames();
-    if args.preset == "solv" {
-        config.steps_per_epoch = (frames / config.batch_size).max(1);
-    }
     config.seed = args.seed;
     config.learned_slot_starts &= !args.centred_slot_starts;
+    config.slots.seeded_starts &= !args.centred_slot_starts;
     config.slots.seeded_starts |= args.seeded_slot_starts;
     config.backbone.depth = args.backbone_depth.unwrap_or(config.backbone.depth);
     config.epochs = args.epochs.unwrap_or(config.epochs);
@@ -182,6 +187,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.motion_mask_weight = args.motion_mask_weight.unwrap_or(config.motion_mask_weight);
     config.set_cluster_weight(args.cluster_weight.unwrap_or(config.cluster_weight));
     config.slot_value_weight = args.slot_value_weight.unwrap_or(config.slot_value_weight);
+    config.slot_value_scale = args.slot_value_scale.unwrap_or(config.slot_value_scale);
     config.cluster_balanced |= args.cluster_balanced;
     if let Some(on) = &args.cluster_on {
         config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity, backbone_features or backbone_cues"))?;
@@ -190,7 +196,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     let mut init = ModelInit::default();
     if let Some(path) = &args.backbone_weights {
         let dict = from_hf_names(StateDict::load(path)?);
-        if args.preset == "sim-default" {
+        if args.preset.starts_with("sim-") {
             use_pretrained_backbone(&mut config, &dict, args.target.is_none()).with_context(|| format!("backbone {}", path.display()))?;
         }
         if config.cluster_on == ClusterValues::BackboneCues {
@@ -200,9 +206,17 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         init.backbone = Some(dict);
     } else if args.preset == "solv" {
         bail!("the solv preset trains on frozen DINOv2 features: pass --backbone-weights dinov2_vitb14_pretrain.pth");
+    } else if args.preset == "sim-default" {
+        bail!("the sim-default preset trains on the frozen features of a backbone pretrained by `asolv train-backbone`: pass --backbone-weights OUT/backbone.safetensors (see docs/training.md); --preset sim-scratch trains a backbone from scratch on pixel patches instead");
     }
     if let Some(path) = &args.init {
         init.slots = Some(StateDict::load(path)?);
+    }
+    // Rendered once the input size is known: a pretrained backbone's is its own.
+    let source = videos(args, &config)?;
+    let frames = source.total_frames();
+    if args.preset == "solv" && args.steps_per_epoch.is_none() {
+        config.steps_per_epoch = (frames / config.batch_size).max(1);
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
@@ -223,6 +237,9 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         "steps": progress.steps_done,
         "videos": source.videos(),
         "frames": frames,
+        // The first frame's [height, width] as the videos hold it (simulator videos are
+        // rendered at the input size, so each step only normalises them).
+        "frame_size": first_frame_size(source.as_ref())?,
         "data": progress.data,
         "first_loss": progress.losses.first(),
         "final_loss": progress.losses.last(),
@@ -261,6 +278,14 @@ fn use_pretrained_backbone(config: &mut TrainConfig, dict: &StateDict, default_t
     config.backbone_positions = true;
     config.backbone_supervision = Some(supervision);
     Ok(())
+}
+
+fn first_frame_size(source: &dyn VideoSource) -> Result<Option<[u32; 2]>> {
+    if source.videos() == 0 || source.frames(0) == 0 {
+        return Ok(None);
+    }
+    let frame = source.frame(0, 0)?;
+    Ok(Some([frame.height(), frame.width()]))
 }
 
 /// Writes a training run's report as `OUT/train.json` and prints it (`--json`) or `summary`.
