@@ -90,6 +90,10 @@ fn encode_without_weights_uses_the_embedded_default_and_says_so() {
     let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(sidecar["shape"], serde_json::json!([1, 912]));
     assert!(sidecar["weights"]["embedded_default"]["slots_sha256"].is_string(), "{sidecar}");
+    // What taught its backbone, label-free, from the weight file's metadata.
+    let supervision = &sidecar["weights"]["embedded_default"]["supervision"];
+    assert_eq!(supervision["labels"], false, "{sidecar}");
+    assert!(supervision["method"].as_str().unwrap().contains("colour of what moves"), "{supervision}");
     let half = asolv(&["encode", dir.path().to_str().unwrap(), "--out", out.to_str().unwrap(), "--backbone-weights", "b.pth"]);
     assert!(!half.status.success());
     assert!(String::from_utf8_lossy(&half.stderr).contains("--slot-weights"));
@@ -532,15 +536,19 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
 }
 
 #[test]
-fn the_embedded_default_groups_held_out_foreground_pixels_by_object() {
-    // The figure docs/results.md reports (FG-ARI 0.972 over 20 frames), on the first 3 held-out
-    // frames: a regression check of the shipped weights and their readout, not a benchmark.
+fn the_embedded_default_finds_the_robot_and_the_container_in_held_out_frames() {
+    // The bars for the robot (0.7) and the container (0.5), on the first 3 of eval-seg's
+    // held-out frames: a regression check of the shipped weights and their readout, not a
+    // benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3) is not reached
+    // (0.0 on these frames), so it is not asserted.
     let dir = tempfile::tempdir().unwrap();
     let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["weights"]["embedded_default"].is_object(), "{}", v["weights"]);
     assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("chromaticity")));
+    let iou = |name: &str| v["per_object"][name]["iou"].as_f64().unwrap();
+    assert!(iou("robot") >= 0.7 && iou("container") >= 0.5, "{}", v["per_object"]);
     let fg_ari = v["fg_ari"].as_f64().unwrap();
     assert!(fg_ari >= 0.5, "FG-ARI {fg_ari}");
 }
@@ -567,6 +575,8 @@ fn encoders_lists_the_baselines_with_their_sizes_and_files() {
         let e = list.iter().find(|e| e["name"] == name).unwrap_or_else(|| panic!("{name} not listed"));
         assert_eq!(e["dim"], dim, "{name}");
         assert!(e["weights"].as_str().unwrap().contains(file), "{name}: {}", e["weights"]);
+        // The embedded default says what taught its backbone; the baselines have no such record.
+        assert_eq!(e["supervision"]["labels"].as_bool(), name.starts_with("asolv").then_some(false), "{name}: {}", e["supervision"]);
     }
 }
 

@@ -182,12 +182,13 @@ pub struct TrainConfig {
     pub backbone_supervision: Option<backbone::Supervision>,
 }
 
-/// How many times the colour of what moves the default's slots carry (measured:
-/// docs/experiments.md).
+/// How many times the colour of what moves the default's slots carry (measured: 10 gave the
+/// container 0.02 against 0.38 at 100 steps; docs/experiments.md).
 pub const SLOT_VALUE_SCALE: f64 = 1.0;
 
-/// Epochs of 100 steps the default's slot model trains (measured: docs/experiments.md).
-const SIM_DEFAULT_EPOCHS: usize = 5;
+/// Epochs of 100 steps the default's slot model trains: its figures peak within the first 200
+/// steps and then fall (docs/experiments.md).
+const SIM_DEFAULT_EPOCHS: usize = 2;
 
 impl TrainConfig {
     /// SOLV's YouTube-VIS recipe on DINOv2 ViT-B/14 features at 336x504.
@@ -266,8 +267,9 @@ impl TrainConfig {
     /// loss on the colour of what moves that the backbone's cue head predicts, the slot-value
     /// loss (each slot carries that colour, [`SLOT_VALUE_SCALE`] times, so the merger tells
     /// objects apart by it) and slots seeded at each frame's most distinct tokens
-    /// ([`SlotConfig::seeded_starts`]). The file's metadata fills in the backbone
-    /// (`use_pretrained_backbone` in the CLI), including what supervised it.
+    /// ([`SlotConfig::seeded_starts`]). 200 steps, no merging in training. The file's metadata
+    /// fills in the backbone (`use_pretrained_backbone` in the CLI), including what supervised
+    /// it.
     pub fn sim_default() -> Self {
         let pretrained = backbone::BackboneTrainConfig::sim_default();
         let (p, d) = (pretrained.backbone.patch_size, pretrained.backbone.embed_dim);
@@ -283,6 +285,9 @@ impl TrainConfig {
         config.slot_value_weight = 1.0;
         config.slot_value_scale = SLOT_VALUE_SCALE;
         config.epochs = SIM_DEFAULT_EPOCHS;
+        // Merging in training (SOLV's, from the second epoch on) took the container from 0.74
+        // at 100 steps to 0.01-0.34 after (docs/experiments.md); the head still merges to K.
+        config.merge_distance = 0.0;
         config
     }
 
