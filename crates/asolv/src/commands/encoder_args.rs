@@ -70,8 +70,8 @@ impl EncoderArgs {
             (None, None, None) => {
                 let encoder = AsolvEncoder::embedded_default(head, device)?;
                 tracing::info!(
-                    "no weights given: using asolv's embedded default encoder (a small ViT/8 + SOLV slot model trained on simulator videos; \
-                     pass --backbone-weights DINOV2 --slot-weights SOLV for the paper's)"
+                    "no weights given: using asolv's embedded default encoder (SOLV's slot model on a small ViT/8 pretrained on simulator videos \
+                     without labels; pass --backbone-weights DINOV2 --slot-weights SOLV for the paper's)"
                 );
                 Ok(encoder)
             }
