@@ -94,7 +94,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     } else {
         out!("{}", asolv_eval::table::markdown(&report.rows))?;
         outln!(
-            "\nweights: A-SOLV row = asolv's embedded default encoder (ViT/8 + SOLV slot model trained on simulator videos), not DINOv2 + SOLV.\n\
+            "\nweights: A-SOLV row = asolv's embedded default encoder (SOLV's slot model on a ViT/8 pretrained on simulator videos without labels), not DINOv2 + SOLV.\n\
              counts: {} + {} demonstrations, {} agents x {} rollouts, {} epochs, observations every 10 steps (the paper: 82 + 21, 5 x 100, 80, every step).\n\
              report: {}/table.md, report.json, table.csv, success_rate.png/.svg, reward.png/.svg, rollout.gif, masks.png ({:.0} s)",
             args.successes,
