@@ -182,10 +182,6 @@ pub struct TrainConfig {
     pub backbone_supervision: Option<backbone::Supervision>,
 }
 
-/// How many times the colour of what moves the default's slots carry (measured: 10 gave the
-/// container 0.02 against 0.38 at 100 steps; docs/experiments.md).
-pub const SLOT_VALUE_SCALE: f64 = 1.0;
-
 /// Epochs of 100 steps the default's slot model trains: its figures peak within the first 200
 /// steps and then fall (docs/experiments.md).
 const SIM_DEFAULT_EPOCHS: usize = 2;
@@ -265,11 +261,11 @@ impl TrainConfig {
     /// ViT/8 at 192x256, a 24x32 token grid), which it reconstructs (SOLV's target). On top of
     /// SOLV's objective, which alone gives one segment or position stripes here: the clustering
     /// loss on the colour of what moves that the backbone's cue head predicts, the slot-value
-    /// loss (each slot carries that colour, [`SLOT_VALUE_SCALE`] times, so the merger tells
-    /// objects apart by it) and slots seeded at each frame's most distinct tokens
-    /// ([`SlotConfig::seeded_starts`]). 200 steps, no merging in training. The file's metadata
-    /// fills in the backbone (`use_pretrained_backbone` in the CLI), including what supervised
-    /// it.
+    /// loss (each slot carries that colour at scale 1, so the merger tells objects apart by it;
+    /// 10 gave the container 0.02 against 0.38 at 100 steps, docs/experiments.md) and slots
+    /// seeded at each frame's most distinct tokens ([`SlotConfig::seeded_starts`]). 200 steps,
+    /// no merging in training. The file's metadata fills in the backbone
+    /// (`use_pretrained_backbone` in the CLI), including what supervised it.
     pub fn sim_default() -> Self {
         let pretrained = backbone::BackboneTrainConfig::sim_default();
         let (p, d) = (pretrained.backbone.patch_size, pretrained.backbone.embed_dim);
@@ -283,7 +279,6 @@ impl TrainConfig {
         config.backbone_positions = true;
         config.cluster_on = ClusterValues::BackboneCues;
         config.slot_value_weight = 1.0;
-        config.slot_value_scale = SLOT_VALUE_SCALE;
         config.epochs = SIM_DEFAULT_EPOCHS;
         // Merging in training (SOLV's, from the second epoch on) took the container from 0.74
         // at 100 steps to 0.01-0.34 after (docs/experiments.md); the head still merges to K.
