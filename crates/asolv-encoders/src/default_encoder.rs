@@ -9,14 +9,16 @@
 //!
 //! ```text
 //! asolv train-backbone --out bb
-//! asolv train-slots --backbone-weights bb/backbone.safetensors --sim-episodes 40 --out crates/asolv-encoders/default
+//! asolv train-slots --backbone-weights bb/backbone.safetensors --sim-episodes 40 --checkpoint-every 10 --select-frames 20 --out crates/asolv-encoders/default
 //! ```
 //!
 //! (`default/train.json` records the run that made the shipped slot model, `default/backbone.json`
-//! the backbone's.)
+//! the backbone's.) The slot model's loss uses no labels; its checkpoint (step 100 of 200) was
+//! kept for its score on labelled validation frames, which [`checkpoint_selection`] reports.
 
 use crate::EncoderError;
 use crate::training::backbone::Supervision;
+use crate::training::selection::CheckpointSelection;
 
 /// DINOv2-format backbone (`backbone_config` metadata).
 pub const BACKBONE: &[u8] = include_bytes!("../default/backbone.safetensors");
@@ -31,6 +33,16 @@ pub fn supervision() -> Result<Option<Supervision>, EncoderError> {
 /// [`supervision`] from the embedded backbone already read.
 pub(crate) fn supervision_in(backbone: &asolv_formats::StateDict) -> Result<Option<Supervision>, EncoderError> {
     Supervision::of(backbone).map_err(|reason| EncoderError::Config(format!("<embedded default backbone>: {reason}")))
+}
+
+/// How the embedded slot model's checkpoint was chosen (None: the run's last), from its metadata.
+pub fn checkpoint_selection() -> Result<Option<CheckpointSelection>, EncoderError> {
+    selection_in(&asolv_formats::safetensors_io::read_bytes(SLOTS, "embedded slots")?)
+}
+
+/// [`checkpoint_selection`] from the embedded slot model already read.
+pub(crate) fn selection_in(slots: &asolv_formats::StateDict) -> Result<Option<CheckpointSelection>, EncoderError> {
+    CheckpointSelection::of(slots).map_err(|reason| EncoderError::Config(format!("<embedded default slots>: {reason}")))
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@ use crate::slots::solv::Solv;
 use crate::slots::{PixelReadout, Segmentation, SlotConfig};
 use crate::training::BACKBONE_DIGEST_KEY;
 use crate::training::backbone::Supervision;
+use crate::training::selection::CheckpointSelection;
 use crate::weights::ParamLoader;
 
 /// What a frame encoder offers; every encoder (A-SOLV, baselines) implements it.
@@ -52,8 +53,15 @@ pub enum WeightSource {
     /// Randomly initialised: for tests and demos only; its features mean nothing.
     RandomInit { seed: u64 },
     /// asolv's default, trained on simulator videos and embedded in the binary, with what
-    /// supervised its backbone (from the backbone's metadata).
-    EmbeddedDefault { backbone_sha256: String, slots_sha256: String, supervision: Option<Supervision> },
+    /// supervised its backbone (from the backbone's metadata) and how its slot model's
+    /// checkpoint was chosen, where it is not the run's last (from the slot file's).
+    EmbeddedDefault {
+        backbone_sha256: String,
+        slots_sha256: String,
+        supervision: Option<Supervision>,
+        #[serde(default)]
+        checkpoint_selection: Option<CheckpointSelection>,
+    },
 }
 
 impl WeightSource {
@@ -133,8 +141,10 @@ impl AsolvEncoder {
         let files = (PathBuf::from("<embedded default backbone>"), PathBuf::from("<embedded default slots>"));
         let backbone = dict(BACKBONE, "embedded backbone")?;
         let supervision = crate::default_encoder::supervision_in(&backbone)?;
-        let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision };
-        Self::from_dicts(backbone, dict(SLOTS, "embedded slots")?, head, weights, &files, device)
+        let slots = dict(SLOTS, "embedded slots")?;
+        let checkpoint_selection = crate::default_encoder::selection_in(&slots)?;
+        let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision, checkpoint_selection };
+        Self::from_dicts(backbone, slots, head, weights, &files, device)
     }
 
     /// `files` name the two dicts in errors.

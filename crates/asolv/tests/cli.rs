@@ -94,6 +94,10 @@ fn encode_without_weights_uses_the_embedded_default_and_says_so() {
     let supervision = &sidecar["weights"]["embedded_default"]["supervision"];
     assert_eq!(supervision["labels"], false, "{sidecar}");
     assert!(supervision["method"].as_str().unwrap().contains("colour of what moves"), "{supervision}");
+    // Its slot model's checkpoint was chosen on labelled validation frames, and the sidecar says so.
+    let selection = &sidecar["weights"]["embedded_default"]["checkpoint_selection"];
+    assert_eq!((selection["labels"].as_bool(), selection["metric"].as_str()), (Some(true), Some("miou")), "{sidecar}");
+    assert!(selection["step"].as_u64() <= selection["of_steps"].as_u64(), "{selection}");
     let half = asolv(&["encode", dir.path().to_str().unwrap(), "--out", out.to_str().unwrap(), "--backbone-weights", "b.pth"]);
     assert!(!half.status.success());
     assert!(String::from_utf8_lossy(&half.stderr).contains("--slot-weights"));
@@ -226,6 +230,59 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     assert!(err.contains("asolv train-backbone") && err.contains("--backbone-weights") && err.contains("sim-scratch"), "{err}");
     let o = asolv(&["train-backbone", "--cues", "chromaticity,edges", "--out", dir.path().join("e").to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown cue \"edges\""));
+}
+
+#[test]
+fn train_slots_keeps_the_checkpoint_best_on_validation_frames_resumes_to_it_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let (bb, out) = (dir.path().join("bb"), dir.path().join("slots"));
+    let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--steps", "1", "--batch-size", "1", "--out", bb.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let backbone = bb.join("backbone.safetensors");
+    let train = |select: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1",
+            "--steps-per-epoch", "3", "--batch-size", "2", "--checkpoint-every", "1", "--select-frames", select, "--out", out.to_str().unwrap(), "--json",
+        ];
+        args.extend_from_slice(extra);
+        asolv(&args)
+    };
+    let o = train("2", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let record = &report["checkpoint_selection"];
+    let scores: Vec<(u64, f64)> = serde_json::from_value(record["scores"].clone()).unwrap();
+    assert_eq!(scores.iter().map(|s| s.0).collect::<Vec<_>>(), vec![1, 2, 3], "every checkpoint scored");
+    let best = scores.iter().fold(scores[0], |b, &s| if s.1 > b.1 { s } else { b });
+    assert_eq!((record["step"].as_u64(), record["score"].as_f64()), (Some(best.0), Some(best.1)));
+    assert_eq!((record["labels"].as_bool(), record["metric"].as_str(), record["of_steps"].as_u64()), (Some(true), Some("miou"), Some(3)));
+    // slots.safetensors is the kept checkpoint, and its metadata holds the same record.
+    let slots = asolv_formats::StateDict::load(&out.join("slots.safetensors")).unwrap();
+    let kept = asolv_formats::StateDict::load(&out.join("best_slots.safetensors")).unwrap();
+    assert_eq!(slots.tensors, kept.tensors);
+    assert_eq!(slots.info["checkpoint_selection"], *record);
+    // The score is eval-seg's mIoU on the validation frames.
+    let o = asolv(&[
+        "eval-seg", "--backbone-weights", out.join("backbone.safetensors").to_str().unwrap(), "--slot-weights", out.join("slots.safetensors").to_str().unwrap(),
+        "--frames", "2", "--first-seed", "3500000", "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let seg: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!((seg["miou"].as_f64().unwrap() - best.1).abs() < 1e-12, "{} against {}", seg["miou"], best.1);
+
+    // Killed after the last checkpoint but before its score: resuming scores it and keeps the same one.
+    let path = out.join("selection.json");
+    let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    state["scores"].as_array_mut().unwrap().pop();
+    std::fs::write(&path, state.to_string()).unwrap();
+    let o = train("2", &["--resume"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let again: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(again["checkpoint_selection"], *record);
+    assert_eq!(asolv_formats::StateDict::load(&out.join("slots.safetensors")).unwrap().tensors, kept.tensors);
+    let o = train("1", &["--resume"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("the same --select-frames"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]
@@ -540,7 +597,7 @@ fn the_embedded_default_finds_the_robot_and_the_container_in_held_out_frames() {
     // The bars for the robot (0.7) and the container (0.5), on the first 3 of eval-seg's
     // held-out frames: a regression check of the shipped weights and their readout, not a
     // benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3) is not reached
-    // (0.0 on these frames), so it is not asserted.
+    // (0.06 on these frames), so it is not asserted.
     let dir = tempfile::tempdir().unwrap();
     let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -577,6 +634,8 @@ fn encoders_lists_the_baselines_with_their_sizes_and_files() {
         assert!(e["weights"].as_str().unwrap().contains(file), "{name}: {}", e["weights"]);
         // The embedded default says what taught its backbone; the baselines have no such record.
         assert_eq!(e["supervision"]["labels"].as_bool(), name.starts_with("asolv").then_some(false), "{name}: {}", e["supervision"]);
+        // And how its slot checkpoint was chosen (with labels), where it was.
+        assert_eq!(e["checkpoint_selection"]["labels"].as_bool(), name.starts_with("asolv").then_some(true), "{name}: {}", e["checkpoint_selection"]);
     }
 }
 

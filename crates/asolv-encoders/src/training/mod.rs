@@ -25,6 +25,7 @@ pub mod adam;
 pub mod backbone;
 mod checkpoint;
 pub mod schedule;
+pub mod selection;
 pub mod videos;
 
 use std::collections::HashMap;
@@ -264,7 +265,8 @@ impl TrainConfig {
     /// loss (each slot carries that colour at scale 1, so the merger tells objects apart by it;
     /// 10 gave the container 0.02 against 0.38 at 100 steps, docs/experiments.md) and slots
     /// seeded at each frame's most distinct tokens ([`SlotConfig::seeded_starts`]). 200 steps,
-    /// no merging in training. The file's metadata fills in the backbone
+    /// no merging in training (the embedded default keeps the run's step-100 checkpoint, the
+    /// best on validation frames: `train-slots --select-frames`). The file's metadata fills in the backbone
     /// (`use_pretrained_backbone` in the CLI), including what supervised it.
     pub fn sim_default() -> Self {
         let pretrained = backbone::BackboneTrainConfig::sim_default();
@@ -729,6 +731,8 @@ pub struct StepReport {
     pub loss: f32,
     pub lr: f64,
     pub frames_per_second: f64,
+    /// Whether this step wrote a checkpoint (and `DIR/slots.safetensors` is its model).
+    pub checkpointed: bool,
 }
 
 /// Trains a slot model on `source` into `dir` (see the module docs). With `resume`, a run
@@ -790,13 +794,14 @@ pub fn train_slots(
         progress.losses.push(value);
         progress.grad_norms.push(norm);
         progress.seconds = seconds_before + started.elapsed().as_secs_f64();
-        if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == total {
+        let checkpointed = progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == total;
+        if checkpointed {
             save_checkpoint(&ckpt, progress.steps_done, &built.combined(), &optim, &progress)?;
             // The model so far, loadable as an encoder while training goes on.
             save_model(dir, &built, &progress)?;
         }
         let frames = (config.batch_size * config.slots.window()) as f64;
-        on_step(&StepReport { step: step + 1, steps: total, loss: value, lr, frames_per_second: frames / t0.elapsed().as_secs_f64() });
+        on_step(&StepReport { step: step + 1, steps: total, loss: value, lr, frames_per_second: frames / t0.elapsed().as_secs_f64(), checkpointed });
     }
     Ok(progress)
 }

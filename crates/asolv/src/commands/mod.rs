@@ -10,5 +10,6 @@ pub mod encoder_args;
 pub mod policy;
 pub mod table;
 pub mod seg;
+pub mod select;
 pub mod train_backbone;
 pub mod train_slots;

@@ -4,13 +4,14 @@
 //! the matching gives it, and mask-overlay PNGs.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::{block_labels_per_pixel, kmeans, kmeans_labels, overlay};
 use asolv_encoders::training::backbone::{CUE_HEAD_FILE, CueHead};
 use asolv_encoders::encoder::AsolvConfig;
+use asolv_encoders::head::HeadConfig;
 use asolv_encoders::{AsolvEncoder, Encoder};
 use asolv_formats::StateDict;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
@@ -219,16 +220,19 @@ fn scored_objects(names: &[String]) -> Result<Vec<SceneObject>> {
     Ok(known.iter().copied().filter(|o| chosen.contains(o)).collect())
 }
 
-pub fn run(args: &EvalSegArgs) -> Result<()> {
-    let scored = scored_objects(&args.objects)?;
-    let segmenter = Segmenter::of(args)?;
-    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+/// Scores `segmenter` on `frames` held-out frames of `scene` from `first_seed` (frame i: step
+/// (i * 97) mod 1400 of the clean expert's episode from seed first-seed + i), the objects not
+/// `scored` counting as background; each frame's overlay goes to `overlays` when given.
+fn score_frames(segmenter: &Segmenter, scene: &str, frames: usize, first_seed: u64, scored: &[SceneObject], overlays: Option<&Path>) -> Result<Vec<FrameScore>> {
+    let mut env = PourEnv::new(&Scene::parse(scene)?)?;
     let mut renderer = Renderer::task_camera(&env)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    if let Some(dir) = overlays {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let background = |t: u32| t == 0;
-    let mut scores = Vec::with_capacity(args.frames);
-    for i in 0..args.frames {
-        let seed = args.first_seed + i as u64;
+    let mut scores = Vec::with_capacity(frames);
+    for i in 0..frames {
+        let seed = first_seed + i as u64;
         let step = (i * 97) % 1400;
         env.reset(seed)?;
         let mut expert = Expert::plan(&env, &Default::default(), seed)?;
@@ -240,7 +244,9 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
         let frame = render(&mut renderer, &mut env)?;
         let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
         let (labels, k, wheres) = segmenter.labels(&frame, seed)?;
-        overlay(&frame, &labels, k).save(args.out.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
+        if let Some(dir) = overlays {
+            overlay(&frame, &labels, k).save(dir.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
+        }
         let pred: Vec<u32> = labels.into_iter().map(u32::from).collect();
         let matched = matched_segments(&truth, &pred, background);
         let ious: Vec<(u32, f64)> = matched.iter().map(|&(id, _, iou)| (id, iou)).collect();
@@ -258,6 +264,23 @@ pub fn run(args: &EvalSegArgs) -> Result<()> {
             .collect();
         scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object, where_error });
     }
+    Ok(scores)
+}
+
+/// eval-seg's mIoU (all four objects, the model's own segmentation, K merged slots) of the
+/// slot model in `slots` on `backbone`, on `frames` frames from `first_seed`: the score by
+/// which `train-slots --select-frames` keeps a checkpoint.
+pub(crate) fn validation_miou(backbone: &Path, slots: &Path, k: usize, scene: &str, frames: usize, first_seed: u64) -> Result<f64> {
+    let head = HeadConfig { k, ..Default::default() };
+    let encoder = AsolvEncoder::from_files(backbone, slots, head, &Device::flex())?;
+    let scores = score_frames(&Segmenter::Slots(Box::new(encoder)), scene, frames, first_seed, &SceneObject::ALL[1..], None)?;
+    Ok(mean(scores.iter().map(|s| s.miou)))
+}
+
+pub fn run(args: &EvalSegArgs) -> Result<()> {
+    let scored = scored_objects(&args.objects)?;
+    let segmenter = Segmenter::of(args)?;
+    let scores = score_frames(&segmenter, &args.scene, args.frames, args.first_seed, &scored, Some(&args.out))?;
     let per_object = scored
         .iter()
         .map(|o| {

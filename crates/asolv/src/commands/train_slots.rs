@@ -15,6 +15,8 @@ use asolv_encoders::training::backbone::Supervision;
 use asolv_encoders::training::backbone::CUE_HEAD_FILE;
 use asolv_encoders::training::{ClusterValues, ModelInit, Target, TrainConfig, train_slots};
 use asolv_eval::plot::line_plot;
+
+use super::select::Selector;
 use asolv_formats::StateDict;
 use asolv_sim::expert::{Expert, ExpertConfig};
 use asolv_sim::{PourEnv, Renderer, Scene};
@@ -139,6 +141,16 @@ pub struct TrainSlotsArgs {
     pub seed: u64,
     #[arg(long)]
     pub checkpoint_every: Option<usize>,
+    /// Keep the best checkpoint instead of the last: score each (every --checkpoint-every
+    /// steps) by eval-seg's mIoU at K = 4 on this many validation frames, and end with
+    /// slots.safetensors as the best. The score reads the simulator's object ids, so the
+    /// choice uses labels (the loss never does); train.json and the slot file's metadata say
+    /// so. 0: the last checkpoint.
+    #[arg(long, default_value_t = 0)]
+    pub select_frames: usize,
+    /// First seed of the validation frames (eval-seg's held-out frames are 3,000,000..).
+    #[arg(long, default_value_t = 3_500_000)]
+    pub select_first_seed: u64,
     /// Continue the run already in --out from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -220,13 +232,26 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
+    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, args.select_frames, args.select_first_seed, &args.scene, args.resume)).transpose()?;
+    if let (Some(selector), Some(step)) = (&mut selector, resumed_step(&args.out, args.resume)?) {
+        // A kill between a checkpoint and its score would otherwise leave it unscored.
+        selector.score(step)?;
+    }
     let bar = ProgressBar::new(config.steps() as u64)
         .with_style(ProgressStyle::with_template("train-slots [{bar:30}] {pos}/{len} steps, {msg}, {elapsed}, eta {eta}").expect("valid template"));
+    // The callback cannot stop training: a failed score is kept and reported when it ends.
+    let mut scoring: Result<()> = Ok(());
     let progress = train_slots(source.as_ref(), &config, &init, &args.out, args.resume, &Device::flex(), |s| {
         bar.set_position(s.step as u64);
         bar.set_message(format!("loss {:.4}, lr {:.1e}, {:.1} frames/s", s.loss, s.lr, s.frames_per_second));
+        if let (Some(selector), true, true) = (&mut selector, s.checkpointed, scoring.is_ok()) {
+            bar.set_message(format!("scoring step {} on {} validation frames", s.step, args.select_frames));
+            scoring = selector.score(s.step);
+        }
     })?;
     bar.finish_and_clear();
+    scoring?;
+    let selection = selector.map(|s| s.finish(progress.steps_done)).transpose()?;
 
     let curve: Vec<f64> = smoothed(&progress.losses, config.steps_per_epoch.clamp(1, 50));
     line_plot("Slot model training loss", &curve, "steps").save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
@@ -245,6 +270,8 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         "final_loss": progress.losses.last(),
         "train_seconds": progress.seconds,
         "wall_seconds": started.elapsed().as_secs_f64(),
+        // The checkpoint slots.safetensors holds, where it is not the last (--select-frames).
+        "checkpoint_selection": selection,
         "config": config,
     });
     let summary = format!(
@@ -256,8 +283,22 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         progress.losses.last().copied().unwrap_or(f32::NAN),
         args.out.display()
     );
+    let summary = match &selection {
+        Some(s) => format!("{summary}; kept {}", s.summary()),
+        None => summary,
+    };
     write_report(&args.out, &report, args.json, &summary)?;
     Ok(())
+}
+
+/// With `resume`, the step of the run's last checkpoint in `out`, if it has one.
+fn resumed_step(out: &Path, resume: bool) -> Result<Option<usize>> {
+    let path = out.join("checkpoint/progress.json");
+    if !resume || !path.exists() {
+        return Ok(None);
+    }
+    let progress: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path)?).with_context(|| format!("reading {}", path.display()))?;
+    Ok(progress["steps_done"].as_u64().map(|s| s as usize).filter(|&s| s > 0))
 }
 
 /// The sim-default preset on an asolv-pretrained backbone (`asolv train-backbone`): its size,
