@@ -270,11 +270,19 @@ fn train_slots_keeps_the_checkpoint_best_on_validation_frames_resumes_to_it_and_
     let seg: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!((seg["miou"].as_f64().unwrap() - best.1).abs() < 1e-12, "{} against {}", seg["miou"], best.1);
 
-    // Killed after the last checkpoint but before its score: resuming scores it and keeps the same one.
+    // A finished selection's slot file is the kept checkpoint: a missing score is not taken from it.
     let path = out.join("selection.json");
     let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     state["scores"].as_array_mut().unwrap().pop();
     std::fs::write(&path, state.to_string()).unwrap();
+    let o = train("2", &["--resume"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already the kept checkpoint"), "{}", String::from_utf8_lossy(&o.stderr));
+    // Killed after the last checkpoint but before its score (slots.safetensors is that step's
+    // model, as training wrote it): resuming scores it and keeps the same one.
+    let last = asolv_formats::StateDict::load(&out.join("checkpoint/step_0000003.safetensors")).unwrap().sub("slots.");
+    let meta: std::collections::HashMap<String, String> = kept.info.iter().map(|(k, v)| (k.clone(), v.to_string())).collect();
+    asolv_formats::safetensors_io::write(&out.join("slots.safetensors"), &last, meta).unwrap();
     let o = train("2", &["--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let again: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

@@ -724,6 +724,11 @@ pub struct TrainProgress {
     pub seconds: f64,
 }
 
+/// The steps done by the run in `dir` at its last checkpoint; None before its first.
+pub fn checkpointed_steps(dir: &Path) -> Result<Option<usize>, EncoderError> {
+    Ok(read_progress::<TrainProgress>(&dir.join("checkpoint"))?.map(|p| p.steps_done).filter(|&s| s > 0))
+}
+
 /// What training reports after each step.
 pub struct StepReport {
     pub step: usize,

@@ -57,6 +57,11 @@ impl Selector {
             return Ok(());
         }
         let slots = self.out.join("slots.safetensors");
+        // After `finish` the file is the kept checkpoint, not step `step`'s: scoring it as that
+        // step would misattribute the score.
+        if CheckpointSelection::of(&StateDict::load(&slots)?).map_err(anyhow::Error::msg)?.is_some() {
+            bail!("{} is already the kept checkpoint of a finished selection, not step {step}'s model; {} lacks step {step}'s score", slots.display(), self.out.join("selection.json").display());
+        }
         let miou = validation_miou(&self.out.join("backbone.safetensors"), &slots, SELECT_K, &self.state.scene, self.state.frames, self.state.first_seed)
             .with_context(|| format!("scoring step {step}'s checkpoint on the validation frames"))?;
         tracing::info!(step, miou, "checkpoint scored on the validation frames");

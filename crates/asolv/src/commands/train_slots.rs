@@ -13,10 +13,8 @@ use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::training::backbone::Supervision;
 use asolv_encoders::training::backbone::CUE_HEAD_FILE;
-use asolv_encoders::training::{ClusterValues, ModelInit, Target, TrainConfig, train_slots};
+use asolv_encoders::training::{ClusterValues, ModelInit, Target, TrainConfig, checkpointed_steps, train_slots};
 use asolv_eval::plot::line_plot;
-
-use super::select::Selector;
 use asolv_formats::StateDict;
 use asolv_sim::expert::{Expert, ExpertConfig};
 use asolv_sim::{PourEnv, Renderer, Scene};
@@ -25,6 +23,8 @@ use image::RgbImage;
 use image::imageops::FilterType;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
+
+use super::select::Selector;
 
 #[derive(Args, Debug)]
 pub struct TrainSlotsArgs {
@@ -233,7 +233,8 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
     let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, args.select_frames, args.select_first_seed, &args.scene, args.resume)).transpose()?;
-    if let (Some(selector), Some(step)) = (&mut selector, resumed_step(&args.out, args.resume)?) {
+    let resumed_at = if args.resume { checkpointed_steps(&args.out)? } else { None };
+    if let (Some(selector), Some(step)) = (&mut selector, resumed_at) {
         // A kill between a checkpoint and its score would otherwise leave it unscored.
         selector.score(step)?;
     }
@@ -289,16 +290,6 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     };
     write_report(&args.out, &report, args.json, &summary)?;
     Ok(())
-}
-
-/// With `resume`, the step of the run's last checkpoint in `out`, if it has one.
-fn resumed_step(out: &Path, resume: bool) -> Result<Option<usize>> {
-    let path = out.join("checkpoint/progress.json");
-    if !resume || !path.exists() {
-        return Ok(None);
-    }
-    let progress: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path)?).with_context(|| format!("reading {}", path.display()))?;
-    Ok(progress["steps_done"].as_u64().map(|s| s as usize).filter(|&s| s > 0))
 }
 
 /// The sim-default preset on an asolv-pretrained backbone (`asolv train-backbone`): its size,
