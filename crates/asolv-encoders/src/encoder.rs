@@ -8,6 +8,7 @@ use burn::tensor::{Device, Tensor};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use crate::cue_input::CueInput;
 use crate::{EncoderError, ensure_finite};
 use crate::dinov2::{DinoV2, DinoV2Config, from_hf_names};
 use crate::head::{HeadConfig, what_where};
@@ -108,6 +109,8 @@ pub struct AsolvEncoder {
     /// SOLV's slot model: the spatial binder makes the representation; the temporal binder and
     /// decoder only the segmentation ([`Self::segment`]).
     solv: Solv,
+    /// What the slot model reads besides the features, where it was trained so.
+    cue_input: Option<CueInput>,
     config: AsolvConfig,
     weights: WeightSource,
     device: Device,
@@ -153,14 +156,19 @@ impl AsolvEncoder {
         let dino = from_hf_names(dino);
         let backbone_config = DinoV2Config::of(&dino).map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
         let solv = solv.strip_prefix("module.");
+        let cue_input = CueInput::from_slot_dict(&solv, &dino, backbone_config.embed_dim, backbone_config.patch_size, device)
+            .map_err(|e| EncoderError::Config(format!("{}: {e}", slots.display())))?;
+        let solv = CueInput::without(solv);
+        let cue_channels = cue_input.as_ref().map_or(0, CueInput::channels);
+        let input_dim = backbone_config.embed_dim + cue_channels;
         let slot_config = match solv.info.get("args") {
-            Some(args) => SlotConfig::from_solv_args(args, backbone_config.embed_dim)
+            Some(args) => SlotConfig::from_solv_args(args, input_dim)
                 .map_err(|reason| EncoderError::Config(format!("{}: {reason}", slots.display())))?,
-            None => SlotConfig::solv_for(&solv, backbone_config.embed_dim)
+            None => SlotConfig::solv_for(&solv, input_dim)
                 .map_err(|reason| EncoderError::Config(format!("{}: {reason}", slots.display())))?,
         };
         let config = AsolvConfig { backbone: backbone_config, slots: slot_config, head };
-        config.validate()?;
+        config.validate(cue_channels)?;
         // asolv's slot files name the backbone they were trained on; SOLV's do not.
         if let Some(trained_on) = solv.info.get(BACKBONE_DIGEST_KEY) {
             let digest = tensor_digest(&dino);
@@ -177,16 +185,16 @@ impl AsolvEncoder {
         l.finish().map_err(|error| EncoderError::Load { path: backbone.to_path_buf(), error })?;
         let solv_model = Solv::from_state_dict(&solv, &config.slots, device)
             .map_err(|error| EncoderError::Load { path: slots.to_path_buf(), error })?;
-        Ok(AsolvEncoder { backbone: backbone_model, solv: solv_model, config, weights, device: device.clone() })
+        Ok(AsolvEncoder { backbone: backbone_model, solv: solv_model, cue_input, config, weights, device: device.clone() })
     }
 
     /// A randomly initialised encoder (deterministic for a seed).
     pub fn random(config: AsolvConfig, seed: u64, device: &Device) -> Result<Self, EncoderError> {
-        config.validate()?;
+        config.validate(0)?;
         let mut l = ParamLoader::random(seed, device);
         let backbone = DinoV2::load(&mut l, &config.backbone);
         let solv = Solv::load(&mut l, &config.slots);
-        Ok(AsolvEncoder { backbone, solv, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
+        Ok(AsolvEncoder { backbone, solv, cue_input: None, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
     }
 
     /// Reads segmentations from other masks or pixels than the model's configuration says (to
@@ -253,7 +261,11 @@ impl AsolvEncoder {
     }
 
     fn slots_on(&self, features: Tensor<3>, segment: bool) -> Result<(AsolvOutput, Option<Tensor<3>>), EncoderError> {
-        let s = self.solv.s_bind.forward(features, None);
+        let inputs = match &self.cue_input {
+            Some(cues) => cues.append(features), // (B, N, D + C)
+            None => features,
+        };
+        let s = self.solv.s_bind.forward(inputs, None);
         let out = what_where(s.slots.clone(), s.attn.clone(), self.config.slots.grid, &self.config.head, &self.device);
         ensure_finite(&out.representation, || "the representation".into())?;
         let k = out.masks.dims()[1];
@@ -318,10 +330,12 @@ pub(crate) fn read_floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, Enco
 }
 
 impl AsolvConfig {
-    fn validate(&self) -> Result<(), EncoderError> {
+    /// Checks that the parts fit, the slot model reading the backbone's features and
+    /// `cue_channels` values more per token (its [`CueInput`]).
+    fn validate(&self, cue_channels: usize) -> Result<(), EncoderError> {
         let (b, s, h) = (&self.backbone, &self.slots, &self.head);
-        let problem = if s.input_dim != b.embed_dim {
-            Some(format!("slot model expects {}-d features, backbone gives {}", s.input_dim, b.embed_dim))
+        let problem = if s.input_dim != b.embed_dim + cue_channels {
+            Some(format!("slot model expects {}-d inputs, backbone gives {} features and its cue input {} values", s.input_dim, b.embed_dim, cue_channels))
         } else if h.k == 0 || h.k > s.num_slots {
             Some(format!("cannot merge {} slots into {} (choose 1..={})", s.num_slots, h.k, s.num_slots))
         } else if b.embed_dim % b.num_heads != 0 {

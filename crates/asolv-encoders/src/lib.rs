@@ -3,6 +3,7 @@
 
 mod attention;
 pub mod baselines;
+pub mod cue_input;
 pub mod default_encoder;
 pub mod dinov2;
 pub mod encoder;

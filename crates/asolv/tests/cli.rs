@@ -179,6 +179,23 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     };
     let o = seg(&slots.join("backbone.safetensors"));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // With the cue input the binder reads the head's 3 colour values beside the 128 features,
+    // and the slot file carries the head, so the encoder built from it reads them too.
+    let cued = dir.path().join("cued");
+    let o = asolv(&[
+        "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "1",
+        "--batch-size", "2", "--cue-input-scale", "3", "--out", cued.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((report["config"]["cue_input_scale"].as_f64(), report["config"]["slots"]["input_dim"].as_u64()), (Some(3.0), Some(131)));
+    let file = asolv_formats::StateDict::load(&cued.join("slots.safetensors")).unwrap();
+    assert!(file.get("cue_input.cue_head.weight").is_some() && file.info["cue_input"]["scale"] == 3.0, "{:?}", file.info.keys());
+    let o = asolv(&[
+        "eval-seg", "--backbone-weights", cued.join("backbone.safetensors").to_str().unwrap(), "--slot-weights", cued.join("slots.safetensors").to_str().unwrap(), "--frames", "1",
+        "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // What the backbone's features separate before any slot model: k-means of its tokens.
     let o = asolv(&[
         "eval-seg", "--backbone-weights", slots.join("backbone.safetensors").to_str().unwrap(), "--slot-weights", slots.join("slots.safetensors").to_str().unwrap(),

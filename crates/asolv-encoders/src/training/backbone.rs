@@ -630,6 +630,11 @@ impl CueHead {
         self.mean.len()
     }
 
+    /// Channels of [`Self::clustering_values`].
+    pub fn value_channels(&self) -> usize {
+        if self.gives_colours() { 3 } else { self.channels() }
+    }
+
     /// Whether its clustering values are colours (it predicts both moving cues).
     pub fn gives_colours(&self) -> bool {
         has_moving_cues(&self.cues)

@@ -44,6 +44,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::EncoderError;
+use crate::cue_input::CueInput;
 use crate::dinov2::{DinoV2, DinoV2Config, patchify};
 use crate::preprocess::{IMAGENET_MEAN, IMAGENET_STD, normalised};
 use crate::slots::{PixelReadout, Segmentation, SlotConfig, standardised_tokens};
@@ -175,6 +176,12 @@ pub struct TrainConfig {
     /// little beside the other 125; carried larger, they tell the merger the objects apart.
     #[serde(default = "unit_scale")]
     pub slot_value_scale: f64,
+    /// Whether the spatial binder reads the backbone's cue values beside its features, and how
+    /// many times them (0: it reads the features alone, as SOLV's): see [`crate::cue_input`].
+    /// The slot model's input is then `slots.input_dim` = the backbone's width + the cue
+    /// head's value channels.
+    #[serde(default)]
+    pub cue_input_scale: f64,
     pub seed: u64,
     pub checkpoint_every: usize,
     /// What supervised a pretrained backbone (from its file's metadata); None when the backbone
@@ -211,6 +218,7 @@ impl TrainConfig {
             cluster_balanced: false,
             slot_value_weight: 0.0,
             slot_value_scale: 1.0,
+            cue_input_scale: 0.0,
             seed: 0,
             checkpoint_every: 500,
             backbone_supervision: None,
@@ -316,7 +324,11 @@ impl TrainConfig {
     fn validate(&self) -> Result<(), EncoderError> {
         let (b, s) = (&self.backbone, &self.slots);
         let target_dim = self.target.dim(b.patch_size, b.embed_dim);
-        let problem = if s.input_dim != b.embed_dim {
+        let problem = if !(self.cue_input_scale >= 0.0 && self.cue_input_scale.is_finite()) {
+            Some(format!("cue input scale {} must be a finite number, at least 0", self.cue_input_scale))
+        } else if self.cue_input_scale > 0.0 && self.target != Target::BackboneFeatures {
+            Some(format!("the cue input reads a frozen backbone's cue head (target backbone_features), not {:?}", self.target))
+        } else if self.cue_input_scale == 0.0 && s.input_dim != b.embed_dim {
             Some(format!("slot model expects {}-d features, backbone gives {}", s.input_dim, b.embed_dim))
         } else if s.target_dim != target_dim {
             Some(format!("decoder reconstructs {} values per token, the target has {target_dim}", s.target_dim))
@@ -378,6 +390,9 @@ pub struct Built {
     slot_records: Vec<ParamRecord>,
     /// Frozen, not saved: what the clustering groups by with [`ClusterValues::BackboneCues`].
     cue_head: Option<backbone::CueHead>,
+    /// Frozen, saved in the slot file: what the binder reads besides the features (with the
+    /// head's file, which the slot file carries).
+    cue_input: Option<(CueInput, StateDict)>,
 }
 
 impl Built {
@@ -392,13 +407,17 @@ impl Built {
         let backbone = DinoV2::load(&mut l, &config.backbone);
         let backbone_records = l.records().to_vec();
         l.finish().map_err(|e| load_err("backbone weights", e))?;
-        let cue_head = match (config.cluster_on, &init.cue_head, &init.backbone) {
-            (ClusterValues::BackboneCues, Some(head), Some(backbone)) => Some(backbone::CueHead::from_dict(head, backbone, config.backbone.embed_dim, config.backbone.patch_size, device)?),
-            (ClusterValues::BackboneCues, _, _) => {
-                return Err(EncoderError::Config("clustering on the backbone's cues needs a pretrained backbone and its cue head (asolv train-backbone writes both)".into()));
-            }
-            _ => None,
+        let head = |what: &str| match (&init.cue_head, &init.backbone) {
+            (Some(head), Some(backbone)) => backbone::CueHead::from_dict(head, backbone, config.backbone.embed_dim, config.backbone.patch_size, device),
+            _ => Err(EncoderError::Config(format!("{what} needs a pretrained backbone and its cue head (asolv train-backbone writes both)"))),
         };
+        let cue_head = (config.cluster_on == ClusterValues::BackboneCues).then(|| head("clustering on the backbone's cues")).transpose()?;
+        let cue_input = (config.cue_input_scale > 0.0).then(|| head("the cue input")).transpose()?;
+        let cue_input = cue_input.map(|h| (CueInput::new(h, config.cue_input_scale as f32), init.cue_head.clone().expect("read by head()")));
+        let expected_input = config.backbone.embed_dim + cue_input.as_ref().map_or(0, |(c, _)| c.channels());
+        if config.slots.input_dim != expected_input {
+            return Err(EncoderError::Config(format!("slot model expects {}-d inputs, the backbone gives {} features and the cue input {} values", config.slots.input_dim, config.backbone.embed_dim, expected_input - config.backbone.embed_dim)));
+        }
         if config.cluster_balanced && cue_head.as_ref().is_some_and(|h| !h.gives_colours()) {
             return Err(EncoderError::Config("a balanced clustering loss needs colours: this cue head does not predict the cues moving and moving_chromaticity".into()));
         }
@@ -418,7 +437,7 @@ impl Built {
             Target::BackboneFeatures => backbone.no_grad(),
             Target::PixelPatches | Target::PixelPatchesAndDepth | Target::ForegroundPatches => backbone,
         };
-        Ok(Built { model: SlotModel { backbone, solv }, device: device.clone(), backbone_records, slot_records, cue_head })
+        Ok(Built { model: SlotModel { backbone, solv }, device: device.clone(), backbone_records, slot_records, cue_head, cue_input })
     }
 
     /// The backbone under DINOv2's names and the slot model under SOLV's.
@@ -483,6 +502,10 @@ impl Built {
         };
         let tokens = self.model.backbone.tokens(images, Some(keep.clone()));
         let features = tokens.narrow(1, 1, n_keep);
+        let features = match &self.cue_input {
+            Some((cues, _)) => cues.append(features.detach()), // (B*F, N', D + C)
+            None => features,
+        };
         let mode = if config.merge_distance > 0.0 { MergeMode::Threshold { distance: config.merge_distance, skip: batch.skip.clone() } } else { MergeMode::Off };
         let background = config.slots.background_layer.then(|| {
             let image = Tensor::<4>::from_data(TensorData::new(batch.background.clone(), [1, 3, h, w]), device);
@@ -837,6 +860,10 @@ pub fn save_model(dir: &Path, built: &Built, progress: &TrainProgress) -> Result
         ("target".to_string(), json(&config.target)),
         (BACKBONE_DIGEST_KEY.to_string(), json(&tensor_digest(&backbone))),
     ]);
+    let (mut slots, mut meta_s) = (slots, meta_s);
+    if let Some((_, head)) = &built.cue_input {
+        CueInput::embed(head, config.cue_input_scale as f32, &mut slots, &mut meta_s);
+    }
     safetensors_io::write(&dir.join("backbone.safetensors"), &backbone, meta_b)?;
     safetensors_io::write(&dir.join("slots.safetensors"), &slots, meta_s)?;
     Ok(())

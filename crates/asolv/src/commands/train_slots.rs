@@ -12,7 +12,7 @@ use asolv_encoders::preprocess::resize_plane;
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::training::backbone::Supervision;
-use asolv_encoders::training::backbone::CUE_HEAD_FILE;
+use asolv_encoders::training::backbone::{CUE_HEAD_FILE, CueHead};
 use asolv_encoders::training::{ClusterValues, ModelInit, Target, TrainConfig, checkpointed_steps, train_slots};
 use asolv_eval::plot::line_plot;
 use asolv_formats::StateDict;
@@ -111,10 +111,15 @@ pub struct TrainSlotsArgs {
     /// merger's distances between slots follow them [default: 1].
     #[arg(long)]
     pub slot_value_scale: Option<f64>,
-    /// The cue head for --cluster-on backbone_cues [default: cue_head.safetensors beside
-    /// --backbone-weights].
+    /// The cue head for --cluster-on backbone_cues and --cue-input-scale [default:
+    /// cue_head.safetensors beside --backbone-weights].
     #[arg(long)]
     pub cue_head: Option<PathBuf>,
+    /// The spatial binder reads the cue head's values (the colour of what moves) beside the
+    /// backbone's features, this many times them (0: the features alone, as SOLV; see
+    /// docs/training.md). The slot file then carries the head.
+    #[arg(long)]
+    pub cue_input_scale: Option<f64>,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default and sim-scratch; frames / batch for solv).
@@ -204,6 +209,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     if let Some(on) = &args.cluster_on {
         config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity, backbone_features or backbone_cues"))?;
     }
+    config.cue_input_scale = args.cue_input_scale.unwrap_or(config.cue_input_scale);
 
     let mut init = ModelInit::default();
     if let Some(path) = &args.backbone_weights {
@@ -211,9 +217,15 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         if args.preset.starts_with("sim-") {
             use_pretrained_backbone(&mut config, &dict, args.target.is_none()).with_context(|| format!("backbone {}", path.display()))?;
         }
-        if config.cluster_on == ClusterValues::BackboneCues {
-            let head = args.cue_head.clone().unwrap_or_else(|| path.with_file_name(CUE_HEAD_FILE));
-            init.cue_head = Some(StateDict::load(&head).with_context(|| format!("--cluster-on backbone_cues reads the backbone's cue head {}", head.display()))?);
+        if config.cluster_on == ClusterValues::BackboneCues || config.cue_input_scale > 0.0 {
+            let file = args.cue_head.clone().unwrap_or_else(|| path.with_file_name(CUE_HEAD_FILE));
+            let head = StateDict::load(&file).with_context(|| format!("--cluster-on backbone_cues and --cue-input-scale read the backbone's cue head {}", file.display()))?;
+            if config.cue_input_scale > 0.0 {
+                let b = &config.backbone;
+                let channels = CueHead::from_dict(&head, &dict, b.embed_dim, b.patch_size, &Device::flex()).with_context(|| format!("cue head {}", file.display()))?.value_channels();
+                config.slots.input_dim = b.embed_dim + channels;
+            }
+            init.cue_head = Some(head);
         }
         init.backbone = Some(dict);
     } else if args.preset == "solv" {
