@@ -256,7 +256,7 @@ fn train_slots_keeps_the_checkpoint_best_on_validation_frames_resumes_to_it_and_
     let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--steps", "1", "--batch-size", "1", "--out", bb.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let backbone = bb.join("backbone.safetensors");
-    let train = |select: &str, extra: &[&str]| {
+    let train_into = |out: &Path, select: &str, extra: &[&str]| {
         let mut args = vec![
             "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1",
             "--steps-per-epoch", "3", "--batch-size", "2", "--checkpoint-every", "1", "--select-frames", select, "--out", out.to_str().unwrap(), "--json",
@@ -264,6 +264,7 @@ fn train_slots_keeps_the_checkpoint_best_on_validation_frames_resumes_to_it_and_
         args.extend_from_slice(extra);
         asolv(&args)
     };
+    let train = |select: &str, extra: &[&str]| train_into(&out, select, extra);
     let o = train("2", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -307,7 +308,29 @@ fn train_slots_keeps_the_checkpoint_best_on_validation_frames_resumes_to_it_and_
     assert_eq!(asolv_formats::StateDict::load(&out.join("slots.safetensors")).unwrap().tensors, kept.tensors);
     let o = train("1", &["--resume"]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("the same --select-frames"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("scored checkpoints by miou on 2 frames"), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // Chosen without labels: by the agreement of each checkpoint's segmentation with the k-means
+    // of its backbone's cue values; its mIoU is recorded beside, not used.
+    let free = dir.path().join("free");
+    let label_free = |by: &str, extra: &[&str]| train_into(&free, "2", &[&["--select-by", by], extra].concat());
+    let o = label_free("cue_agreement", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let record = &report["checkpoint_selection"];
+    assert_eq!((record["labels"].as_bool(), record["metric"].as_str()), (Some(false), Some("cue_agreement")));
+    let agreement: Vec<(u64, f64)> = serde_json::from_value(record["scores"].clone()).unwrap();
+    let miou: Vec<(u64, f64)> = serde_json::from_value(record["validation_miou"].clone()).unwrap();
+    assert_eq!((agreement.iter().map(|s| s.0).collect::<Vec<_>>(), miou.iter().map(|s| s.0).collect::<Vec<_>>()), (vec![1, 2, 3], vec![1, 2, 3]));
+    assert!(agreement.iter().all(|s| (-1.0..=1.0).contains(&s.1)), "Rand indices: {agreement:?}");
+    let best = agreement.iter().fold(agreement[0], |b, &s| if s.1 > b.1 { s } else { b });
+    assert_eq!((record["step"].as_u64(), record["score"].as_f64()), (Some(best.0), Some(best.1)));
+    assert_eq!(miou, scores, "the same model and frames as the labelled run: the same mIoU");
+    let o = label_free("miou", &["--resume"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("scored checkpoints by cue_agreement"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = label_free("luck", &[]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown --select-by \"luck\""), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

@@ -11,10 +11,16 @@ use serde::{Deserialize, Serialize};
 /// How a slot file's checkpoint was chosen, and its score.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointSelection {
-    /// What was maximised: "miou" (eval-seg's Hungarian-matched mean IoU over the objects in view).
+    /// What was maximised: "miou" (eval-seg's Hungarian-matched mean IoU over the objects in
+    /// view) or "cue_agreement" (the Rand index between the model's segmentation and the k-means
+    /// of its backbone's cue values, which reads no labels).
     pub metric: String,
     /// Whether labels went into the choice (the ray-cast object ids of the validation frames).
     pub labels: bool,
+    /// With a label-free metric, every checkpoint's validation mIoU too, (step, mIoU): read
+    /// for the record after the choice, not in it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub validation_miou: Vec<(usize, f64)>,
     /// The validation frames: eval-seg's protocol from this seed, never its own held-out seeds.
     pub frames: usize,
     pub first_seed: u64,
@@ -64,7 +70,7 @@ mod tests {
     use asolv_formats::HostTensor;
 
     fn record() -> CheckpointSelection {
-        CheckpointSelection { metric: "miou".into(), labels: true, frames: 20, first_seed: 3_500_000, step: 20, of_steps: 30, score: 0.5, scores: vec![(10, 0.25), (20, 0.5), (30, 0.5)] }
+        CheckpointSelection { metric: "miou".into(), labels: true, validation_miou: vec![], frames: 20, first_seed: 3_500_000, step: 20, of_steps: 30, score: 0.5, scores: vec![(10, 0.25), (20, 0.5), (30, 0.5)] }
     }
 
     #[test]
@@ -87,6 +93,10 @@ mod tests {
         assert_eq!(CheckpointSelection::of(&read).unwrap(), Some(record()));
         assert_eq!((read.info["format"].clone(), read.info["grid"].clone()), (serde_json::json!("asolv-solv"), serde_json::json!([24, 32])));
         assert_eq!(read.get("w").unwrap(), dict.get("w").unwrap());
+        let free = CheckpointSelection { metric: "cue_agreement".into(), labels: false, validation_miou: vec![(10, 0.2), (20, 0.1), (30, 0.3)], ..record() };
+        free.write_with(&dict, &path).unwrap();
+        assert_eq!(CheckpointSelection::of(&StateDict::load(&path).unwrap()).unwrap(), Some(free.clone()), "with the mIoU beside a label-free choice");
+        assert!(free.summary().ends_with("on 20 unlabelled frames"), "{}", free.summary());
         assert_eq!(CheckpointSelection::of(&dict).unwrap(), None, "no record: the last checkpoint");
         dict.info.insert(CheckpointSelection::KEY.into(), serde_json::json!({"metric": 3}));
         assert!(CheckpointSelection::of(&dict).unwrap_err().contains("not a checkpoint-selection record"));

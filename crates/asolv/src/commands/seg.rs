@@ -16,7 +16,7 @@ use asolv_encoders::{AsolvEncoder, Encoder};
 use asolv_formats::StateDict;
 use asolv_encoders::slots::{PixelReadout, Segmentation};
 use asolv_eval::repr::render;
-use asolv_eval::seg::{fg_ari, matched_segments, mean_iou};
+use asolv_eval::seg::{adjusted_rand_index, fg_ari, matched_segments, mean_iou};
 use asolv_sim::expert::Expert;
 use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 use clap::Args;
@@ -233,15 +233,7 @@ fn score_frames(segmenter: &Segmenter, scene: &str, frames: usize, first_seed: u
     let mut scores = Vec::with_capacity(frames);
     for i in 0..frames {
         let seed = first_seed + i as u64;
-        let step = (i * 97) % 1400;
-        env.reset(seed)?;
-        let mut expert = Expert::plan(&env, &Default::default(), seed)?;
-        for _ in 0..step {
-            if env.step(&expert.act())?.done {
-                break;
-            }
-        }
-        let frame = render(&mut renderer, &mut env)?;
+        let frame = held_out_frame(&mut env, &mut renderer, seed, i)?;
         let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
         let (labels, k, wheres) = segmenter.labels(&frame, seed)?;
         if let Some(dir) = overlays {
@@ -265,6 +257,45 @@ fn score_frames(segmenter: &Segmenter, scene: &str, frames: usize, first_seed: u
         scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object, where_error });
     }
     Ok(scores)
+}
+
+/// Frame `i` of eval-seg's protocol from its seed: step (i * 97) mod 1400 of the clean expert's
+/// episode from `seed`, or its last if the episode ends before.
+fn held_out_frame(env: &mut PourEnv, renderer: &mut Renderer, seed: u64, i: usize) -> Result<RgbImage> {
+    env.reset(seed)?;
+    let mut expert = Expert::plan(env, &Default::default(), seed)?;
+    for _ in 0..(i * 97) % 1400 {
+        if env.step(&expert.act())?.done {
+            break;
+        }
+    }
+    Ok(render(renderer, env)?)
+}
+
+/// A label-free score of the slot model in `slots` on `backbone`, with the same frames as
+/// [`validation_miou`]: the adjusted Rand index, over every pixel, between its segmentation
+/// into K merged slots and the k-means (K) of the cue values that the backbone's cue head
+/// (`cue_head`) predicts for each token, the clustering that the slot model's loss pulls it
+/// towards. No object id is read.
+pub(crate) fn validation_cue_agreement(backbone: &Path, slots: &Path, cue_head: &Path, k: usize, scene: &str, frames: usize, first_seed: u64) -> Result<f64> {
+    let (head, device) = (HeadConfig { k, ..Default::default() }, Device::flex());
+    let model = Segmenter::Slots(Box::new(AsolvEncoder::from_files(backbone, slots, head, &device)?));
+    let encoder = AsolvEncoder::from_files(backbone, slots, head, &device)?;
+    let b = encoder.config().backbone;
+    let cues = CueHead::from_dict(&StateDict::load(cue_head)?, &StateDict::load(backbone)?, b.embed_dim, b.patch_size, &device).with_context(|| format!("cue head {}", cue_head.display()))?;
+    let reference = Segmenter::FeatureKMeans { k, encoder: Box::new(encoder), cue_head: Some(Box::new(cues)) };
+    let mut env = PourEnv::new(&Scene::parse(scene)?)?;
+    let mut renderer = Renderer::task_camera(&env)?;
+    let mut agreement = Vec::with_capacity(frames);
+    for i in 0..frames {
+        let seed = first_seed + i as u64;
+        let frame = held_out_frame(&mut env, &mut renderer, seed, i)?;
+        let ids = |labels: Vec<u8>| labels.into_iter().map(u32::from).collect::<Vec<_>>();
+        let (ours, _, _) = model.labels(&frame, seed)?;
+        let (theirs, _, _) = reference.labels(&frame, seed)?;
+        agreement.push(Some(adjusted_rand_index(&ids(theirs), &ids(ours))));
+    }
+    Ok(mean(agreement.into_iter()))
 }
 
 /// eval-seg's mIoU (all four objects, the model's own segmentation, K merged slots) of the

@@ -1,9 +1,10 @@
 //! `train-slots --select-frames N`: keeps a run's best checkpoint instead of its last. Each
-//! checkpoint's slot model is scored by eval-seg's mIoU on N validation frames; the best so far
-//! is copied to `OUT/best_slots.safetensors` and every score goes to `OUT/selection.json`
-//! (both atomically), so a killed run resumes to the same choice. At the end the best becomes
-//! `OUT/slots.safetensors`, with a [`CheckpointSelection`] record in its metadata: the score
-//! reads the simulator's object ids, so the choice used labels, and the file says so.
+//! checkpoint's slot model is scored on N validation frames, by eval-seg's mIoU or by a
+//! label-free score (`--select-by`); the best so far is copied to `OUT/best_slots.safetensors`
+//! and every score goes to `OUT/selection.json` (both atomically), so a killed run resumes to
+//! the same choice. At the end the best becomes `OUT/slots.safetensors`, with a
+//! [`CheckpointSelection`] record in its metadata that says whether the choice read the
+//! simulator's object ids.
 
 use std::path::{Path, PathBuf};
 
@@ -12,10 +13,28 @@ use asolv_encoders::training::selection::CheckpointSelection;
 use asolv_formats::{StateDict, write_atomic};
 use serde::{Deserialize, Serialize};
 
-use super::seg::validation_miou;
+use super::seg::{validation_cue_agreement, validation_miou};
 
 /// The merged slots the score is taken at: the paper's K.
 const SELECT_K: usize = 4;
+
+/// What a checkpoint is chosen by.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Criterion {
+    /// eval-seg's mIoU: reads the validation frames' object ids.
+    Miou,
+    /// [`validation_cue_agreement`] with the backbone's cue head in this file: reads no labels.
+    CueAgreement(PathBuf),
+}
+
+impl Criterion {
+    fn metric(&self) -> &'static str {
+        match self {
+            Criterion::Miou => "miou",
+            Criterion::CueAgreement(_) => "cue_agreement",
+        }
+    }
+}
 
 /// What `selection.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -23,32 +42,50 @@ struct Scores {
     frames: usize,
     first_seed: u64,
     scene: String,
-    /// (step, validation mIoU) of every checkpoint scored so far.
+    #[serde(default = "miou_metric")]
+    metric: String,
+    /// (step, score) of every checkpoint scored so far.
     scores: Vec<(usize, f64)>,
+    /// With a label-free metric, each checkpoint's validation mIoU as well: for the record,
+    /// not the choice.
+    #[serde(default)]
+    validation_miou: Vec<(usize, f64)>,
+}
+
+fn miou_metric() -> String {
+    Criterion::Miou.metric().into()
 }
 
 pub struct Selector {
     out: PathBuf,
+    criterion: Criterion,
     state: Scores,
 }
 
 impl Selector {
     /// A selector for the run in `out`; with `resume`, the scores of its earlier sessions
     /// (which must have been taken the same way).
-    pub fn open(out: &Path, frames: usize, first_seed: u64, scene: &str, resume: bool) -> Result<Self> {
-        let state = Scores { frames, first_seed, scene: scene.to_string(), scores: vec![] };
+    pub fn open(out: &Path, criterion: Criterion, frames: usize, first_seed: u64, scene: &str, resume: bool) -> Result<Self> {
+        let state = Scores { frames, first_seed, scene: scene.to_string(), metric: criterion.metric().into(), scores: vec![], validation_miou: vec![] };
         let path = out.join("selection.json");
         let state = match (resume, path.exists()) {
             (true, true) => {
                 let found: Scores = serde_json::from_str(&std::fs::read_to_string(&path)?).with_context(|| format!("reading {}", path.display()))?;
-                if (found.frames, found.first_seed, &found.scene) != (frames, first_seed, &state.scene) {
-                    bail!("{} scored checkpoints on {} frames of scene {} from seed {}; resume with the same --select-frames and --select-first-seed", path.display(), found.frames, found.scene, found.first_seed);
+                if (found.frames, found.first_seed, &found.scene, &found.metric) != (frames, first_seed, &state.scene, &state.metric) {
+                    bail!(
+                        "{} scored checkpoints by {} on {} frames of scene {} from seed {}; resume with the same --select-by, --select-frames and --select-first-seed",
+                        path.display(),
+                        found.metric,
+                        found.frames,
+                        found.scene,
+                        found.first_seed
+                    );
                 }
                 found
             }
             _ => state,
         };
-        Ok(Selector { out: out.to_path_buf(), state })
+        Ok(Selector { out: out.to_path_buf(), criterion, state })
     }
 
     /// Scores the slot model now in `OUT/slots.safetensors`, step `step`'s, unless done before.
@@ -62,11 +99,20 @@ impl Selector {
         if CheckpointSelection::of(&StateDict::load(&slots)?).map_err(anyhow::Error::msg)?.is_some() {
             bail!("{} is already the kept checkpoint of a finished selection, not step {step}'s model; {} lacks step {step}'s score", slots.display(), self.out.join("selection.json").display());
         }
-        let miou = validation_miou(&self.out.join("backbone.safetensors"), &slots, SELECT_K, &self.state.scene, self.state.frames, self.state.first_seed)
-            .with_context(|| format!("scoring step {step}'s checkpoint on the validation frames"))?;
-        tracing::info!(step, miou, "checkpoint scored on the validation frames");
+        let backbone = self.out.join("backbone.safetensors");
+        let (scene, frames, first_seed) = (&self.state.scene, self.state.frames, self.state.first_seed);
+        let context = || format!("scoring step {step}'s checkpoint on the validation frames");
+        let miou = validation_miou(&backbone, &slots, SELECT_K, scene, frames, first_seed).with_context(context)?;
+        let score = match &self.criterion {
+            Criterion::Miou => miou,
+            Criterion::CueAgreement(cue_head) => {
+                self.state.validation_miou.push((step, miou));
+                validation_cue_agreement(&backbone, &slots, cue_head, SELECT_K, scene, frames, first_seed).with_context(context)?
+            }
+        };
+        tracing::info!(step, metric = self.criterion.metric(), score, miou, "checkpoint scored on the validation frames");
         let best_before = CheckpointSelection::best(&self.state.scores);
-        self.state.scores.push((step, miou));
+        self.state.scores.push((step, score));
         if CheckpointSelection::best(&self.state.scores) != best_before {
             let bytes = std::fs::read(&slots).with_context(|| format!("reading {}", slots.display()))?;
             write_atomic(&self.best_file(), &bytes)?;
@@ -80,8 +126,9 @@ impl Selector {
     pub fn finish(&self, steps: usize) -> Result<CheckpointSelection> {
         let (step, score) = CheckpointSelection::best(&self.state.scores).context("no checkpoint was scored")?;
         let record = CheckpointSelection {
-            metric: "miou".into(),
-            labels: true,
+            metric: self.criterion.metric().into(),
+            labels: self.criterion == Criterion::Miou,
+            validation_miou: self.state.validation_miou.clone(),
             frames: self.state.frames,
             first_seed: self.state.first_seed,
             step,

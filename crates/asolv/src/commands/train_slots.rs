@@ -24,7 +24,7 @@ use image::imageops::FilterType;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 
-use super::select::Selector;
+use super::select::{Criterion, Selector};
 
 #[derive(Args, Debug)]
 pub struct TrainSlotsArgs {
@@ -156,6 +156,12 @@ pub struct TrainSlotsArgs {
     /// First seed of the validation frames (eval-seg's held-out frames are 3,000,000..).
     #[arg(long, default_value_t = 3_500_000)]
     pub select_first_seed: u64,
+    /// What --select-frames keeps the best checkpoint by: miou (eval-seg's, which reads the
+    /// validation frames' object ids) or cue_agreement (the Rand index between the model's
+    /// segmentation and the k-means of the backbone's cue values: no labels; needs the cue
+    /// head, see --cue-head). With cue_agreement each checkpoint's mIoU is recorded as well.
+    #[arg(long, default_value = "miou")]
+    pub select_by: String,
     /// Continue the run already in --out from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -212,13 +218,19 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.cue_input_scale = args.cue_input_scale.unwrap_or(config.cue_input_scale);
 
     let mut init = ModelInit::default();
+    let cue_head_file = args.backbone_weights.as_ref().map(|path| args.cue_head.clone().unwrap_or_else(|| path.with_file_name(CUE_HEAD_FILE)));
+    let criterion = match args.select_by.as_str() {
+        "miou" => Criterion::Miou,
+        "cue_agreement" => Criterion::CueAgreement(cue_head_file.clone().context("--select-by cue_agreement reads the cue head of the backbone: pass --backbone-weights (the head beside it, or given by --cue-head)")?),
+        other => bail!("unknown --select-by {other:?}: miou or cue_agreement"),
+    };
     if let Some(path) = &args.backbone_weights {
         let dict = from_hf_names(StateDict::load(path)?);
         if args.preset.starts_with("sim-") {
             use_pretrained_backbone(&mut config, &dict, args.target.is_none()).with_context(|| format!("backbone {}", path.display()))?;
         }
         if config.cluster_on == ClusterValues::BackboneCues || config.cue_input_scale > 0.0 {
-            let file = args.cue_head.clone().unwrap_or_else(|| path.with_file_name(CUE_HEAD_FILE));
+            let file = cue_head_file.clone().expect("set with --backbone-weights");
             let head = StateDict::load(&file).with_context(|| format!("--cluster-on backbone_cues and --cue-input-scale read the backbone's cue head {}", file.display()))?;
             if config.cue_input_scale > 0.0 {
                 let b = &config.backbone;
@@ -244,7 +256,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
-    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, args.select_frames, args.select_first_seed, &args.scene, args.resume)).transpose()?;
+    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, criterion, args.select_frames, args.select_first_seed, &args.scene, args.resume)).transpose()?;
     let resumed_at = if args.resume { checkpointed_steps(&args.out)? } else { None };
     if let (Some(selector), Some(step)) = (&mut selector, resumed_at) {
         // A kill between a checkpoint and its score would otherwise leave it unscored.
