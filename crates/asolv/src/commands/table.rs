@@ -153,16 +153,19 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
             let seed = args.first_agent_seed + a as u64;
             let dir = args.out.join("agents").join(label).join(format!("seed_{seed}"));
             let eval_path = dir.join("eval.json");
-            let record = !recorded_video && repr.needs_frames() && a == 0;
+            // The first rollouts this run makes of a row that reads frames record the video; a
+            // finished agent is not rolled out again for it (its weights may be gone).
+            let saved = read_eval(&eval_path)?;
+            let record = !recorded_video && repr.needs_frames() && saved.is_none();
             tracing::info!(row = %label, seed, "agent");
             let train = if dir.join("policy.json").is_file() {
                 None
             } else {
                 Some(train_policy(&args.dataset, spec, &built, args.chunk.stride, &algo(seed)?, &dir, &args.cache)?)
             };
-            let result = match read_eval(&eval_path)? {
-                Some(r) if !record || args.out.join("rollout.gif").is_file() => r,
-                _ => {
+            let result = match saved {
+                Some(r) => r,
+                None => {
                     let eval_started = Instant::now();
                     let policy = asolv_policy::load_policy(&dir, &device)?;
                     let evaluation = evaluate_policy(policy.as_ref(), &built, &args.rollout, &starts, record)?;
