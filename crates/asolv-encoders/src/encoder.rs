@@ -17,7 +17,8 @@ use crate::slots::merger::merge_weights;
 use crate::slots::solv::Solv;
 use crate::slots::{PixelReadout, Segmentation, SlotConfig};
 use crate::training::BACKBONE_DIGEST_KEY;
-use crate::training::backbone::Supervision;
+use crate::preprocess::resize_plane;
+use crate::training::backbone::{CUE_HEAD_FILE, CueHead, Supervision};
 use crate::training::selection::CheckpointSelection;
 use crate::weights::ParamLoader;
 
@@ -93,12 +94,6 @@ impl AsolvConfig {
         (self.slots.grid.0 * p, self.slots.grid.1 * p)
     }
 
-    /// Slot index per pixel of `frame` (K for background) from one frame's segmentation masks
-    /// (K, N), read as the slot configuration says ([`crate::masks::assign_pixels`]).
-    pub fn pixel_labels(&self, masks: &[f32], frame: &RgbImage) -> Vec<u8> {
-        crate::masks::assign_pixels(masks, self.head.k, self.slots.grid, frame, self.slots.pixels)
-    }
-
     pub fn dim(&self) -> usize {
         self.head.dim(self.slots.slot_dim)
     }
@@ -111,9 +106,21 @@ pub struct AsolvEncoder {
     solv: Solv,
     /// What the slot model reads besides the features, where it was trained so.
     cue_input: Option<CueInput>,
+    /// The backbone's cue head, for [`PixelReadout::MovingColour`]; or why there is none.
+    pixel_cues: Result<CueHead, String>,
     config: AsolvConfig,
     weights: WeightSource,
     device: Device,
+}
+
+/// One batch segmented ([`AsolvEncoder::segment`]).
+pub struct Segmented {
+    pub output: AsolvOutput,
+    /// The segmentation into the K merged slots over the token grid, (B, K, N).
+    pub masks: Tensor<3>,
+    /// Per frame, each pixel's slot at the frame's own size (K for background), read as the
+    /// slot configuration says ([`crate::masks::assign_pixels`]).
+    pub labels: Vec<Vec<u8>>,
 }
 
 /// One batch through the encoder.
@@ -134,7 +141,9 @@ impl AsolvEncoder {
             WeightsInfo { role: "slots".into(), path: slots.to_path_buf(), sha256: sha256_file(slots)? },
         ]);
         let files = (backbone.to_path_buf(), slots.to_path_buf());
-        Self::from_dicts(StateDict::load(backbone)?, StateDict::load(slots)?, head, weights, &files, device)
+        let head_file = backbone.with_file_name(CUE_HEAD_FILE);
+        let cue_head = if head_file.exists() { StateDict::load(&head_file).map_err(|e| format!("{}: {e}", head_file.display())) } else { Err(format!("no {} beside {}", CUE_HEAD_FILE, backbone.display())) };
+        Self::from_dicts(StateDict::load(backbone)?, StateDict::load(slots)?, cue_head, head, weights, &files, device)
     }
 
     /// asolv's embedded default (see [`crate::default_encoder`]).
@@ -147,11 +156,13 @@ impl AsolvEncoder {
         let slots = dict(SLOTS, "embedded slots")?;
         let checkpoint_selection = crate::default_encoder::selection_in(&slots)?;
         let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision, checkpoint_selection };
-        Self::from_dicts(backbone, slots, head, weights, &files, device)
+        let cue_head = Err("the embedded default has no cue head".to_string());
+        Self::from_dicts(backbone, slots, cue_head, head, weights, &files, device)
     }
 
-    /// `files` name the two dicts in errors.
-    fn from_dicts(dino: StateDict, solv: StateDict, head: HeadConfig, weights: WeightSource, files: &(PathBuf, PathBuf), device: &Device) -> Result<Self, EncoderError> {
+    /// `files` name the two dicts in errors; `cue_head` is the backbone's cue head file
+    /// ([`CUE_HEAD_FILE`]), or why there is none.
+    fn from_dicts(dino: StateDict, solv: StateDict, cue_head: Result<StateDict, String>, head: HeadConfig, weights: WeightSource, files: &(PathBuf, PathBuf), device: &Device) -> Result<Self, EncoderError> {
         let (backbone, slots) = (&files.0, &files.1);
         let dino = from_hf_names(dino);
         let backbone_config = DinoV2Config::of(&dino).map_err(|reason| EncoderError::Config(format!("{}: {reason}", backbone.display())))?;
@@ -185,7 +196,8 @@ impl AsolvEncoder {
         l.finish().map_err(|error| EncoderError::Load { path: backbone.to_path_buf(), error })?;
         let solv_model = Solv::from_state_dict(&solv, &config.slots, device)
             .map_err(|error| EncoderError::Load { path: slots.to_path_buf(), error })?;
-        Ok(AsolvEncoder { backbone: backbone_model, solv: solv_model, cue_input, config, weights, device: device.clone() })
+        let pixel_cues = cue_head.and_then(|head| CueHead::from_dict(&head, &dino, config.backbone.embed_dim, config.backbone.patch_size, device).map_err(|e| e.to_string()));
+        AsolvEncoder { backbone: backbone_model, solv: solv_model, cue_input, pixel_cues, config, weights, device: device.clone() }.checked_readout()
     }
 
     /// A randomly initialised encoder (deterministic for a seed).
@@ -194,16 +206,27 @@ impl AsolvEncoder {
         let mut l = ParamLoader::random(seed, device);
         let backbone = DinoV2::load(&mut l, &config.backbone);
         let solv = Solv::load(&mut l, &config.slots);
-        Ok(AsolvEncoder { backbone, solv, cue_input: None, config, weights: WeightSource::RandomInit { seed }, device: device.clone() })
+        let pixel_cues = Err("a randomly initialised encoder has no cue head".to_string());
+        AsolvEncoder { backbone, solv, cue_input: None, pixel_cues, config, weights: WeightSource::RandomInit { seed }, device: device.clone() }.checked_readout()
     }
 
     /// Reads segmentations from other masks or pixels than the model's configuration says (to
-    /// compare readouts of the same weights); the representation is unchanged.
-    pub fn with_readout(mut self, segmentation: Option<Segmentation>, pixels: Option<PixelReadout>) -> Self {
+    /// compare readouts of the same weights); the representation is unchanged. A readout the
+    /// encoder lacks the parts for is an error.
+    pub fn with_readout(mut self, segmentation: Option<Segmentation>, pixels: Option<PixelReadout>) -> Result<Self, EncoderError> {
         let slots = &mut self.config.slots;
         slots.segmentation = segmentation.unwrap_or(slots.segmentation);
         slots.pixels = pixels.unwrap_or(slots.pixels);
-        self
+        self.checked_readout()
+    }
+
+    /// Itself, where it has what its pixel readout needs.
+    fn checked_readout(self) -> Result<Self, EncoderError> {
+        match (&self.config.slots.pixels, &self.pixel_cues) {
+            (PixelReadout::MovingColour, Err(why)) => Err(EncoderError::Config(format!("the moving_colour pixel readout needs the backbone's cue head, the per-pixel moving mask it predicts ({why})"))),
+            (PixelReadout::MovingColour, Ok(head)) if !head.predicts_moving() => Err(EncoderError::Config("the moving_colour pixel readout needs a cue head that predicts the cue \"moving\"; this one does not".into())),
+            _ => Ok(self),
+        }
     }
 
     pub fn config(&self) -> &AsolvConfig {
@@ -229,12 +252,38 @@ impl AsolvEncoder {
     /// segmentation (argmax over slots), or the spatial binder's assignment where the model
     /// says so ([`Segmentation::Binder`]). The spatial attention of `masks` is normalised over
     /// tokens, which favours small slots.
-    pub fn segment(&self, frames: &[RgbImage]) -> Result<(AsolvOutput, Tensor<3>), EncoderError> {
-        let (out, segments) = self.run(self.preprocess(frames)?, true)?;
-        Ok((out, segments.expect("segments were asked for")))
+    /// Each frame's pixels then go to slots as [`Segmented::labels`] says.
+    pub fn segment(&self, frames: &[RgbImage]) -> Result<Segmented, EncoderError> {
+        let features = self.features_of(self.preprocess(frames)?)?;
+        let moving = match (self.config.slots.pixels, &self.pixel_cues) {
+            (PixelReadout::MovingColour, Ok(head)) => head.moving_pixels(features.clone(), self.config.slots.grid).map(read_floats).transpose()?,
+            _ => None,
+        };
+        let (output, segments) = self.slots_on(features, true)?;
+        let masks = segments.expect("segments were asked for");
+        let values = read_floats(masks.clone())?;
+        let (k, n) = (self.config.head.k, self.config.slots.tokens());
+        let input = self.config.input_size();
+        let labels = frames
+            .iter()
+            .enumerate()
+            .map(|(i, frame)| {
+                let size = (frame.height() as usize, frame.width() as usize);
+                let moving = moving.as_ref().map(|m| resize_plane(&m[i * input.0 * input.1..(i + 1) * input.0 * input.1], input, size));
+                crate::masks::assign_pixels(&values[i * k * n..(i + 1) * k * n], k, self.config.slots.grid, frame, self.config.slots.pixels, moving.as_deref())
+            })
+            .collect();
+        Ok(Segmented { output, masks, labels })
     }
 
     fn run(&self, images: Tensor<4>, segment: bool) -> Result<(AsolvOutput, Option<Tensor<3>>), EncoderError> {
+        let features = self.features_of(images)?;
+        self.slots_on(features, segment)
+    }
+
+    /// Normalised frames (B, 3, H, W) -> the backbone's features (B, N, D), the CLS token
+    /// dropped, pre-norm: what SOLV reads.
+    fn features_of(&self, images: Tensor<4>) -> Result<Tensor<3>, EncoderError> {
         let [_, c, h, w] = images.dims();
         let expected = self.config.input_size();
         if c != 3 || (h, w) != expected {
@@ -243,8 +292,7 @@ impl AsolvEncoder {
         ensure_finite(&images, || "input images".into())?;
         let tokens = self.backbone.tokens(images, None);
         let t = tokens.dims()[1];
-        let features = tokens.narrow(1, 1, t - 1); // CLS dropped, pre-norm: SOLV's features
-        self.slots_on(features, segment)
+        Ok(tokens.narrow(1, 1, t - 1))
     }
 
     /// The slot model alone, after the backbone: its features (B, N, D), the pre-norm patch
@@ -279,9 +327,7 @@ impl AsolvEncoder {
     /// The backbone's features of RGB frames, what the slot model reads: (B, N, D), pre-norm
     /// patch tokens without the CLS token.
     pub fn backbone_features(&self, frames: &[RgbImage]) -> Result<Tensor<3>, EncoderError> {
-        let tokens = self.backbone.tokens(self.preprocess(frames)?, None);
-        let t = tokens.dims()[1];
-        Ok(tokens.narrow(1, 1, t - 1))
+        self.features_of(self.preprocess(frames)?)
     }
 
     /// Resizes and normalises RGB frames (DESIGN §2.1), then [`Self::forward`].
@@ -317,11 +363,9 @@ impl Encoder for AsolvEncoder {
     }
 
     fn encode_with_overlays(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<Vec<RgbImage>>), EncoderError> {
-        let (out, segments) = self.segment(frames)?;
-        let masks = read_floats(segments)?;
-        let per = masks.len() / frames.len();
-        let overlays = frames.iter().enumerate().map(|(i, f)| crate::masks::overlay(f, &self.config.pixel_labels(&masks[i * per..(i + 1) * per], f), self.config.head.k)).collect();
-        Ok((read_floats(out.representation)?, Some(overlays)))
+        let segmented = self.segment(frames)?;
+        let overlays = frames.iter().zip(&segmented.labels).map(|(f, labels)| crate::masks::overlay(f, labels, self.config.head.k)).collect();
+        Ok((read_floats(segmented.output.representation)?, Some(overlays)))
     }
 }
 
@@ -361,8 +405,8 @@ mod tests {
         let binder = AsolvEncoder::random(config, 1, &device).unwrap();
         let decoder = AsolvEncoder::random(AsolvConfig { slots: SlotConfig { segmentation: Segmentation::Decoder, ..slots }, ..config }, 1, &device).unwrap();
         let frames: Vec<RgbImage> = (0..2).map(|i| RgbImage::from_fn(32, 24, |x, y| image::Rgb([(x * 8) as u8, (y * 10 + i * 90) as u8, ((x + y) * 5) as u8]))).collect();
-        let (out_b, seg_b) = binder.segment(&frames).unwrap();
-        let (out_d, seg_d) = decoder.segment(&frames).unwrap();
+        let (b, d) = (binder.segment(&frames).unwrap(), decoder.segment(&frames).unwrap());
+        let ((out_b, seg_b), (out_d, seg_d)) = ((b.output, b.masks), (d.output, d.masks));
         let (rb, rd) = (read_floats(out_b.representation).unwrap(), read_floats(out_d.representation).unwrap());
         assert_eq!(rb, rd, "where masks are read does not change the representation");
         assert_eq!(seg_b.dims(), [2, 3, 12]);
@@ -371,6 +415,12 @@ mod tests {
         assert!(off < 1e-5, "{off}");
         let diff = (seg_b - seg_d).abs().max().into_scalar::<f32>();
         assert!(diff > 1e-3, "the two segmentations are different masks");
+        // One label per pixel of each frame at its own size, K for background at most.
+        assert_eq!(b.labels.len(), 2);
+        assert!(b.labels.iter().all(|l| l.len() == 32 * 24 && l.iter().all(|&s| s <= 3)));
+        // A readout that needs a cue head the encoder lacks is refused, saying what it needs.
+        let err = binder.with_readout(None, Some(PixelReadout::MovingColour)).err().expect("refused").to_string();
+        assert!(err.contains("needs the backbone's cue head") && err.contains("no cue head"), "{err}");
     }
 
     #[test]

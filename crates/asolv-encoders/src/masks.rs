@@ -26,24 +26,28 @@ pub const PALETTE: [[u8; 3]; 8] = [
 /// masks: K * rows * cols floats, slot-major. Without a background layer the masks sum to 1
 /// and no pixel gets K. The masks are upsampled bilinearly to the frame; `readout` says how a
 /// pixel's slot is read from them ([`PixelReadout`]).
-pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), frame: &RgbImage, readout: PixelReadout) -> Vec<u8> {
+/// `moving` is [`PixelReadout::MovingColour`]'s moving mask at the frame's size (row-major, in
+/// [0, 1]); without it every pixel counts as moving, which is the chromaticity readout.
+pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), frame: &RgbImage, readout: PixelReadout, moving: Option<&[f32]>) -> Vec<u8> {
     let priors = upsample(masks, k, grid, frame.width(), frame.height());
     let label = |p: &[f32], best: usize| if 1.0 - p.iter().sum::<f32>() >= 0.5 { k as u8 } else { best as u8 };
-    match readout {
-        PixelReadout::Upsampled => priors.chunks(k).map(|p| label(p, argmax(p.iter().copied()))).collect(),
-        PixelReadout::Chromaticity => {
-            let chroma: Vec<[f32; 3]> = frame.pixels().map(|px| chromaticity(px.0)).collect();
-            let (centroids, variance) = mixture(&priors, &chroma, k);
-            priors
-                .chunks(k)
-                .zip(&chroma)
-                .map(|(p, c)| {
-                    let log_posterior = (0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance));
-                    label(p, argmax(log_posterior))
-                })
-                .collect()
+    let values: Vec<[f32; 3]> = match readout {
+        PixelReadout::Upsampled => return priors.chunks(k).map(|p| label(p, argmax(p.iter().copied()))).collect(),
+        PixelReadout::Chromaticity => frame.pixels().map(|px| chromaticity(px.0)).collect(),
+        PixelReadout::MovingColour => {
+            let weight = |i: usize| moving.map_or(1.0, |m| m[i]);
+            frame.pixels().enumerate().map(|(i, px)| chromaticity(px.0).map(|c| c * weight(i))).collect()
         }
-    }
+    };
+    let (centroids, variance) = mixture(&priors, &values, k);
+    priors
+        .chunks(k)
+        .zip(&values)
+        .map(|(p, c)| {
+            let log_posterior = (0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance));
+            label(p, argmax(log_posterior))
+        })
+        .collect()
 }
 
 /// The masks sampled at every pixel centre: (height * width) * K, pixel-major.
@@ -242,7 +246,7 @@ mod tests {
         // Two slots on a 1x2 grid: slot 0 owns the left token, slot 1 the right.
         let masks = [0.9, 0.1, 0.1, 0.9];
         let frame = RgbImage::from_pixel(4, 1, Rgb([0, 0, 0]));
-        let labels = assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Upsampled);
+        let labels = assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Upsampled, None);
         assert_eq!(labels, vec![0, 0, 1, 1]);
         let o = overlay(&frame, &labels, 2);
         assert_eq!(o.get_pixel(0, 0).0, [115, 12, 37]);
@@ -256,9 +260,9 @@ mod tests {
         let masks = [0.2, 0.1, 0.6, 0.1, 0.1, 0.3, 0.1, 0.5];
         let frame = RgbImage::from_pixel(4, 1, Rgb([10, 20, 30]));
         for readout in [PixelReadout::Upsampled, PixelReadout::Chromaticity] {
-            assert_eq!(assign_pixels(&masks, 2, (1, 4), &frame, readout), vec![2, 2, 0, 1], "{readout:?}");
+            assert_eq!(assign_pixels(&masks, 2, (1, 4), &frame, readout, None), vec![2, 2, 0, 1], "{readout:?}");
         }
-        let o = overlay(&frame, &assign_pixels(&masks, 2, (1, 4), &frame, PixelReadout::Upsampled), 2);
+        let o = overlay(&frame, &assign_pixels(&masks, 2, (1, 4), &frame, PixelReadout::Upsampled, None), 2);
         assert_eq!(o.get_pixel(0, 0).0, [10, 20, 30], "the background is not tinted");
     }
 
@@ -272,11 +276,25 @@ mod tests {
         for (x, c) in [(0, [200, 20, 20]), (1, [100, 10, 10]), (2, [220, 30, 25]), (6, [40, 40, 40])] {
             frame.put_pixel(x, 0, Rgb(c));
         }
-        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Upsampled), vec![0, 0, 0, 0, 1, 1, 1, 1]);
-        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Chromaticity), vec![0, 0, 0, 1, 1, 1, 1, 1]);
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Upsampled, None), vec![0, 0, 0, 0, 1, 1, 1, 1]);
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Chromaticity, None), vec![0, 0, 0, 1, 1, 1, 1, 1]);
         // A dark grey pixel is grey: chromaticity (1, 1, 1), less what the floor takes.
         let dark = chromaticity([40, 40, 40]);
         assert!(dark[0] == dark[1] && dark[1] == dark[2] && (0.97..1.0).contains(&dark[0]), "{dark:?}");
+    }
+
+    #[test]
+    fn the_moving_colour_posterior_splits_one_grey_where_the_motion_stops() {
+        // Grey everywhere: a grey arm (pixels 0-2, moving) over a grey table (3-7, static).
+        // Chromaticity cannot see the edge, so the token masks place it at pixel 4; the moving
+        // mask puts it at pixel 3.
+        let masks = [0.8, 0.2, 0.2, 0.8];
+        let frame = RgbImage::from_pixel(8, 1, Rgb([120, 120, 120]));
+        let moving = [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::Chromaticity, None), vec![0, 0, 0, 0, 1, 1, 1, 1]);
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::MovingColour, Some(&moving)), vec![0, 0, 0, 1, 1, 1, 1, 1]);
+        // Without a moving mask every pixel counts as moving: the chromaticity readout.
+        assert_eq!(assign_pixels(&masks, 2, (1, 2), &frame, PixelReadout::MovingColour, None), vec![0, 0, 0, 0, 1, 1, 1, 1]);
     }
 
     #[test]

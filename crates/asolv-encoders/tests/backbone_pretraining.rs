@@ -6,7 +6,7 @@ use asolv_encoders::burn::module::Module;
 use asolv_encoders::burn::optim::GradientsParams;
 use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
 use asolv_encoders::dinov2::DinoV2Config;
-use asolv_encoders::training::backbone::{AFFINITY_SCALE, BackboneProgress, BackboneTrainConfig, CUE_HEAD_FILE, Cue, CueBuilt, CueFrames, CueHead, Supervision, affinity_loss, cue_statistics, step_loss, train_backbone};
+use asolv_encoders::training::backbone::{AFFINITY_SCALE, BackboneProgress, BackboneTrainConfig, CUE_HEAD_FILE, Cue, CueBuilt, CueFrames, CueHead, Supervision, affinity_loss, cue_statistics, step_loss, train_backbone, train_cue_head};
 use asolv_encoders::weights::transposed;
 use asolv_encoders::EncoderError;
 use asolv_formats::{HostData, StateDict};
@@ -26,6 +26,7 @@ fn tiny() -> BackboneTrainConfig {
         seed: 9,
         checkpoint_every: 4,
         affinity_weight: 0.0,
+        frozen_backbone: None,
     }
 }
 
@@ -364,4 +365,63 @@ fn frames_of_the_wrong_size_or_without_their_maps_are_errors() {
     let mut frames = self::frames();
     frames.maps[0][3] = f32::NAN;
     assert!(matches!(cue_statistics(&frames, &config), Err(EncoderError::NonFinite(_))));
+}
+
+#[test]
+fn a_cue_head_trained_on_a_frozen_backbone_leaves_it_bit_for_bit_and_reads_it() {
+    let device = Device::flex();
+    let config = BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], ..tiny() };
+    let frames = moving_frames();
+    let pretrained = tempfile::tempdir().unwrap();
+    train_backbone(&frames, &BackboneTrainConfig { steps: 8, ..config.clone() }, pretrained.path(), false, &device, |_| {}).unwrap();
+    let backbone = StateDict::load(&pretrained.path().join("backbone.safetensors")).unwrap();
+    let probe = tempfile::tempdir().unwrap();
+    let progress = train_cue_head(&frames, &config, &backbone, probe.path(), false, &device, |_| {}).unwrap();
+    let (first, last) = (progress.losses[..5].iter().sum::<f32>() / 5.0, progress.losses[35..].iter().sum::<f32>() / 5.0);
+    assert!(last < 0.9 * first, "the head learns: loss {first} -> {last}");
+    assert_eq!(progress.config.frozen_backbone.as_deref(), Some(asolv_formats::tensor_digest(&backbone).as_str()));
+    // The head records the digest of the backbone as it was after training, and loads only for
+    // a backbone of that digest: the frozen one, unchanged.
+    assert!(!probe.path().join("backbone.safetensors").exists(), "a head-only run writes no backbone");
+    let head = StateDict::load(&probe.path().join(CUE_HEAD_FILE)).unwrap();
+    assert!(CueHead::from_dict(&head, &backbone, 16, 2, &device).unwrap().predicts_moving());
+    // Its killed run resumes to the same head.
+    let killed = tempfile::tempdir().unwrap();
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| train_cue_head(&frames, &config, &backbone, killed.path(), false, &device, |s| assert!(s.step < 7, "killed at step 7"))));
+    assert!(run.is_err());
+    let resumed = train_cue_head(&frames, &config, &backbone, killed.path(), true, &device, |_| {}).unwrap();
+    assert_eq!(resumed.losses, progress.losses);
+    assert_eq!(StateDict::load(&killed.path().join(CUE_HEAD_FILE)).unwrap().tensors, head.tensors);
+    // The affinity loss shapes the backbone's features: with a frozen one it is refused, as is
+    // a frozen configuration given to train_backbone.
+    let err = train_cue_head(&frames, &BackboneTrainConfig { affinity_weight: 1.0, ..config.clone() }, &backbone, tempfile::tempdir().unwrap().path(), false, &device, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("frozen backbone has none to train"), "{err}");
+    let frozen = BackboneTrainConfig { frozen_backbone: Some("x".into()), ..config };
+    let err = train_backbone(&frames, &frozen, tempfile::tempdir().unwrap().path(), false, &device, |_| {}).unwrap_err().to_string();
+    assert!(err.contains("train_cue_head"), "{err}");
+}
+
+#[test]
+fn the_heads_moving_mask_lies_at_its_pixels_places() {
+    // A 2x3 token grid of 2x2 patches; a head with weight 0 predicts its bias, the same for
+    // every token: moving pixel (row 0, column 1) of each patch, the rest static.
+    let config = BackboneTrainConfig { cues: vec![Cue::Chromaticity, Cue::Moving], ..tiny() };
+    let backbone = CueBuilt::new(&config, None, &Device::flex()).unwrap().backbone_dict();
+    let (mean, std) = ([0.0f32, 0.0, 0.0, 0.25], [1.0f32, 1.0, 1.0, 0.5]);
+    let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| if ch == 3 && px == 1 { 1.0 } else if ch == 3 { 0.0 } else { 1.0 })).collect();
+    let bias: Vec<f32> = raw.iter().enumerate().map(|(i, v)| (v - mean[i / 4]) / std[i / 4]).collect();
+    let mut head = StateDict::default();
+    head.insert("cue_head.weight", asolv_formats::HostTensor::f32(vec![16, 16], vec![0.0; 256]));
+    head.insert("cue_head.bias", asolv_formats::HostTensor::f32(vec![16], bias));
+    head.info.insert("cues".into(), serde_json::json!(["chromaticity", "moving"]));
+    head.info.insert("cue_mean".into(), serde_json::json!(mean));
+    head.info.insert("cue_std".into(), serde_json::json!(std));
+    head.info.insert("backbone_digest".into(), serde_json::json!(asolv_formats::tensor_digest(&backbone)));
+    let head = CueHead::from_dict(&head, &backbone, 16, 2, &Device::flex()).unwrap();
+    let plane = head.moving_pixels(Tensor::<3>::zeros([1, 6, 16], &Device::flex()), (2, 3)).unwrap();
+    assert_eq!(plane.dims(), [1, 4, 6]);
+    let got = plane.try_into_vec_as::<f32>().unwrap();
+    // Rows 0 and 2 of the 4x6 image start each token's patch; its column 1 is moving.
+    let expected: Vec<f32> = (0..24).map(|i| if (i / 6) % 2 == 0 && (i % 6) % 2 == 1 { 1.0 } else { 0.0 }).collect();
+    assert!(got.iter().zip(&expected).all(|(g, e)| (g - e).abs() < 1e-5), "{got:?}");
 }

@@ -216,10 +216,43 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["encoder"], "kmeans-backbone-cues (K = 4, 24x32 tokens, not learned)");
-    let o = kmeans_cues(&slots.join("backbone.safetensors"));
-    assert!(!o.status.success(), "no cue head beside the slot run's copy");
+    // The slot run keeps the head beside its copy of the backbone; a backbone alone has none.
+    assert!(kmeans_cues(&slots.join("backbone.safetensors")).status.success());
+    let alone = dir.path().join("alone");
+    std::fs::create_dir_all(&alone).unwrap();
+    std::fs::copy(slots.join("backbone.safetensors"), alone.join("backbone.safetensors")).unwrap();
+    let o = kmeans_cues(&alone.join("backbone.safetensors"));
+    assert!(!o.status.success(), "no cue head beside a backbone alone");
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("cue_head.safetensors"), "{err}");
+    // Reading pixels by the colour of what moves needs the head: refused without it, and a
+    // head trained alone on the frozen backbone serves, the backbone copied unchanged.
+    let moving_seg = |backbone: &std::path::Path| {
+        asolv(&[
+            "eval-seg", "--backbone-weights", backbone.to_str().unwrap(), "--slot-weights", slots.join("slots.safetensors").to_str().unwrap(), "--pixels", "moving_colour",
+            "--frames", "1", "--out", dir.path().join("seg").to_str().unwrap(), "--json",
+        ])
+    };
+    let o = moving_seg(&alone.join("backbone.safetensors"));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("needs the backbone's cue head") && err.contains("no cue_head.safetensors beside"), "{err}");
+    let probe = dir.path().join("probe");
+    let o = asolv(&[
+        "train-backbone", "--frozen-backbone", alone.join("backbone.safetensors").to_str().unwrap(), "--sim-episodes", "1", "--frame-step", "50", "--steps", "2",
+        "--batch-size", "2", "--out", probe.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(report["config"]["frozen_backbone"].is_string() && report["config"]["affinity_weight"] == 0.0, "{report}");
+    assert_eq!(std::fs::read(probe.join("backbone.safetensors")).unwrap(), std::fs::read(alone.join("backbone.safetensors")).unwrap());
+    let o = moving_seg(&probe.join("backbone.safetensors"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["pixels"], "moving_colour");
+    let o = asolv(&["train-backbone", "--frozen-backbone", slots.join("slots.safetensors").to_str().unwrap(), "--sim-episodes", "1", "--out", dir.path().join("p2").to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no backbone_config metadata"), "{err}");
     let other = dir.path().join("other");
     let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--steps", "1", "--batch-size", "1", "--seed", "1", "--out", other.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -73,6 +73,12 @@ pub enum PixelReadout {
     /// on tokens (see [`crate::masks::assign_pixels`]). Token masks cannot follow an edge that
     /// crosses a token; the pixels' own colour can.
     Chromaticity,
+    /// As [`Self::Chromaticity`], on the colour of what moves: each pixel's chromaticity
+    /// times the moving mask that the backbone's cue head predicts at that pixel (0 for the
+    /// static table and floor). The robot has the table's grey but not its motion, which
+    /// chromaticity alone cannot tell apart at an edge. Needs the backbone's cue head
+    /// ([`crate::training::backbone::CUE_HEAD_FILE`]).
+    MovingColour,
 }
 
 /// Tokens (B, N, D) each standardised over its D channels (zero mean, unit variance), so that
@@ -99,7 +105,7 @@ impl std::str::FromStr for Segmentation {
 impl std::str::FromStr for PixelReadout {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        by_name(s, "pixel readout", "upsampled or chromaticity")
+        by_name(s, "pixel readout", "upsampled, chromaticity or moving_colour")
     }
 }
 

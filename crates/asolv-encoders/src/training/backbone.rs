@@ -155,6 +155,12 @@ pub struct BackboneTrainConfig {
     /// moves ([`moving_colour`]) sets which tokens' features should agree.
     #[serde(default)]
     pub affinity_weight: f64,
+    /// Train the cue head alone, on a frozen backbone with this [`tensor_digest`]
+    /// ([`train_cue_head`]): a linear probe of an existing backbone for the cues, which leaves
+    /// its weights, and so every slot model trained on them, as they are. None: the backbone
+    /// trains with its head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frozen_backbone: Option<String>,
 }
 
 impl BackboneTrainConfig {
@@ -176,6 +182,7 @@ impl BackboneTrainConfig {
             seed: 0,
             checkpoint_every: 100,
             affinity_weight: 1.0,
+            frozen_backbone: None,
         }
     }
 
@@ -195,6 +202,8 @@ impl BackboneTrainConfig {
             Some("batch size, steps and checkpoint interval must be positive".into())
         } else if !self.affinity_weight.is_finite() || self.affinity_weight < 0.0 {
             Some(format!("affinity weight {} must be finite and at least 0", self.affinity_weight))
+        } else if self.affinity_weight > 0.0 && self.frozen_backbone.is_some() {
+            Some("the feature-affinity loss trains the backbone's features; a frozen backbone has none to train".into())
         } else if self.affinity_weight > 0.0 && !has_moving_cues(&self.cues) {
             Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree)".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
@@ -281,11 +290,13 @@ pub struct CueModel {
 
 impl CueModel {
     /// Normalised images (B, 3, H, W) -> the patch tokens' features (B, N, D), pre-norm as SOLV
-    /// reads them, and their predicted cues (B, N, C p^2).
-    fn forward(&self, images: Tensor<4>) -> (Tensor<3>, Tensor<3>) {
+    /// reads them, and their predicted cues (B, N, C p^2). A `frozen` backbone's features carry
+    /// no gradient: only the head learns.
+    fn forward(&self, images: Tensor<4>, frozen: bool) -> (Tensor<3>, Tensor<3>) {
         let tokens = self.backbone.tokens(images, None);
         let n = tokens.dims()[1];
         let patches = tokens.narrow(1, 1, n - 1);
+        let patches = if frozen { patches.detach() } else { patches };
         (patches.clone(), linear(&self.head, patches))
     }
 }
@@ -314,15 +325,24 @@ impl CueBuilt {
     /// Builds the model from a checkpoint's dict (`backbone.*` and `cue_head.*`), or at random
     /// from the configuration's seed.
     pub fn new(config: &BackboneTrainConfig, init: Option<&StateDict>, device: &Device) -> Result<Self, EncoderError> {
-        let load_err = |part: &str, error| EncoderError::Load { path: PathBuf::from(part), error };
         let backbone_dict = init.map(|d| d.sub("backbone."));
         let head_dict = init.map(|d| StateDict { tensors: d.tensors.iter().filter(|(k, _)| k.starts_with("cue_head.")).map(|(k, v)| (k.clone(), v.clone())).collect(), ..Default::default() });
-        let mut l = backbone_dict.as_ref().map_or_else(|| ParamLoader::random(config.seed, device), |d| ParamLoader::from_dict(d, device));
+        Self::from_parts(config, backbone_dict.as_ref(), head_dict.as_ref(), device)
+    }
+
+    /// Builds the model from a backbone's dict (DINOv2 names) and a head's (`cue_head.*`), each
+    /// at random from the configuration's seed where not given.
+    pub fn from_parts(config: &BackboneTrainConfig, backbone_dict: Option<&StateDict>, head_dict: Option<&StateDict>, device: &Device) -> Result<Self, EncoderError> {
+        let load_err = |part: &str, error| EncoderError::Load { path: PathBuf::from(part), error };
+        let mut l = backbone_dict.map_or_else(|| ParamLoader::random(config.seed, device), |d| ParamLoader::from_dict(d, device));
         let backbone = DinoV2::load(&mut l, &config.backbone);
         let backbone_records = l.records().to_vec();
         l.finish().map_err(|e| load_err("backbone weights", e))?;
         let backbone = if config.positions { backbone } else { backbone.without_position_embedding() };
-        let mut l = head_dict.as_ref().map_or_else(|| ParamLoader::random(config.seed.wrapping_add(1), device), |d| ParamLoader::from_dict(d, device));
+        // A frozen backbone's parameters take no gradient, so its forward pass records no graph
+        // (one that its detached output would leave behind every step).
+        let backbone = if config.frozen_backbone.is_some() { backbone.no_grad() } else { backbone };
+        let mut l = head_dict.map_or_else(|| ParamLoader::random(config.seed.wrapping_add(1), device), |d| ParamLoader::from_dict(d, device));
         let p = config.backbone.patch_size;
         let head = l.linear("cue_head", config.backbone.embed_dim, config.channels() * p * p, true);
         let head_records = l.records().to_vec();
@@ -403,7 +423,7 @@ pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgre
     let p = config.backbone.patch_size;
     let images = Tensor::<4>::from_data(TensorData::new(pixels, [b, 3, h, w]), device);
     let target = patchify(Tensor::<4>::from_data(TensorData::new(targets, [b, c, h, w]), device), p);
-    let (features, predicted) = built.model.forward(images);
+    let (features, predicted) = built.model.forward(images, config.frozen_backbone.is_some());
     let loss = (predicted - target.clone()).powi_scalar(2).mean();
     if config.affinity_weight == 0.0 {
         return Ok(loss);
@@ -470,7 +490,25 @@ pub struct BackboneStep {
 /// with its configuration and supervision in the metadata, checkpoints in `DIR/checkpoint`.
 /// With `resume`, a run already in `dir` with the same settings and data continues from its
 /// last checkpoint; without it, such a run is an error rather than overwritten.
-pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Path, resume: bool, device: &Device, mut on_step: impl FnMut(&BackboneStep)) -> Result<BackboneProgress, EncoderError> {
+pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Path, resume: bool, device: &Device, on_step: impl FnMut(&BackboneStep)) -> Result<BackboneProgress, EncoderError> {
+    if config.frozen_backbone.is_some() {
+        return Err(EncoderError::Config("a run with a frozen backbone trains its cue head alone: use train_cue_head".into()));
+    }
+    train(frames, config, None, dir, resume, device, on_step)
+}
+
+/// Trains a cue head alone on the frozen `backbone` (DINOv2 names; `config.backbone` must be
+/// its configuration) into `dir`: `DIR/cue_head.safetensors` ([`CUE_HEAD_FILE`]) for that
+/// backbone, checkpoints in `DIR/checkpoint`, resumable as [`train_backbone`] is. The
+/// backbone's weights are left as they are, so a slot model trained on them keeps reading the
+/// features it was trained on, and gains the head's per-pixel cues (e.g. for
+/// [`crate::slots::PixelReadout::MovingColour`]).
+pub fn train_cue_head(frames: &CueFrames, config: &BackboneTrainConfig, backbone: &StateDict, dir: &Path, resume: bool, device: &Device, on_step: impl FnMut(&BackboneStep)) -> Result<BackboneProgress, EncoderError> {
+    let config = BackboneTrainConfig { frozen_backbone: Some(tensor_digest(backbone)), ..config.clone() };
+    train(frames, &config, Some(backbone), dir, resume, device, on_step)
+}
+
+fn train(frames: &CueFrames, config: &BackboneTrainConfig, frozen: Option<&StateDict>, dir: &Path, resume: bool, device: &Device, mut on_step: impl FnMut(&BackboneStep)) -> Result<BackboneProgress, EncoderError> {
     config.validate()?;
     if frames.images.is_empty() || frames.images.len() != frames.maps.len() {
         return Err(EncoderError::Config(format!("{} frames with {} cue maps: need at least one frame, each with its maps", frames.images.len(), frames.maps.len())));
@@ -489,11 +527,11 @@ pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Pa
             let optim = adam().load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
             (CueBuilt::new(config, Some(&all), &ad)?, optim, found)
         }
-        Some(found) => (CueBuilt::new(config, None, &ad)?, adam(), found),
+        Some(found) => (CueBuilt::from_parts(config, frozen, None, &ad)?, adam(), found),
         None => {
             let (cue_mean, cue_std) = cue_statistics(frames, config)?;
             let progress = BackboneProgress { config: config.clone(), data, cue_mean, cue_std, steps_done: 0, losses: vec![], seconds: 0.0 };
-            (CueBuilt::new(config, None, &ad)?, adam(), progress)
+            (CueBuilt::from_parts(config, frozen, None, &ad)?, adam(), progress)
         }
     };
     let warmup = ((config.steps as f64 * config.warmup_fraction).round() as usize).max(1);
@@ -513,16 +551,18 @@ pub fn train_backbone(frames: &CueFrames, config: &BackboneTrainConfig, dir: &Pa
         progress.seconds = seconds_before + started.elapsed().as_secs_f64();
         if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == config.steps {
             save_checkpoint(&ckpt, progress.steps_done, &built.combined(), &optim, &progress)?;
-            save_backbone(dir, &built, &progress)?;
+            if frozen.is_none() {
+                save_backbone(dir, &built, &progress)?;
+            }
+            save_cue_head(dir, &built, &progress)?;
         }
         on_step(&BackboneStep { step: step + 1, steps: config.steps, loss: value, lr });
     }
     Ok(progress)
 }
 
-/// Writes `backbone.safetensors` (DINOv2's names, its configuration, whether it uses its
-/// position embedding, and what supervised it) and `cue_head.safetensors` beside it
-/// ([`CUE_HEAD_FILE`]).
+/// Writes `backbone.safetensors`: DINOv2's names, its configuration, whether it uses its
+/// position embedding, and what supervised it.
 fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
     let config = &progress.config;
     let supervision = Supervision {
@@ -539,8 +579,15 @@ fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> R
         ("input".to_string(), serde_json::to_string(&config.input).unwrap_or_default()),
         (Supervision::KEY.to_string(), serde_json::to_string(&supervision).unwrap_or_default()),
     ]);
+    safetensors_io::write(&dir.join("backbone.safetensors"), &built.backbone_dict(), meta)?;
+    Ok(())
+}
+
+/// Writes `cue_head.safetensors` ([`CUE_HEAD_FILE`]): the head, its cues and their statistics,
+/// and the digest of the backbone it reads.
+fn save_cue_head(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
+    let config = &progress.config;
     let backbone = built.backbone_dict();
-    safetensors_io::write(&dir.join("backbone.safetensors"), &backbone, meta)?;
     let head_meta = HashMap::from([
         ("format".to_string(), "\"asolv-cue-head\"".to_string()),
         ("cues".to_string(), serde_json::to_string(&config.cues).unwrap_or_default()),
@@ -647,6 +694,25 @@ impl CueHead {
     pub fn clustering_values(&self, tokens: Tensor<3>) -> Tensor<3> {
         let cues = self.token_cues(tokens);
         moving_colour_of(&self.cues, &self.mean, &self.std, cues.clone()).unwrap_or(cues)
+    }
+
+    /// Whether it predicts [`Cue::Moving`] ([`Self::moving_pixels`]).
+    pub fn predicts_moving(&self) -> bool {
+        self.cues.contains(&Cue::Moving)
+    }
+
+    /// Tokens (B, N, D) of a (rows, cols) grid, pre-norm -> the head's moving mask at pixel
+    /// resolution, (B, rows p, cols p), clamped to [0, 1] (its training values are 0 or 1 but
+    /// at the cue maps' resized edges), no gradient; None where it does not predict
+    /// [`Cue::Moving`].
+    pub fn moving_pixels(&self, tokens: Tensor<3>, (rows, cols): (usize, usize)) -> Option<Tensor<3>> {
+        let at = self.cues.iter().position(|&c| c == Cue::Moving)?;
+        let m: usize = self.cues[..at].iter().map(|c| c.channels()).sum();
+        let [b, n, _] = tokens.dims();
+        let (p, c) = (self.patch, self.channels());
+        let patches = linear(&self.linear, tokens).reshape([b, n, c, p * p]).narrow(2, m, 1); // (B, N, 1, p^2)
+        let plane = patches.reshape([b, rows, cols, p, p]).permute([0, 1, 3, 2, 4]).reshape([b, rows * p, cols * p]);
+        Some((plane * self.std[m] + self.mean[m]).clamp(0.0, 1.0).detach())
     }
 
     /// Tokens (B, N, D), pre-norm as the head was trained on -> each token's cues, the mean of

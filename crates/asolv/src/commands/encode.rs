@@ -1,7 +1,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use asolv_encoders::burn::tensor::{Device, Tensor};
+use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::overlay;
 use asolv_encoders::preprocess::{collect_image_paths, load_image};
 use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Encoder, WeightSource};
@@ -94,9 +94,9 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
             Chosen::Asolv(e) => {
                 let representation = match &args.save_masks {
                     Some(dir) => {
-                        let (out, segments) = e.segment(&frames)?;
-                        save_masks(e.config(), segments, &frames, chunk, dir)?;
-                        out.representation
+                        let segmented = e.segment(&frames)?;
+                        save_masks(e.config(), &segmented.labels, &frames, chunk, dir)?;
+                        segmented.output.representation
                     }
                     None => e.encode_images(&frames)?.representation,
                 };
@@ -161,12 +161,9 @@ fn asolv_layout(config: &AsolvConfig) -> String {
 }
 
 /// One PNG per frame with its merged slots' segments overlaid.
-fn save_masks(config: &AsolvConfig, segments: Tensor<3>, frames: &[RgbImage], paths: &[PathBuf], dir: &Path) -> Result<()> {
-    let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let per = config.head.k * config.slots.tokens();
-    for (i, (frame, path)) in frames.iter().zip(paths).enumerate() {
-        let labels = config.pixel_labels(&masks[i * per..(i + 1) * per], frame);
-        let img = overlay(frame, &labels, config.head.k);
+fn save_masks(config: &AsolvConfig, labels: &[Vec<u8>], frames: &[RgbImage], paths: &[PathBuf], dir: &Path) -> Result<()> {
+    for ((frame, path), labels) in frames.iter().zip(paths).zip(labels) {
+        let img = overlay(frame, labels, config.head.k);
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let target = dir.join(format!("{name}_masks.png"));
         img.save(&target).with_context(|| format!("writing {}", target.display()))?;

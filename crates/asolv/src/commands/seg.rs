@@ -43,7 +43,8 @@ pub struct EvalSegArgs {
     /// Segment by these masks instead of the model's own (decoder or binder).
     #[arg(long)]
     pub segmentation: Option<Segmentation>,
-    /// Read each pixel's slot this way instead of the model's own (upsampled or chromaticity).
+    /// Read each pixel's slot this way instead of the model's own (upsampled, chromaticity, or
+    /// moving_colour, which needs the backbone's cue head).
     #[arg(long)]
     pub pixels: Option<PixelReadout>,
     /// Score a non-learned reference instead of the encoder: k-means of pixel chromaticity
@@ -133,7 +134,7 @@ impl Segmenter {
                 Segmenter::FeatureKMeans { k, encoder, cue_head }
             }
             Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
-            None => Segmenter::Slots(Box::new(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels))),
+            None => Segmenter::Slots(Box::new(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels)?)),
         })
     }
 
@@ -142,28 +143,34 @@ impl Segmenter {
     fn labels(&self, frame: &RgbImage, seed: u64) -> Result<(Vec<u8>, usize, Option<WhereCentroids>)> {
         match self {
             Segmenter::KMeans { k, grid } => Ok((kmeans_labels(frame, *k, *grid, seed), *k, None)),
-            Segmenter::FeatureKMeans { k, encoder, cue_head } => {
-                let features = encoder.backbone_features(std::slice::from_ref(frame))?;
-                let features = match cue_head {
-                    Some(head) => head.clustering_values(features),
-                    None => features,
-                };
-                let d = features.dims()[2];
-                let values: Vec<f32> = features.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let tokens: Vec<Vec<f32>> = values.chunks(d).map(<[f32]>::to_vec).collect();
-                let grid = encoder.config().slots.grid;
-                let size = (frame.height() as usize, frame.width() as usize);
-                Ok((block_labels_per_pixel(&kmeans(&tokens, *k, seed), grid, size), *k, None))
-            }
-            Segmenter::Slots(encoder) => {
-                let config = encoder.config();
-                let (out, segments) = encoder.segment(std::slice::from_ref(frame))?;
-                let masks: Vec<f32> = segments.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let representation: Vec<f32> = out.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                Ok((config.pixel_labels(&masks, frame), config.head.k, where_centroids(&representation, config)))
-            }
+            Segmenter::FeatureKMeans { k, encoder, cue_head } => Ok((feature_kmeans_labels(encoder, cue_head.as_deref(), *k, frame, seed)?, *k, None)),
+            Segmenter::Slots(encoder) => slot_labels(encoder, frame),
         }
     }
+}
+
+/// The encoder's segmentation of `frame` into its K merged slots, with its "where" centroids.
+fn slot_labels(encoder: &AsolvEncoder, frame: &RgbImage) -> Result<(Vec<u8>, usize, Option<WhereCentroids>)> {
+    let config = encoder.config();
+    let mut segmented = encoder.segment(std::slice::from_ref(frame))?;
+    let representation: Vec<f32> = segmented.output.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok((segmented.labels.swap_remove(0), config.head.k, where_centroids(&representation, config)))
+}
+
+/// k-means (K = `k`) of the encoder's backbone features of `frame` token by token, or of the
+/// values its cue head gives them ([`CueHead::clustering_values`]), each pixel labelled by its
+/// token's cluster.
+fn feature_kmeans_labels(encoder: &AsolvEncoder, cue_head: Option<&CueHead>, k: usize, frame: &RgbImage, seed: u64) -> Result<Vec<u8>> {
+    let features = encoder.backbone_features(std::slice::from_ref(frame))?;
+    let features = match cue_head {
+        Some(head) => head.clustering_values(features),
+        None => features,
+    };
+    let d = features.dims()[2];
+    let values: Vec<f32> = features.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let tokens: Vec<Vec<f32>> = values.chunks(d).map(<[f32]>::to_vec).collect();
+    let size = (frame.height() as usize, frame.width() as usize);
+    Ok(block_labels_per_pixel(&kmeans(&tokens, k, seed), encoder.config().slots.grid, size))
 }
 
 /// A "where" grid's side and each merged slot's centroid (row, column) on it, in cells.
@@ -223,19 +230,16 @@ fn scored_objects(names: &[String]) -> Result<Vec<SceneObject>> {
 /// Scores `segmenter` on `frames` held-out frames of `scene` from `first_seed` (frame i: step
 /// (i * 97) mod 1400 of the clean expert's episode from seed first-seed + i), the objects not
 /// `scored` counting as background; each frame's overlay goes to `overlays` when given.
-fn score_frames(segmenter: &Segmenter, scene: &str, frames: usize, first_seed: u64, scored: &[SceneObject], overlays: Option<&Path>) -> Result<Vec<FrameScore>> {
-    let mut env = PourEnv::new(&Scene::parse(scene)?)?;
-    let mut renderer = Renderer::task_camera(&env)?;
+fn score_frames(segmenter: &Segmenter, held_out: &[HeldOut], scored: &[SceneObject], overlays: Option<&Path>) -> Result<Vec<FrameScore>> {
     if let Some(dir) = overlays {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let background = |t: u32| t == 0;
-    let mut scores = Vec::with_capacity(frames);
-    for i in 0..frames {
-        let seed = first_seed + i as u64;
-        let frame = held_out_frame(&mut env, &mut renderer, seed, i)?;
-        let truth: Vec<u32> = renderer.object_map(&env)?.into_iter().map(|o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
-        let (labels, k, wheres) = segmenter.labels(&frame, seed)?;
+    let mut scores = Vec::with_capacity(held_out.len());
+    for (i, HeldOut { seed, step, frame, objects }) in held_out.iter().enumerate() {
+        let (seed, frame) = (*seed, frame);
+        let truth: Vec<u32> = objects.iter().map(|&o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
+        let (labels, k, wheres) = segmenter.labels(frame, seed)?;
         if let Some(dir) = overlays {
             overlay(&frame, &labels, k).save(dir.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
         }
@@ -254,22 +258,39 @@ fn score_frames(segmenter: &Segmenter, scene: &str, frames: usize, first_seed: u
                 Some((SceneObject::ALL[id as usize].name(), (centroid[0] - truth_at[0]).hypot(centroid[1] - truth_at[1])))
             })
             .collect();
-        scores.push(FrameScore { seed, step: env.steps(), fg_ari: fg_ari(&truth, &pred, background), miou, per_object, where_error });
+        scores.push(FrameScore { seed, step: *step, fg_ari: fg_ari(&truth, &pred, background), miou, per_object, where_error });
     }
     Ok(scores)
 }
 
-/// Frame `i` of eval-seg's protocol from its seed: step (i * 97) mod 1400 of the clean expert's
-/// episode from `seed`, or its last if the episode ends before.
-fn held_out_frame(env: &mut PourEnv, renderer: &mut Renderer, seed: u64, i: usize) -> Result<RgbImage> {
-    env.reset(seed)?;
-    let mut expert = Expert::plan(env, &Default::default(), seed)?;
-    for _ in 0..(i * 97) % 1400 {
-        if env.step(&expert.act())?.done {
-            break;
-        }
-    }
-    Ok(render(renderer, env)?)
+/// One held-out frame with its ground truth: each pixel's object, ray-cast.
+pub(crate) struct HeldOut {
+    seed: u64,
+    /// The episode's step it shows.
+    step: usize,
+    frame: RgbImage,
+    objects: Vec<SceneObject>,
+}
+
+/// `frames` held-out frames of `scene` from `first_seed`, as eval-seg scores them: frame i is
+/// step (i * 97) mod 1400 of the clean expert's episode from seed first-seed + i, or its last
+/// if the episode ends before.
+pub(crate) fn held_out_frames(scene: &str, frames: usize, first_seed: u64) -> Result<Vec<HeldOut>> {
+    let mut env = PourEnv::new(&Scene::parse(scene)?)?;
+    let mut renderer = Renderer::task_camera(&env)?;
+    (0..frames)
+        .map(|i| -> Result<HeldOut> {
+            let seed = first_seed + i as u64;
+            env.reset(seed)?;
+            let mut expert = Expert::plan(&env, &Default::default(), seed)?;
+            for _ in 0..(i * 97) % 1400 {
+                if env.step(&expert.act())?.done {
+                    break;
+                }
+            }
+            Ok(HeldOut { seed, step: env.steps(), frame: render(&mut renderer, &mut env)?, objects: renderer.object_map(&env)? })
+        })
+        .collect()
 }
 
 /// A label-free score of the slot model in `slots` on `backbone`, with the same frames as
@@ -277,22 +298,17 @@ fn held_out_frame(env: &mut PourEnv, renderer: &mut Renderer, seed: u64, i: usiz
 /// into K merged slots and the k-means (K) of the cue values that the backbone's cue head
 /// (`cue_head`) predicts for each token, the clustering that the slot model's loss pulls it
 /// towards. No object id is read.
-pub(crate) fn validation_cue_agreement(backbone: &Path, slots: &Path, cue_head: &Path, k: usize, scene: &str, frames: usize, first_seed: u64) -> Result<f64> {
+pub(crate) fn validation_cue_agreement(backbone: &Path, slots: &Path, cue_head: &Path, k: usize, held_out: &[HeldOut]) -> Result<f64> {
     let (head, device) = (HeadConfig { k, ..Default::default() }, Device::flex());
-    let model = Segmenter::Slots(Box::new(AsolvEncoder::from_files(backbone, slots, head, &device)?));
     let encoder = AsolvEncoder::from_files(backbone, slots, head, &device)?;
     let b = encoder.config().backbone;
     let cues = CueHead::from_dict(&StateDict::load(cue_head)?, &StateDict::load(backbone)?, b.embed_dim, b.patch_size, &device).with_context(|| format!("cue head {}", cue_head.display()))?;
-    let reference = Segmenter::FeatureKMeans { k, encoder: Box::new(encoder), cue_head: Some(Box::new(cues)) };
-    let mut env = PourEnv::new(&Scene::parse(scene)?)?;
-    let mut renderer = Renderer::task_camera(&env)?;
-    let mut agreement = Vec::with_capacity(frames);
-    for i in 0..frames {
-        let seed = first_seed + i as u64;
-        let frame = held_out_frame(&mut env, &mut renderer, seed, i)?;
+    let mut agreement = Vec::with_capacity(held_out.len());
+    for HeldOut { seed, frame, .. } in held_out {
+        let (seed, frame) = (*seed, frame.clone());
         let ids = |labels: Vec<u8>| labels.into_iter().map(u32::from).collect::<Vec<_>>();
-        let (ours, _, _) = model.labels(&frame, seed)?;
-        let (theirs, _, _) = reference.labels(&frame, seed)?;
+        let (ours, _, _) = slot_labels(&encoder, &frame)?;
+        let theirs = feature_kmeans_labels(&encoder, Some(&cues), k, &frame, seed)?;
         agreement.push(Some(adjusted_rand_index(&ids(theirs), &ids(ours))));
     }
     Ok(mean(agreement.into_iter()))
@@ -301,17 +317,17 @@ pub(crate) fn validation_cue_agreement(backbone: &Path, slots: &Path, cue_head: 
 /// eval-seg's mIoU (all four objects, the model's own segmentation, K merged slots) of the
 /// slot model in `slots` on `backbone`, on `frames` frames from `first_seed`: the score by
 /// which `train-slots --select-frames` keeps a checkpoint.
-pub(crate) fn validation_miou(backbone: &Path, slots: &Path, k: usize, scene: &str, frames: usize, first_seed: u64) -> Result<f64> {
+pub(crate) fn validation_miou(backbone: &Path, slots: &Path, k: usize, held_out: &[HeldOut]) -> Result<f64> {
     let head = HeadConfig { k, ..Default::default() };
     let encoder = AsolvEncoder::from_files(backbone, slots, head, &Device::flex())?;
-    let scores = score_frames(&Segmenter::Slots(Box::new(encoder)), scene, frames, first_seed, &SceneObject::ALL[1..], None)?;
+    let scores = score_frames(&Segmenter::Slots(Box::new(encoder)), held_out, &SceneObject::ALL[1..], None)?;
     Ok(mean(scores.iter().map(|s| s.miou)))
 }
 
 pub fn run(args: &EvalSegArgs) -> Result<()> {
     let scored = scored_objects(&args.objects)?;
     let segmenter = Segmenter::of(args)?;
-    let scores = score_frames(&segmenter, &args.scene, args.frames, args.first_seed, &scored, Some(&args.out))?;
+    let scores = score_frames(&segmenter, &held_out_frames(&args.scene, args.frames, args.first_seed)?, &scored, Some(&args.out))?;
     let per_object = scored
         .iter()
         .map(|o| {

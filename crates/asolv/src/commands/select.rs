@@ -13,7 +13,7 @@ use asolv_encoders::training::selection::CheckpointSelection;
 use asolv_formats::{StateDict, write_atomic};
 use serde::{Deserialize, Serialize};
 
-use super::seg::{validation_cue_agreement, validation_miou};
+use super::seg::{HeldOut, held_out_frames, validation_cue_agreement, validation_miou};
 
 /// The merged slots the score is taken at: the paper's K.
 const SELECT_K: usize = 4;
@@ -60,6 +60,8 @@ pub struct Selector {
     out: PathBuf,
     criterion: Criterion,
     state: Scores,
+    /// The validation frames, rendered at the first checkpoint scored and kept for the rest.
+    frames: Option<Vec<HeldOut>>,
 }
 
 impl Selector {
@@ -85,7 +87,7 @@ impl Selector {
             }
             _ => state,
         };
-        Ok(Selector { out: out.to_path_buf(), criterion, state })
+        Ok(Selector { out: out.to_path_buf(), criterion, state, frames: None })
     }
 
     /// Scores the slot model now in `OUT/slots.safetensors`, step `step`'s, unless done before.
@@ -100,14 +102,18 @@ impl Selector {
             bail!("{} is already the kept checkpoint of a finished selection, not step {step}'s model; {} lacks step {step}'s score", slots.display(), self.out.join("selection.json").display());
         }
         let backbone = self.out.join("backbone.safetensors");
-        let (scene, frames, first_seed) = (&self.state.scene, self.state.frames, self.state.first_seed);
         let context = || format!("scoring step {step}'s checkpoint on the validation frames");
-        let miou = validation_miou(&backbone, &slots, SELECT_K, scene, frames, first_seed).with_context(context)?;
+        if self.frames.is_none() {
+            let state = &self.state;
+            self.frames = Some(held_out_frames(&state.scene, state.frames, state.first_seed).context("rendering the validation frames")?);
+        }
+        let frames = self.frames.as_deref().expect("rendered above");
+        let miou = validation_miou(&backbone, &slots, SELECT_K, frames).with_context(context)?;
         let score = match &self.criterion {
             Criterion::Miou => miou,
             Criterion::CueAgreement(cue_head) => {
                 self.state.validation_miou.push((step, miou));
-                validation_cue_agreement(&backbone, &slots, cue_head, SELECT_K, scene, frames, first_seed).with_context(context)?
+                validation_cue_agreement(&backbone, &slots, cue_head, SELECT_K, frames).with_context(context)?
             }
         };
         tracing::info!(step, metric = self.criterion.metric(), score, miou, "checkpoint scored on the validation frames");

@@ -9,7 +9,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::preprocess::resize_plane;
-use asolv_encoders::training::backbone::{BackboneTrainConfig, Cue, CueFrames, train_backbone};
+use asolv_encoders::dinov2::DinoV2Config;
+use asolv_encoders::training::backbone::{BackboneStep, BackboneTrainConfig, CUE_HEAD_FILE, Cue, CueFrames, train_backbone, train_cue_head};
+use asolv_formats::StateDict;
 use asolv_encoders::training::standardised;
 use asolv_encoders::training::videos::median_frame;
 use asolv_eval::plot::line_plot;
@@ -62,9 +64,16 @@ pub struct TrainBackboneArgs {
     #[arg(long)]
     pub lr: Option<f64>,
     /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity):
-    /// tokens' features correlate as the colour of what moves in them agrees (0: none).
-    #[arg(long, default_value_t = 1.0)]
-    pub affinity_weight: f64,
+    /// tokens' features correlate as the colour of what moves in them agrees (0: none; the
+    /// default is 1, and 0 with --frozen-backbone).
+    #[arg(long)]
+    pub affinity_weight: Option<f64>,
+    /// Train only a cue head on this frozen backbone (an `asolv train-backbone` file, e.g. the
+    /// embedded default's): OUT gets a copy of it and `cue_head.safetensors` beside it, its
+    /// per-pixel cues for `--pixels moving_colour`. The backbone's weights, and the slot models
+    /// trained on them, stay as they are.
+    #[arg(long, value_name = "FILE")]
+    pub frozen_backbone: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(long)]
@@ -109,7 +118,8 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     config.steps = args.steps.unwrap_or(config.steps);
     config.batch_size = args.batch_size.unwrap_or(config.batch_size);
     config.lr = args.lr.unwrap_or(config.lr);
-    config.affinity_weight = args.affinity_weight;
+    config.affinity_weight = args.affinity_weight.unwrap_or(if args.frozen_backbone.is_some() { 0.0 } else { 1.0 });
+    let frozen = args.frozen_backbone.as_ref().map(|path| frozen_backbone(path, &mut config)).transpose()?;
     config.seed = args.seed;
     config.checkpoint_every = args.checkpoint_every.unwrap_or(config.checkpoint_every);
     if args.frame_step == 0 || args.flow_frames == 0 || args.travel_frames == 0 {
@@ -119,16 +129,27 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let bar = ProgressBar::new(config.steps as u64)
         .with_style(ProgressStyle::with_template("train-backbone [{bar:30}] {pos}/{len} steps, {msg}, {elapsed}, eta {eta}").expect("valid template"));
-    let progress = train_backbone(&frames, &config, &args.out, args.resume, &Device::flex(), |s| {
+    let on_step = |s: &BackboneStep| {
         bar.set_position(s.step as u64);
         bar.set_message(format!("loss {:.4}, lr {:.1e}", s.loss, s.lr));
-    })?;
+    };
+    let progress = match (&frozen, &args.frozen_backbone) {
+        (Some(dict), Some(path)) => {
+            let progress = train_cue_head(&frames, &config, dict, &args.out, args.resume, &Device::flex(), on_step)?;
+            let copy = args.out.join("backbone.safetensors");
+            std::fs::copy(path, &copy).with_context(|| format!("copying {} to {}", path.display(), copy.display()))?;
+            progress
+        }
+        _ => train_backbone(&frames, &config, &args.out, args.resume, &Device::flex(), on_step)?,
+    };
     bar.finish_and_clear();
     let curve = smoothed(&progress.losses, 25);
     line_plot("Backbone pretraining loss (cue MSE, standardised)", &curve, "x25 steps").save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
     let report = serde_json::json!({
         "out": args.out,
         "backbone": args.out.join("backbone.safetensors"),
+        "cue_head": args.out.join(CUE_HEAD_FILE),
+        "frozen_backbone": args.frozen_backbone,
         "steps": progress.steps_done,
         "frames": frames.images.len(),
         "data": progress.data,
@@ -136,10 +157,11 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
         "final_loss": progress.losses.last(),
         "train_seconds": progress.seconds,
         "wall_seconds": started.elapsed().as_secs_f64(),
-        "config": config,
+        "config": progress.config,
     });
     let summary = format!(
-        "pretrained the backbone {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
+        "pretrained the {} {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {}",
+        if frozen.is_some() { "cue head on the frozen backbone" } else { "backbone" },
         progress.steps_done,
         frames.images.len(),
         progress.seconds,
@@ -149,6 +171,20 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     );
     write_report(&args.out, &report, args.json, &summary)?;
     Ok(())
+}
+
+/// The frozen backbone's weights, with its configuration, input size and position embedding
+/// (from the metadata `asolv train-backbone` writes) set in `config`.
+fn frozen_backbone(path: &std::path::Path, config: &mut BackboneTrainConfig) -> Result<StateDict> {
+    let dict = StateDict::load(path).with_context(|| format!("--frozen-backbone {}", path.display()))?;
+    let not_ours = |what: &str| format!("--frozen-backbone {}: no {what} metadata; a cue head trains on a backbone from `asolv train-backbone`", path.display());
+    config.backbone = DinoV2Config::of(&dict).map_err(anyhow::Error::msg).with_context(|| not_ours("backbone_config"))?;
+    config.input = dict.info.get("input").and_then(|v| serde_json::from_value(v.clone()).ok()).with_context(|| not_ours("input"))?;
+    config.positions = dict.info.get("positions").and_then(serde_json::Value::as_bool).unwrap_or(true);
+    if !dict.info.contains_key("backbone_config") {
+        bail!(not_ours("backbone_config"));
+    }
+    Ok(dict)
 }
 
 /// Renders the rollouts with the cues the configuration asks for.

@@ -9,6 +9,7 @@ use asolv_data::{DatasetIndex, Episode};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::from_hf_names;
 use asolv_encoders::preprocess::resize_plane;
+use asolv_encoders::slots::PixelReadout;
 use asolv_encoders::training::videos::{FrameFolders, InMemoryVideos, VideoSource, median_frame};
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::training::backbone::Supervision;
@@ -120,6 +121,12 @@ pub struct TrainSlotsArgs {
     /// docs/training.md). The slot file then carries the head.
     #[arg(long)]
     pub cue_input_scale: Option<f64>,
+    /// How the trained model reads each pixel's slot (upsampled, chromaticity or moving_colour;
+    /// default: chromaticity with --cluster-weight, else upsampled): recorded in the slot file
+    /// and used to score checkpoints with --select-frames. moving_colour reads the backbone's
+    /// cue head, which OUT then holds beside its backbone.
+    #[arg(long)]
+    pub pixels: Option<PixelReadout>,
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Optimizer steps per epoch (default: the preset's for sim-default and sim-scratch; frames / batch for solv).
@@ -216,6 +223,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity, backbone_features or backbone_cues"))?;
     }
     config.cue_input_scale = args.cue_input_scale.unwrap_or(config.cue_input_scale);
+    config.slots.pixels = args.pixels.unwrap_or(config.slots.pixels);
 
     let mut init = ModelInit::default();
     let cue_head_file = args.backbone_weights.as_ref().map(|path| args.cue_head.clone().unwrap_or_else(|| path.with_file_name(CUE_HEAD_FILE)));
@@ -255,6 +263,18 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         config.steps_per_epoch = (frames / config.batch_size).max(1);
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    // OUT's backbone gets its cue head beside it, where there is one, so that the encoder
+    // built from OUT (checkpoint scoring included) has the per-pixel cues a readout may need.
+    match cue_head_file.as_ref().filter(|f| f.is_file()) {
+        Some(file) => {
+            let copy = args.out.join(CUE_HEAD_FILE);
+            if *file != copy {
+                std::fs::copy(file, &copy).with_context(|| format!("copying the cue head {} to {}", file.display(), copy.display()))?;
+            }
+        }
+        None if config.slots.pixels == PixelReadout::MovingColour => bail!("--pixels moving_colour reads the backbone's cue head: pass --backbone-weights of an `asolv train-backbone` run (its cue_head.safetensors beside it, or --cue-head FILE)"),
+        None => {}
+    }
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
     let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, criterion, args.select_frames, args.select_first_seed, &args.scene, args.resume)).transpose()?;
     let resumed_at = if args.resume { checkpointed_steps(&args.out)? } else { None };
