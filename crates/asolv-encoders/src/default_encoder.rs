@@ -12,11 +12,20 @@
 //! asolv train-slots --backbone-weights bb/backbone.safetensors --sim-episodes 40 --checkpoint-every 10 --select-frames 20 --out crates/asolv-encoders/default
 //! ```
 //!
+//! and, for the pixel readout [`PIXELS`], its cue head alone on the frozen backbone (a full
+//! `train-backbone` run writes one beside its backbone, which `train-slots` copies to its out
+//! folder; the shipped backbone's was not kept, so it was retrained so):
+//!
+//! ```text
+//! asolv train-backbone --frozen-backbone crates/asolv-encoders/default/backbone.safetensors --sim-episodes 20 --steps 600 --out head
+//! ```
+//!
 //! (`default/train.json` records the run that made the shipped slot model, `default/backbone.json`
-//! the backbone's.) The slot model's loss uses no labels; its checkpoint (step 100 of 200) was
+//! the backbone's, `default/cue_head.json` the head's.) The slot model's loss uses no labels; its checkpoint (step 100 of 200) was
 //! kept for its score on labelled validation frames, which [`checkpoint_selection`] reports.
 
 use crate::EncoderError;
+use crate::slots::PixelReadout;
 use crate::training::backbone::Supervision;
 use crate::training::selection::CheckpointSelection;
 
@@ -24,6 +33,14 @@ use crate::training::selection::CheckpointSelection;
 pub const BACKBONE: &[u8] = include_bytes!("../default/backbone.safetensors");
 /// SOLV-format slot model (`slot_config` metadata).
 pub const SLOTS: &[u8] = include_bytes!("../default/slots.safetensors");
+/// The backbone's cue head ([`crate::training::backbone::CUE_HEAD_FILE`]), trained alone on the
+/// frozen backbone after the slot model (`asolv train-backbone --frozen-backbone`,
+/// `default/cue_head.json`): its per-pixel moving mask is what [`PIXELS`] reads.
+pub const CUE_HEAD: &[u8] = include_bytes!("../default/cue_head.safetensors");
+/// How the embedded default reads each pixel's slot: by the colour of what moves, not the
+/// chromaticity readout its slot file records (chosen after training, on the validation
+/// frames: docs/experiments.md). `--pixels chromaticity` reads it as trained.
+pub const PIXELS: PixelReadout = PixelReadout::MovingColour;
 
 /// What supervised the embedded backbone, from its metadata.
 pub fn supervision() -> Result<Option<Supervision>, EncoderError> {

@@ -156,8 +156,8 @@ impl AsolvEncoder {
         let slots = dict(SLOTS, "embedded slots")?;
         let checkpoint_selection = crate::default_encoder::selection_in(&slots)?;
         let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision, checkpoint_selection };
-        let cue_head = Err("the embedded default has no cue head".to_string());
-        Self::from_dicts(backbone, slots, cue_head, head, weights, &files, device)
+        let cue_head = dict(crate::default_encoder::CUE_HEAD, "embedded cue head").map_err(|e| e.to_string());
+        Self::from_dicts(backbone, slots, cue_head, head, weights, &files, device)?.with_readout(None, Some(crate::default_encoder::PIXELS))
     }
 
     /// `files` name the two dicts in errors; `cue_head` is the backbone's cue head file

@@ -31,22 +31,34 @@ pub const PALETTE: [[u8; 3]; 8] = [
 pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), frame: &RgbImage, readout: PixelReadout, moving: Option<&[f32]>) -> Vec<u8> {
     let priors = upsample(masks, k, grid, frame.width(), frame.height());
     let label = |p: &[f32], best: usize| if 1.0 - p.iter().sum::<f32>() >= 0.5 { k as u8 } else { best as u8 };
-    let values: Vec<[f32; 3]> = match readout {
-        PixelReadout::Upsampled => return priors.chunks(k).map(|p| label(p, argmax(p.iter().copied()))).collect(),
-        PixelReadout::Chromaticity => frame.pixels().map(|px| chromaticity(px.0)).collect(),
-        PixelReadout::MovingColour => {
-            let weight = |i: usize| moving.map_or(1.0, |m| m[i]);
-            frame.pixels().enumerate().map(|(i, px)| chromaticity(px.0).map(|c| c * weight(i))).collect()
+    match readout {
+        PixelReadout::Upsampled => priors.chunks(k).map(|p| label(p, argmax(p.iter().copied()))).collect(),
+        PixelReadout::Chromaticity => {
+            let values: Vec<[f32; 3]> = frame.pixels().map(|px| chromaticity(px.0)).collect();
+            posterior_labels(&priors, &values, k).into_iter().zip(priors.chunks(k)).map(|(best, p)| label(p, best)).collect()
         }
-    };
-    let (centroids, variance) = mixture(&priors, &values, k);
+        PixelReadout::MovingColour => {
+            let moving_at = |i: usize| MOVING_WEIGHT * moving.map_or(1.0, |m| m[i]);
+            let values: Vec<[f32; 4]> = frame.pixels().enumerate().map(|(i, px)| { let c = chromaticity(px.0); [c[0], c[1], c[2], moving_at(i)] }).collect();
+            posterior_labels(&priors, &values, k).into_iter().zip(priors.chunks(k)).map(|(best, p)| label(p, best)).collect()
+        }
+    }
+}
+
+/// The moving mask's weight beside the 3 chromaticity channels in
+/// [`PixelReadout::MovingColour`]. Chosen on the validation frames (seeds 3,500,000..) from
+/// 0.15 to 2 (docs/experiments.md): larger weights pull the container's and the cup's pixels
+/// into the robot's slot, smaller ones leave the robot's edges to the table's.
+const MOVING_WEIGHT: f32 = 0.25;
+
+/// Each pixel's slot of largest posterior in the mixture of `values` whose prior is `priors`
+/// (pixel-major, K per pixel).
+fn posterior_labels<const N: usize>(priors: &[f32], values: &[[f32; N]], k: usize) -> Vec<usize> {
+    let (centroids, variance) = mixture(priors, values, k);
     priors
         .chunks(k)
-        .zip(&values)
-        .map(|(p, c)| {
-            let log_posterior = (0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance));
-            label(p, argmax(log_posterior))
-        })
+        .zip(values)
+        .map(|(p, c)| argmax((0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance))))
         .collect()
 }
 
@@ -92,25 +104,25 @@ fn chromaticity_of(c: [f32; 3]) -> [f32; 3] {
     c.map(|v| 3.0 * v / sum)
 }
 
-fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
-    (0..3).map(|j| (a[j] - b[j]).powi(2)).sum()
+fn squared_distance<const N: usize>(a: &[f32; N], b: &[f32; N]) -> f32 {
+    (0..N).map(|j| (a[j] - b[j]).powi(2)).sum()
 }
 
 /// The M-step of a mixture of isotropic Gaussians with shared variance under per-pixel
 /// weights `priors` (pixel-major, K per pixel): each slot's centroid is its weighted mean
 /// chromaticity, the variance the weighted mean squared distance per channel.
-fn mixture(priors: &[f32], chroma: &[[f32; 3]], k: usize) -> (Vec<[f32; 3]>, f32) {
+fn mixture<const N: usize>(priors: &[f32], chroma: &[[f32; N]], k: usize) -> (Vec<[f32; N]>, f32) {
     let mut mass = vec![0.0f64; k];
-    let mut sums = vec![[0.0f64; 3]; k];
+    let mut sums = vec![[0.0f64; N]; k];
     for (p, c) in priors.chunks(k).zip(chroma) {
         for s in 0..k {
             mass[s] += p[s] as f64;
-            (0..3).for_each(|j| sums[s][j] += (p[s] * c[j]) as f64);
+            (0..N).for_each(|j| sums[s][j] += (p[s] * c[j]) as f64);
         }
     }
-    let centroids: Vec<[f32; 3]> = (0..k).map(|s| sums[s].map(|v| (v / mass[s].max(1e-9)) as f32)).collect();
+    let centroids: Vec<[f32; N]> = (0..k).map(|s| sums[s].map(|v| (v / mass[s].max(1e-9)) as f32)).collect();
     let spread: f64 = priors.chunks(k).zip(chroma).map(|(p, c)| (0..k).map(|s| (p[s] * squared_distance(c, &centroids[s])) as f64).sum::<f64>()).sum();
-    let variance = spread / (3.0 * mass.iter().sum::<f64>()).max(1e-9);
+    let variance = spread / (N as f64 * mass.iter().sum::<f64>()).max(1e-9);
     (centroids, (variance as f32).max(1e-6))
 }
 

@@ -684,7 +684,7 @@ fn the_embedded_default_finds_the_robot_and_the_container_in_held_out_frames() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["weights"]["embedded_default"].is_object(), "{}", v["weights"]);
-    assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("chromaticity")));
+    assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("moving_colour")), "the default reads pixels by the colour of what moves");
     let iou = |name: &str| v["per_object"][name]["iou"].as_f64().unwrap();
     assert!(iou("robot") >= 0.7 && iou("container") >= 0.5, "{}", v["per_object"]);
     let fg_ari = v["fg_ari"].as_f64().unwrap();
