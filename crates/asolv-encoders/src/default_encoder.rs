@@ -75,9 +75,10 @@ mod tests {
         let encoder = AsolvEncoder::embedded_default(HeadConfig::default(), &Device::flex()).unwrap();
         let trained = TrainConfig::sim_default();
         assert_eq!(encoder.config().backbone, trained.backbone);
-        assert_eq!(encoder.config().slots, trained.slots);
+        // Read with the moving mask of its cue head, not the chromaticity its file records.
+        assert_eq!(encoder.config().slots, crate::slots::SlotConfig { pixels: PIXELS, ..trained.slots });
         assert_eq!(encoder.dim(), 4 * (128 + 100), "the paper's 912-d representation");
-        assert!(BACKBONE.len() + SLOTS.len() <= 20 << 20, "shipped weights stay under 20 MB");
+        assert!(BACKBONE.len() + SLOTS.len() + CUE_HEAD.len() <= 20 << 20, "shipped weights stay under 20 MB");
         let frame = image::RgbImage::from_pixel(320, 240, image::Rgb([90, 120, 150]));
         let out = encoder.encode(&[frame]).unwrap();
         assert!(out.iter().all(|x| x.is_finite()));
