@@ -73,8 +73,8 @@ pub enum PixelReadout {
     /// on tokens (see [`crate::masks::assign_pixels`]). Token masks cannot follow an edge that
     /// crosses a token; the pixels' own colour can.
     Chromaticity,
-    /// As [`Self::Chromaticity`], on the colour of what moves: each pixel's chromaticity
-    /// times the moving mask that the backbone's cue head predicts at that pixel (0 for the
+    /// As [`Self::Chromaticity`], with a 4th value per pixel beside its chromaticity: the
+    /// moving mask that the backbone's cue head predicts at that pixel, weighted (0 for the
     /// static table and floor). The robot has the table's grey but not its motion, which
     /// chromaticity alone cannot tell apart at an edge. Needs the backbone's cue head
     /// ([`crate::training::backbone::CUE_HEAD_FILE`]).
