@@ -30,19 +30,24 @@ pub const PALETTE: [[u8; 3]; 8] = [
 /// [0, 1]); without it every pixel counts as moving, which is the chromaticity readout.
 pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), frame: &RgbImage, readout: PixelReadout, moving: Option<&[f32]>) -> Vec<u8> {
     let priors = upsample(masks, k, grid, frame.width(), frame.height());
-    let label = |p: &[f32], best: usize| if 1.0 - p.iter().sum::<f32>() >= 0.5 { k as u8 } else { best as u8 };
     match readout {
-        PixelReadout::Upsampled => priors.chunks(k).map(|p| label(p, argmax(p.iter().copied()))).collect(),
+        PixelReadout::Upsampled => priors.chunks(k).map(|p| slot_or_background(p, argmax(p.iter().copied()))).collect(),
         PixelReadout::Chromaticity => {
             let values: Vec<[f32; 3]> = frame.pixels().map(|px| chromaticity(px.0)).collect();
-            posterior_labels(&priors, &values, k).into_iter().zip(priors.chunks(k)).map(|(best, p)| label(p, best)).collect()
+            posterior_labels(&priors, &values, k)
         }
         PixelReadout::MovingColour => {
             let moving_at = |i: usize| MOVING_WEIGHT * moving.map_or(1.0, |m| m[i]);
             let values: Vec<[f32; 4]> = frame.pixels().enumerate().map(|(i, px)| { let c = chromaticity(px.0); [c[0], c[1], c[2], moving_at(i)] }).collect();
-            posterior_labels(&priors, &values, k).into_iter().zip(priors.chunks(k)).map(|(best, p)| label(p, best)).collect()
+            posterior_labels(&priors, &values, k)
         }
     }
+}
+
+/// Slot `best` for a pixel whose K slot priors are `p`, or K (no slot) where they leave at
+/// least half of it uncovered.
+fn slot_or_background(p: &[f32], best: usize) -> u8 {
+    if 1.0 - p.iter().sum::<f32>() >= 0.5 { p.len() as u8 } else { best as u8 }
 }
 
 /// The moving mask's weight beside the 3 chromaticity channels in
@@ -52,13 +57,13 @@ pub fn assign_pixels(masks: &[f32], k: usize, grid: (usize, usize), frame: &RgbI
 const MOVING_WEIGHT: f32 = 0.25;
 
 /// Each pixel's slot of largest posterior in the mixture of `values` whose prior is `priors`
-/// (pixel-major, K per pixel).
-fn posterior_labels<const N: usize>(priors: &[f32], values: &[[f32; N]], k: usize) -> Vec<usize> {
+/// (pixel-major, K per pixel), as [`slot_or_background`] labels it.
+fn posterior_labels<const N: usize>(priors: &[f32], values: &[[f32; N]], k: usize) -> Vec<u8> {
     let (centroids, variance) = mixture(priors, values, k);
     priors
         .chunks(k)
         .zip(values)
-        .map(|(p, c)| argmax((0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance))))
+        .map(|(p, c)| slot_or_background(p, argmax((0..k).map(|s| p[s].max(1e-6).ln() - squared_distance(c, &centroids[s]) / (2.0 * variance)))))
         .collect()
 }
 

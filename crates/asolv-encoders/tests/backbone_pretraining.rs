@@ -188,15 +188,7 @@ fn with_the_moving_cues_tokens_cluster_by_the_colour_of_what_moves_in_them() {
     let (mean, std) = ([0.1f32, 0.2, 0.2, 0.1], [0.3f32, 0.5, 0.5, 0.4]);
     let head_for = |moving: [f32; 4], colour: [f32; 3]| {
         let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| if ch == 0 { moving[px] } else { colour[ch - 1] * moving[px] })).collect();
-        let bias: Vec<f32> = raw.iter().enumerate().map(|(i, v)| (v - mean[i / 4]) / std[i / 4]).collect();
-        let mut head = StateDict::default();
-        head.insert("cue_head.weight", asolv_formats::HostTensor::f32(vec![16, 16], vec![0.0; 256]));
-        head.insert("cue_head.bias", asolv_formats::HostTensor::f32(vec![16], bias));
-        head.info.insert("cues".into(), serde_json::json!(["moving", "moving_chromaticity"]));
-        head.info.insert("cue_mean".into(), serde_json::json!(mean));
-        head.info.insert("cue_std".into(), serde_json::json!(std));
-        head.info.insert("backbone_digest".into(), serde_json::json!(asolv_formats::tensor_digest(&backbone)));
-        CueHead::from_dict(&head, &backbone, 16, 2, &Device::flex()).unwrap()
+        constant_head(&backbone, &["moving", "moving_chromaticity"], &raw, mean, std)
     };
     let values = |head: &CueHead| head.clustering_values(Tensor::<3>::zeros([1, 1, 16], &Device::flex())).try_into_vec_as::<f32>().unwrap();
     // Most of the token moves (mean 0.75): its moving pixels' colour, (sum of m c) / (sum of m).
@@ -409,19 +401,26 @@ fn the_heads_moving_mask_lies_at_its_pixels_places() {
     let backbone = CueBuilt::new(&config, None, &Device::flex()).unwrap().backbone_dict();
     let (mean, std) = ([0.0f32, 0.0, 0.0, 0.25], [1.0f32, 1.0, 1.0, 0.5]);
     let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| if ch == 3 && px == 1 { 1.0 } else if ch == 3 { 0.0 } else { 1.0 })).collect();
-    let bias: Vec<f32> = raw.iter().enumerate().map(|(i, v)| (v - mean[i / 4]) / std[i / 4]).collect();
-    let mut head = StateDict::default();
-    head.insert("cue_head.weight", asolv_formats::HostTensor::f32(vec![16, 16], vec![0.0; 256]));
-    head.insert("cue_head.bias", asolv_formats::HostTensor::f32(vec![16], bias));
-    head.info.insert("cues".into(), serde_json::json!(["chromaticity", "moving"]));
-    head.info.insert("cue_mean".into(), serde_json::json!(mean));
-    head.info.insert("cue_std".into(), serde_json::json!(std));
-    head.info.insert("backbone_digest".into(), serde_json::json!(asolv_formats::tensor_digest(&backbone)));
-    let head = CueHead::from_dict(&head, &backbone, 16, 2, &Device::flex()).unwrap();
+    let head = constant_head(&backbone, &["chromaticity", "moving"], &raw, mean, std);
     let plane = head.moving_pixels(Tensor::<3>::zeros([1, 6, 16], &Device::flex()), (2, 3)).unwrap();
     assert_eq!(plane.dims(), [1, 4, 6]);
     let got = plane.try_into_vec_as::<f32>().unwrap();
     // Rows 0 and 2 of the 4x6 image start each token's patch; its column 1 is moving.
     let expected: Vec<f32> = (0..24).map(|i| if (i / 6) % 2 == 0 && (i % 6) % 2 == 1 { 1.0 } else { 0.0 }).collect();
     assert!(got.iter().zip(&expected).all(|(g, e)| (g - e).abs() < 1e-5), "{got:?}");
+}
+
+/// A cue head on the tiny config's 16-d tokens of 2x2 patches with 4 cue channels, whose
+/// weight is 0: every token gets `raw` (channel-major, 4 pixels each), stored standardised
+/// by `mean` and `std` in its bias.
+fn constant_head(backbone: &StateDict, cues: &[&str], raw: &[f32], mean: [f32; 4], std: [f32; 4]) -> CueHead {
+    let bias: Vec<f32> = raw.iter().enumerate().map(|(i, v)| (v - mean[i / 4]) / std[i / 4]).collect();
+    let mut head = StateDict::default();
+    head.insert("cue_head.weight", asolv_formats::HostTensor::f32(vec![16, 16], vec![0.0; 256]));
+    head.insert("cue_head.bias", asolv_formats::HostTensor::f32(vec![16], bias));
+    head.info.insert("cues".into(), serde_json::json!(cues));
+    head.info.insert("cue_mean".into(), serde_json::json!(mean));
+    head.info.insert("cue_std".into(), serde_json::json!(std));
+    head.info.insert("backbone_digest".into(), serde_json::json!(asolv_formats::tensor_digest(backbone)));
+    CueHead::from_dict(&head, backbone, 16, 2, &Device::flex()).unwrap()
 }

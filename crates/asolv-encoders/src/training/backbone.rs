@@ -290,13 +290,11 @@ pub struct CueModel {
 
 impl CueModel {
     /// Normalised images (B, 3, H, W) -> the patch tokens' features (B, N, D), pre-norm as SOLV
-    /// reads them, and their predicted cues (B, N, C p^2). A `frozen` backbone's features carry
-    /// no gradient: only the head learns.
-    fn forward(&self, images: Tensor<4>, frozen: bool) -> (Tensor<3>, Tensor<3>) {
+    /// reads them, and their predicted cues (B, N, C p^2).
+    fn forward(&self, images: Tensor<4>) -> (Tensor<3>, Tensor<3>) {
         let tokens = self.backbone.tokens(images, None);
         let n = tokens.dims()[1];
         let patches = tokens.narrow(1, 1, n - 1);
-        let patches = if frozen { patches.detach() } else { patches };
         (patches.clone(), linear(&self.head, patches))
     }
 }
@@ -423,7 +421,7 @@ pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgre
     let p = config.backbone.patch_size;
     let images = Tensor::<4>::from_data(TensorData::new(pixels, [b, 3, h, w]), device);
     let target = patchify(Tensor::<4>::from_data(TensorData::new(targets, [b, c, h, w]), device), p);
-    let (features, predicted) = built.model.forward(images, config.frozen_backbone.is_some());
+    let (features, predicted) = built.model.forward(images);
     let loss = (predicted - target.clone()).powi_scalar(2).mean();
     if config.affinity_weight == 0.0 {
         return Ok(loss);
@@ -659,7 +657,7 @@ impl CueHead {
             return Err(config(format!("trained with another backbone (digest {trained_on:?}) than this one ({digest:?})")));
         }
         let meta = |key: &str| dict.info.get(key).cloned().ok_or_else(|| config(format!("no {key:?} metadata")));
-        let cues: Vec<Cue> = serde_json::from_value(meta("cues")?).map_err(|e| config(format!("metadata \"cues\": {e}")))?;
+        let cues = Self::cues_in(dict)?;
         let mean: Vec<f32> = serde_json::from_value(meta("cue_mean")?).map_err(|e| config(format!("metadata \"cue_mean\": {e}")))?;
         let std: Vec<f32> = serde_json::from_value(meta("cue_std")?).map_err(|e| config(format!("metadata \"cue_std\": {e}")))?;
         let channels: usize = cues.iter().map(|c| c.channels()).sum();
@@ -673,13 +671,26 @@ impl CueHead {
         Ok(CueHead { linear, cues, mean, std, patch })
     }
 
-    fn channels(&self) -> usize {
-        self.mean.len()
+    /// The cues a cue-head file predicts, from its metadata (nothing else is read or checked).
+    fn cues_in(dict: &StateDict) -> Result<Vec<Cue>, EncoderError> {
+        let cues = dict.info.get("cues").cloned().ok_or_else(|| EncoderError::Config("cue head: no \"cues\" metadata".into()))?;
+        serde_json::from_value(cues).map_err(|e| EncoderError::Config(format!("cue head: metadata \"cues\": {e}")))
+    }
+
+    /// Channels of [`Self::clustering_values`] of the head in a cue-head file, from its
+    /// metadata alone (building it checks the rest).
+    pub fn value_channels_in(dict: &StateDict) -> Result<usize, EncoderError> {
+        let cues = Self::cues_in(dict)?;
+        Ok(if has_moving_cues(&cues) { 3 } else { cues.iter().map(|c| c.channels()).sum() })
     }
 
     /// Channels of [`Self::clustering_values`].
     pub fn value_channels(&self) -> usize {
         if self.gives_colours() { 3 } else { self.channels() }
+    }
+
+    fn channels(&self) -> usize {
+        self.mean.len()
     }
 
     /// Whether its clustering values are colours (it predicts both moving cues).

@@ -238,7 +238,7 @@ fn score_frames(segmenter: &Segmenter, held_out: &[HeldOut], scored: &[SceneObje
     let mut scores = Vec::with_capacity(held_out.len());
     for (i, HeldOut { seed, step, frame, objects }) in held_out.iter().enumerate() {
         let (seed, frame) = (*seed, frame);
-        let truth: Vec<u32> = objects.iter().map(|&o| if scored.contains(&o) { o as u32 } else { 0 }).collect();
+        let truth = truth_ids(objects, scored);
         let (labels, k, wheres) = segmenter.labels(frame, seed)?;
         if let Some(dir) = overlays {
             overlay(&frame, &labels, k).save(dir.join(format!("frame_{i:03}.png"))).context("writing an overlay")?;
@@ -293,35 +293,44 @@ pub(crate) fn held_out_frames(scene: &str, frames: usize, first_seed: u64) -> Re
         .collect()
 }
 
-/// A label-free score of the slot model in `slots` on `backbone`, with the same frames as
-/// [`validation_miou`]: the adjusted Rand index, over every pixel, between its segmentation
-/// into K merged slots and the k-means (K) of the cue values that the backbone's cue head
-/// (`cue_head`) predicts for each token, the clustering that the slot model's loss pulls it
-/// towards. No object id is read.
-pub(crate) fn validation_cue_agreement(backbone: &Path, slots: &Path, cue_head: &Path, k: usize, held_out: &[HeldOut]) -> Result<f64> {
+/// The validation scores of one checkpoint (the slot model in `slots` on `backbone`, K merged
+/// slots), each frame segmented once.
+pub(crate) struct ValidationScores {
+    /// eval-seg's mIoU (all four objects, the model's own segmentation): what
+    /// `train-slots --select-frames` keeps a checkpoint by.
+    pub miou: f64,
+    /// With a cue head, a label-free score: the adjusted Rand index, over every pixel, between
+    /// the segmentation and the k-means (K) of the cue values that the backbone's cue head
+    /// predicts for each token, the clustering that the slot model's loss pulls it towards. No
+    /// object id is read.
+    pub cue_agreement: Option<f64>,
+}
+
+/// [`ValidationScores`] on `held_out`, the agreement only with a `cue_head` file.
+pub(crate) fn validation_scores(backbone: &Path, slots: &Path, cue_head: Option<&Path>, k: usize, held_out: &[HeldOut]) -> Result<ValidationScores> {
     let (head, device) = (HeadConfig { k, ..Default::default() }, Device::flex());
     let encoder = AsolvEncoder::from_files(backbone, slots, head, &device)?;
     let b = encoder.config().backbone;
-    let cues = CueHead::from_dict(&StateDict::load(cue_head)?, &StateDict::load(backbone)?, b.embed_dim, b.patch_size, &device).with_context(|| format!("cue head {}", cue_head.display()))?;
-    let mut agreement = Vec::with_capacity(held_out.len());
-    for HeldOut { seed, frame, .. } in held_out {
-        let (seed, frame) = (*seed, frame.clone());
+    let cues = cue_head
+        .map(|path| CueHead::from_dict(&StateDict::load(path)?, &StateDict::load(backbone)?, b.embed_dim, b.patch_size, &device).with_context(|| format!("cue head {}", path.display())))
+        .transpose()?;
+    let (mut miou, mut agreement) = (Vec::with_capacity(held_out.len()), Vec::new());
+    for HeldOut { seed, frame, objects, .. } in held_out {
         let ids = |labels: Vec<u8>| labels.into_iter().map(u32::from).collect::<Vec<_>>();
-        let (ours, _, _) = slot_labels(&encoder, &frame)?;
-        let theirs = feature_kmeans_labels(&encoder, Some(&cues), k, &frame, seed)?;
-        agreement.push(Some(adjusted_rand_index(&ids(theirs), &ids(ours))));
+        let ours = ids(slot_labels(&encoder, frame)?.0);
+        let ious: Vec<(u32, f64)> = matched_segments(&truth_ids(objects, &SceneObject::ALL[1..]), &ours, |t| t == 0).iter().map(|&(id, _, iou)| (id, iou)).collect();
+        miou.push(mean_iou(&ious));
+        if let Some(cues) = &cues {
+            let theirs = ids(feature_kmeans_labels(&encoder, Some(cues), k, frame, *seed)?);
+            agreement.push(Some(adjusted_rand_index(&theirs, &ours)));
+        }
     }
-    Ok(mean(agreement.into_iter()))
+    Ok(ValidationScores { miou: mean(miou.into_iter()), cue_agreement: cues.is_some().then(|| mean(agreement.into_iter())) })
 }
 
-/// eval-seg's mIoU (all four objects, the model's own segmentation, K merged slots) of the
-/// slot model in `slots` on `backbone`, on `frames` frames from `first_seed`: the score by
-/// which `train-slots --select-frames` keeps a checkpoint.
-pub(crate) fn validation_miou(backbone: &Path, slots: &Path, k: usize, held_out: &[HeldOut]) -> Result<f64> {
-    let head = HeadConfig { k, ..Default::default() };
-    let encoder = AsolvEncoder::from_files(backbone, slots, head, &Device::flex())?;
-    let scores = score_frames(&Segmenter::Slots(Box::new(encoder)), held_out, &SceneObject::ALL[1..], None)?;
-    Ok(mean(scores.iter().map(|s| s.miou)))
+/// Each pixel's object id, 0 (background) for the objects not `scored`.
+fn truth_ids(objects: &[SceneObject], scored: &[SceneObject]) -> Vec<u32> {
+    objects.iter().map(|&o| if scored.contains(&o) { o as u32 } else { 0 }).collect()
 }
 
 pub fn run(args: &EvalSegArgs) -> Result<()> {

@@ -13,7 +13,7 @@ use asolv_encoders::training::selection::CheckpointSelection;
 use asolv_formats::{StateDict, write_atomic};
 use serde::{Deserialize, Serialize};
 
-use super::seg::{HeldOut, held_out_frames, validation_cue_agreement, validation_miou};
+use super::seg::{HeldOut, held_out_frames, validation_scores};
 
 /// The merged slots the score is taken at: the paper's K.
 const SELECT_K: usize = 4;
@@ -23,7 +23,7 @@ const SELECT_K: usize = 4;
 pub enum Criterion {
     /// eval-seg's mIoU: reads the validation frames' object ids.
     Miou,
-    /// [`validation_cue_agreement`] with the backbone's cue head in this file: reads no labels.
+    /// [`super::seg::ValidationScores::cue_agreement`] with the backbone's cue head in this file: reads no labels.
     CueAgreement(PathBuf),
 }
 
@@ -108,12 +108,17 @@ impl Selector {
             self.frames = Some(held_out_frames(&state.scene, state.frames, state.first_seed).context("rendering the validation frames")?);
         }
         let frames = self.frames.as_deref().expect("rendered above");
-        let miou = validation_miou(&backbone, &slots, SELECT_K, frames).with_context(context)?;
-        let score = match &self.criterion {
-            Criterion::Miou => miou,
-            Criterion::CueAgreement(cue_head) => {
+        let cue_head = match &self.criterion {
+            Criterion::Miou => None,
+            Criterion::CueAgreement(cue_head) => Some(cue_head.as_path()),
+        };
+        let scores = validation_scores(&backbone, &slots, cue_head, SELECT_K, frames).with_context(context)?;
+        let miou = scores.miou;
+        let score = match scores.cue_agreement {
+            None => miou,
+            Some(agreement) => {
                 self.state.validation_miou.push((step, miou));
-                validation_cue_agreement(&backbone, &slots, cue_head, SELECT_K, frames).with_context(context)?
+                agreement
             }
         };
         tracing::info!(step, metric = self.criterion.metric(), score, miou, "checkpoint scored on the validation frames");

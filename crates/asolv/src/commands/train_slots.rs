@@ -241,9 +241,8 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
             let file = cue_head_file.clone().expect("set with --backbone-weights");
             let head = StateDict::load(&file).with_context(|| format!("--cluster-on backbone_cues and --cue-input-scale read the backbone's cue head {}", file.display()))?;
             if config.cue_input_scale > 0.0 {
-                let b = &config.backbone;
-                let channels = CueHead::from_dict(&head, &dict, b.embed_dim, b.patch_size, &Device::flex()).with_context(|| format!("cue head {}", file.display()))?.value_channels();
-                config.slots.input_dim = b.embed_dim + channels;
+                let channels = CueHead::value_channels_in(&head).with_context(|| format!("cue head {}", file.display()))?;
+                config.slots.input_dim = config.backbone.embed_dim + channels;
             }
             init.cue_head = Some(head);
         }
