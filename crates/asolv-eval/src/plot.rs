@@ -16,8 +16,9 @@ const BLACK: [u8; 3] = [0, 0, 0];
 const GRID: [u8; 3] = [215, 215, 215];
 const AXIS_TEXT: [u8; 3] = [60, 60, 60];
 
-/// The colour of curves.
+/// The colour of curves: the first, then the second of [`curves_plot`].
 pub const LINE: [u8; 3] = [0, 90, 200];
+pub const LINE_2: [u8; 3] = [220, 110, 0];
 
 const TITLE_SIZE: f32 = 17.0;
 const LABEL_SIZE: f32 = 13.0;
@@ -279,7 +280,14 @@ pub fn bar_plot(title: &str, labels: &[String], means: &[f64], stds: &[f64], y_m
 /// A loss curve: `values[i]` at x = i + 1, on a log10 y axis when every value is positive
 /// (training losses span decades), linear otherwise.
 pub fn line_plot(title: &str, values: &[f64], x_label: &str) -> Figure {
-    let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    curves_plot(title, &[("", values)], x_label)
+}
+
+/// Named curves on one axis as [`line_plot`] draws one, in [`LINE`] then [`LINE_2`], each
+/// named in its colour at the top right (a single unnamed curve has no legend).
+pub fn curves_plot(title: &str, curves: &[(&str, &[f64])], x_label: &str) -> Figure {
+    let colours = [LINE, LINE_2];
+    let finite: Vec<f64> = curves.iter().flat_map(|(_, v)| v.iter().copied()).filter(|v| v.is_finite()).collect();
     let log = !finite.is_empty() && finite.iter().all(|&v| v > 0.0);
     let f = |v: f64| if log { v.log10() } else { v };
     let (lo, hi) = finite.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(f(v)), b.max(f(v))));
@@ -303,18 +311,24 @@ pub fn line_plot(title: &str, values: &[f64], x_label: &str) -> Figure {
     }
     fig.rect(left, top, 1.0, plot_h + 1.0, BLACK);
     fig.rect(left, top + plot_h, plot_w, 1.0, BLACK);
-    let n = values.len().max(2) as f32;
+    let longest = curves.iter().map(|(_, v)| v.len()).max().unwrap_or(0);
+    let n = longest.max(2) as f32;
     let x_of = |i: usize| left + i as f32 / (n - 1.0) * plot_w;
     let y_of = |v: f64| top + plot_h - ((f(v) - lo) / (hi - lo)) as f32 * plot_h;
     let below = top + plot_h + 6.0 + TICK_SIZE;
     fig.text(x_of(0), below, TICK_SIZE, Anchor::Middle, "1", AXIS_TEXT);
-    if values.len() > 1 {
-        fig.text(x_of(values.len() - 1), below, TICK_SIZE, Anchor::Middle, values.len().to_string(), AXIS_TEXT);
+    if longest > 1 {
+        fig.text(x_of(longest - 1), below, TICK_SIZE, Anchor::Middle, longest.to_string(), AXIS_TEXT);
     }
     fig.text(left + plot_w / 2.0, below + TICK_SIZE * 1.3, TICK_SIZE, Anchor::Middle, x_label, BLACK);
-    let points: Vec<(f32, f32)> = values.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(i, &v)| (x_of(i), y_of(v))).collect();
-    if !points.is_empty() {
-        fig.shapes.push(Shape::Polyline { points, width: 2.5, colour: LINE });
+    for (k, ((name, values), colour)) in curves.iter().zip(colours.iter().cycle()).enumerate() {
+        let points: Vec<(f32, f32)> = values.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(i, &v)| (x_of(i), y_of(v))).collect();
+        if !points.is_empty() {
+            fig.shapes.push(Shape::Polyline { points, width: 2.5, colour: *colour });
+        }
+        if !name.is_empty() {
+            fig.text(left + plot_w - 6.0, top + LABEL_SIZE * (1.2 + 1.3 * k as f32), LABEL_SIZE, Anchor::End, name.to_string(), *colour);
+        }
     }
     fig
 }
@@ -423,5 +437,20 @@ mod tests {
         // Nothing to draw is not an error.
         let empty = line_plot("LOSS", &[f64::NAN], "epochs");
         assert!(empty.to_png().pixels().all(|p| p.0 != LINE));
+    }
+
+    #[test]
+    fn two_named_curves_share_the_axis_each_in_its_colour_with_its_name() {
+        // 1 -> 0.01 and 0.1 -> 0.1 on one log axis from 0.01 to 1: the second curve is flat at
+        // its middle.
+        let fig = curves_plot("LOSS", &[("train", &[1.0, 0.1, 0.01]), ("held out", &[0.1, 0.1])], "epochs");
+        let lines: Vec<(&Vec<(f32, f32)>, [u8; 3])> = fig.shapes.iter().filter_map(|s| if let Shape::Polyline { points, colour, .. } = s { Some((points, *colour)) } else { None }).collect();
+        assert_eq!(lines.len(), 2);
+        assert_eq!((lines[0].1, lines[1].1), (LINE, LINE_2));
+        let top = MARGIN + TITLE_SIZE + 18.0;
+        assert_eq!(lines[1].0.iter().map(|p| p.1).collect::<Vec<_>>(), vec![top + 130.0; 2]);
+        assert_eq!(lines[1].0[1].0, lines[0].0[1].0, "the same x for the same epoch");
+        let names: Vec<String> = texts(&fig).into_iter().map(|t| t.2).collect();
+        assert!(names.contains(&"train".to_string()) && names.contains(&"held out".to_string()), "{names:?}");
     }
 }

@@ -118,7 +118,7 @@ fn rollouts_are_deterministic_record_frames_and_check_the_policy_input() {
     assert_eq!(used.dir, None, "no frames, no cache");
     assert_eq!(trajs[0].obs_dim, 10);
     let cfg = BcConfig { hidden: 64, epochs: 2, batch_size: 64, ..Default::default() };
-    let (policy, _) = train_bc(&bc_samples(&trajs, 10).unwrap(), &cfg, serde_json::json!({}), None, &Device::flex(), |_| {}).unwrap();
+    let (policy, _) = train_bc(&bc_samples(&trajs, 10, asolv_policy::Windows::Toto).unwrap(), &cfg, serde_json::json!({}), None, &Device::flex(), |_| {}).unwrap();
     let starts = Start::from_seeds(1000, 3);
     let config = EvalConfig { workers: 2, record_first: true };
     let mut rounds = 0;

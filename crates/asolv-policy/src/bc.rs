@@ -1,7 +1,10 @@
-//! TOTO's behaviour cloning (DESIGN §7): inputs and labels normalised by their statistics, the
-//! MLP of [`crate::mlp`], MSE between the de-normalised output (`out_mean + out_std * h`) and
-//! the raw labels, Adam (PyTorch's: eps 1e-8) at 1e-3, batch 128, 80 epochs, shuffled each
-//! epoch; the last partial batch is kept (PyTorch's `DataLoader` default).
+//! TOTO's behaviour cloning (DESIGN §7; `scripts/train.py`, `agents/BCAgent.py`): inputs and
+//! labels normalised by the statistics of all windows (unbiased std), the MLP of
+//! [`crate::mlp`], MSE between the de-normalised output (`out_mean + out_std * h`) and the raw
+//! labels, Adam (PyTorch's: eps 1e-8) at 1e-3, batch 128, 80 epochs, on a random 80% of the
+//! windows (TOTO's `random_split`; its own draw, not torch's), shuffled each epoch, the last
+//! partial batch kept (PyTorch's `DataLoader` default); the other 20% give a held-out loss
+//! after every epoch (dropout off), as TOTO logs its test loss.
 //!
 //! Training is deterministic for a seed: epoch `e` shuffles and draws its dropout masks from
 //! generators seeded by (seed, e) alone, so a run resumed from its checkpoint after a kill ends
@@ -27,8 +30,11 @@ use crate::checkpoint::{check_stats, checkpoint_err, gather_rows, load_stats, sa
 use crate::{Policy, PolicyError};
 use crate::mlp::{Dropout, Mlp, WeightInit};
 use crate::norm::Stats;
-use crate::samples::Samples;
+use crate::samples::{Samples, Windows};
 
+/// BC's settings. A file written before the last three existed was trained with asolv's earlier
+/// choices, which its missing fields then read as: interior windows, the population std and
+/// no held-out windows.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BcConfig {
     /// Actions per chunk (H): the network predicts 7H values.
@@ -39,11 +45,39 @@ pub struct BcConfig {
     pub batch_size: usize,
     pub epochs: usize,
     pub seed: u64,
+    /// Which windows of each trajectory are samples ([`crate::bc_samples`]).
+    #[serde(default = "earlier_windows")]
+    pub windows: Windows,
+    /// TOTO's unbiased standard deviation in the statistics, or the population one.
+    #[serde(default)]
+    pub unbiased_std: bool,
+    /// Fraction of the windows held out of training for the held-out loss (TOTO: 0.2).
+    #[serde(default)]
+    pub holdout_fraction: f64,
+}
+
+fn earlier_windows() -> Windows {
+    Windows::Interior
 }
 
 impl Default for BcConfig {
     fn default() -> Self {
-        BcConfig { horizon: 10, hidden: 2048, dropout: 0.1, lr: 1e-3, batch_size: 128, epochs: 80, seed: 0 }
+        BcConfig { horizon: 10, hidden: 2048, dropout: 0.1, lr: 1e-3, batch_size: 128, epochs: 80, seed: 0, windows: Windows::Toto, unbiased_std: true, holdout_fraction: 0.2 }
+    }
+}
+
+impl BcConfig {
+    /// The windows trained on and those held out, by index: `floor(n (1 - f))` of the n
+    /// windows (TOTO: `int(len * 0.8)`) drawn at random for the seed, the rest held out; both
+    /// in ascending order.
+    pub fn split(&self, n: usize) -> (Vec<usize>, Vec<usize>) {
+        let train = ((n as f64 * (1.0 - self.holdout_fraction)) + 1e-9).floor() as usize;
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut epoch_rng(self.seed, 0, 3));
+        let (mut train, mut held) = (order[..train.min(n)].to_vec(), order[train.min(n)..].to_vec());
+        train.sort_unstable();
+        held.sort_unstable();
+        (train, held)
     }
 }
 
@@ -78,6 +112,9 @@ pub struct TrainProgress {
     pub epochs_done: usize,
     /// Mean training loss of each finished epoch.
     pub losses: Vec<f32>,
+    /// Mean loss on the held-out windows after each finished epoch (empty without any).
+    #[serde(default)]
+    pub holdout_losses: Vec<f32>,
 }
 
 impl BcPolicy {
@@ -189,6 +226,7 @@ pub struct EpochReport {
     pub epoch: usize,
     pub epochs: usize,
     pub loss: f32,
+    pub holdout_loss: Option<f32>,
 }
 
 /// Trains (or, with a checkpoint folder holding a run with the same settings and samples,
@@ -207,13 +245,21 @@ pub fn train_bc(
     if config.batch_size == 0 || config.hidden == 0 || !(0.0..1.0).contains(&config.dropout) {
         return Err(PolicyError::Invalid(format!("invalid settings {config:?}")));
     }
+    if !(0.0..1.0).contains(&config.holdout_fraction) {
+        return Err(PolicyError::Invalid(format!("held-out fraction {} is not in [0, 1)", config.holdout_fraction)));
+    }
     let ad = device.clone().autodiff();
     let (in_dim, out_dim, n) = (samples.in_dim, samples.out_dim, samples.len());
-    let inp = Stats::of(&samples.inputs, in_dim);
-    let out = Stats::of(&samples.labels, out_dim);
+    // TOTO's statistics are of the whole dataset, held-out windows included.
+    let inp = Stats::of(&samples.inputs, in_dim, config.unbiased_std);
+    let out = Stats::of(&samples.labels, out_dim, config.unbiased_std);
     let x_all = normalise(&samples.inputs, &inp);
+    let (train, held_out) = config.split(n);
+    if train.is_empty() {
+        return Err(PolicyError::Invalid(format!("{n} windows leave none to train on with {} held out", config.holdout_fraction)));
+    }
 
-    let mut progress = TrainProgress { config: config.clone(), samples: n, epochs_done: 0, losses: vec![] };
+    let mut progress = TrainProgress { config: config.clone(), samples: n, epochs_done: 0, losses: vec![], holdout_losses: vec![] };
     let mut optim: ModuleOptimizer = adam();
     let mut net = BcPolicy::build(&mut ParamLoader::random(config.seed, &ad), config, in_dim);
     if let Some(dir) = checkpoint {
@@ -234,18 +280,21 @@ pub fn train_bc(
 
     let mean = Tensor::<2>::from_data(TensorData::new(out.mean.clone(), [1, out_dim]), &ad);
     let std = Tensor::<2>::from_data(TensorData::new(out.std.clone(), [1, out_dim]), &ad);
-    let mut order: Vec<usize> = (0..n).collect();
+    let batch_of = |batch: &[usize]| {
+        let b = batch.len();
+        let x = Tensor::<2>::from_data(TensorData::new(gather_rows(&x_all, in_dim, batch), [b, in_dim]), &ad);
+        let y = Tensor::<2>::from_data(TensorData::new(gather_rows(&samples.labels, out_dim, batch), [b, out_dim]), &ad);
+        (x, y)
+    };
+    let mut order = train.clone();
     for epoch in progress.epochs_done..config.epochs {
-        order.sort_unstable();
+        order.clone_from(&train);
         order.shuffle(&mut epoch_rng(config.seed, epoch, 1));
         let mut dropout_rng = epoch_rng(config.seed, epoch, 2);
         let (mut sum, mut count) = (0f64, 0usize);
         for (step, batch) in order.chunks(config.batch_size).enumerate() {
             let b = batch.len();
-            let x = gather_rows(&x_all, in_dim, batch);
-            let y = gather_rows(&samples.labels, out_dim, batch);
-            let x = Tensor::<2>::from_data(TensorData::new(x, [b, in_dim]), &ad);
-            let y = Tensor::<2>::from_data(TensorData::new(y, [b, out_dim]), &ad);
+            let (x, y) = batch_of(batch);
             let h = net.forward(x, Some(Dropout { prob: config.dropout, rng: &mut dropout_rng }));
             let pred = h * std.clone() + mean.clone();
             let loss = (pred - y).powf_scalar(2.0).mean();
@@ -259,13 +308,26 @@ pub fn train_bc(
             count += b;
         }
         let loss = (sum / count as f64) as f32;
+        // Dropout off and no graph kept, as TOTO's `agent.eval` under torch.no_grad().
+        let holdout_loss = (!held_out.is_empty()).then(|| {
+            let sum: f64 = held_out
+                .chunks(config.batch_size)
+                .map(|batch| {
+                    let (x, y) = batch_of(batch);
+                    let pred = net.forward::<ChaCha8Rng>(x, None).detach() * std.clone() + mean.clone();
+                    (pred - y).powf_scalar(2.0).mean().into_scalar::<f32>() as f64 * batch.len() as f64
+                })
+                .sum();
+            (sum / held_out.len() as f64) as f32
+        });
         progress.epochs_done = epoch + 1;
         progress.losses.push(loss);
+        progress.holdout_losses.extend(holdout_loss);
         if let Some(dir) = checkpoint {
             let policy = BcPolicy { net: net.clone(), inp: inp.clone(), out: out.clone(), config: config.clone(), meta: meta.clone(), device: ad.clone() };
             save_epoch(dir, &policy, &optim, &progress)?;
         }
-        on_epoch(&EpochReport { epoch: epoch + 1, epochs: config.epochs, loss });
+        on_epoch(&EpochReport { epoch: epoch + 1, epochs: config.epochs, loss, holdout_loss });
     }
     let policy = BcPolicy { net: net.valid(), inp, out, config: config.clone(), meta, device: device.clone() };
     Ok((policy, progress))

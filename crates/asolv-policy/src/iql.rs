@@ -267,7 +267,8 @@ pub fn train_iql(
     }
     let ad = device.clone().autodiff();
     let (d, a, n) = (data.obs_dim, data.act_dim, data.len());
-    let inp = Stats::of(&data.obs, d);
+    // The population std, as this IQL has always normalised (TOTO has no IQL to follow).
+    let inp = Stats::of(&data.obs, d, false);
     let (obs, next_obs) = (normalise(&data.obs, &inp), normalise(&data.next_obs, &inp));
 
     let mut l = Learner::build(&mut ParamLoader::random(config.seed, &ad), d, a, config.hidden);

@@ -16,7 +16,7 @@ use burn::tensor::Device;
 
 pub use bc::{BcConfig, BcPolicy, train_bc};
 pub use iql::{IqlConfig, IqlPolicy, iql_transitions, train_iql};
-pub use samples::{Trajectory, bc_samples};
+pub use samples::{Trajectory, Windows, bc_samples};
 
 /// What evaluation needs from a trained policy: every `horizon()` steps it maps observations
 /// `[joints, representation]` (B rows) to B chunks of `horizon()` actions (7 values each).

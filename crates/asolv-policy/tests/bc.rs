@@ -3,7 +3,7 @@
 
 use asolv_policy::bc::{BcConfig, BcPolicy, train_bc};
 use asolv_policy::Policy;
-use asolv_policy::samples::{Trajectory, bc_samples};
+use asolv_policy::samples::{Trajectory, Windows, bc_samples};
 use burn::tensor::Device;
 
 /// Two "container positions" c in {-1, 1} seen in the observation: the right chunk depends on
@@ -21,20 +21,25 @@ fn dataset() -> Vec<Trajectory> {
 }
 
 fn config() -> BcConfig {
-    BcConfig { horizon: 3, hidden: 64, dropout: 0.1, lr: 1e-3, batch_size: 16, epochs: 60, seed: 7 }
+    BcConfig { horizon: 3, hidden: 64, dropout: 0.1, lr: 1e-3, batch_size: 16, epochs: 60, seed: 7, ..Default::default() }
 }
 
 #[test]
 fn fits_a_task_that_needs_its_input() {
-    let samples = bc_samples(&dataset(), 3).unwrap();
+    let samples = bc_samples(&dataset(), 3, Windows::Toto).unwrap();
     let labels_var = {
         let m = samples.labels.iter().sum::<f32>() / samples.labels.len() as f32;
         samples.labels.iter().map(|y| (y - m).powi(2)).sum::<f32>() / samples.labels.len() as f32
     };
     let (policy, progress) = train_bc(&samples, &config(), serde_json::json!({}), None, &Device::flex(), |_| {}).unwrap();
-    assert_eq!(progress.losses.len(), 60);
+    assert_eq!((progress.losses.len(), progress.holdout_losses.len()), (60, 60));
     let last = *progress.losses.last().unwrap();
-    assert!(last < 0.02 * labels_var, "training loss {last} vs label variance {labels_var}");
+    // Dropout keeps the training loss above 0; reading no input would leave about the whole
+    // variance (the sign of c).
+    assert!(last < 0.03 * labels_var, "training loss {last} vs label variance {labels_var}");
+    // The held-out windows (20%, never trained on) are fitted too, and their loss falls.
+    let held = &progress.holdout_losses;
+    assert!(held[59] < 0.03 * labels_var && held[59] < held[0] / 5.0, "held-out loss {} -> {} vs label variance {labels_var}", held[0], held[59]);
     // Predictions on held-out times, both containers.
     let obs = [0.5f32, 1.0, 0.5, -1.0];
     let out = policy.predict(&obs).unwrap();
@@ -49,7 +54,7 @@ fn fits_a_task_that_needs_its_input() {
 
 #[test]
 fn same_seed_same_policy_and_a_resumed_run_matches_an_uninterrupted_one() {
-    let samples = bc_samples(&dataset(), 3).unwrap();
+    let samples = bc_samples(&dataset(), 3, Windows::Toto).unwrap();
     let cfg = BcConfig { epochs: 4, ..config() };
     let dev = Device::flex();
     let obs = [0.2f32, 1.0, 0.7, -1.0];
@@ -76,7 +81,7 @@ fn same_seed_same_policy_and_a_resumed_run_matches_an_uninterrupted_one() {
 
 #[test]
 fn checkpoints_round_trip_and_damaged_ones_are_errors() {
-    let samples = bc_samples(&dataset(), 3).unwrap();
+    let samples = bc_samples(&dataset(), 3, Windows::Toto).unwrap();
     let cfg = BcConfig { epochs: 1, ..config() };
     let dev = Device::flex();
     let meta = serde_json::json!({"encoder": "joints"});
@@ -106,7 +111,7 @@ fn checkpoints_round_trip_and_damaged_ones_are_errors() {
 
 #[test]
 fn parameters_carry_totos_names_and_xavier_normal_scale() {
-    let samples = bc_samples(&dataset(), 3).unwrap();
+    let samples = bc_samples(&dataset(), 3, Windows::Toto).unwrap();
     let cfg = BcConfig { epochs: 0, hidden: 512, ..config() };
     let (p, _) = train_bc(&samples, &cfg, serde_json::json!({}), None, &Device::flex(), |_| {}).unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -120,4 +125,36 @@ fn parameters_carry_totos_names_and_xavier_normal_scale() {
     let std = (v.iter().map(|x| x * x).sum::<f32>() / v.len() as f32).sqrt();
     let xavier = (2.0f32 / 1024.0).sqrt();
     assert!((std / xavier - 1.0).abs() < 0.02, "weight std {std}, Xavier-normal {xavier}");
+}
+
+#[test]
+fn totos_split_holds_out_a_fifth_of_the_windows_and_fractions_outside_0_1_are_refused() {
+    // TOTO: int(len * 0.8) training windows; the rest held out, drawn for the seed.
+    let cfg = config();
+    let (train, held) = cfg.split(87);
+    assert_eq!((train.len(), held.len()), (69, 18));
+    let mut all = [train.clone(), held].concat();
+    all.sort_unstable();
+    assert_eq!(all, (0..87).collect::<Vec<_>>(), "a partition of the windows");
+    assert_eq!(cfg.split(87).0, train, "the same for the seed");
+    assert_ne!(BcConfig { seed: 8, ..cfg.clone() }.split(87).0, train, "another for another seed");
+    assert_eq!(BcConfig { holdout_fraction: 0.0, ..cfg.clone() }.split(87).1, Vec::<usize>::new());
+    let samples = bc_samples(&dataset(), 3, Windows::Toto).unwrap();
+    for f in [1.0, -0.1, f64::NAN] {
+        let bad = BcConfig { holdout_fraction: f, epochs: 1, ..cfg.clone() };
+        assert!(train_bc(&samples, &bad, serde_json::json!({}), None, &Device::flex(), |_| {}).is_err(), "{f}");
+    }
+    // Without held-out windows nothing is recorded for them.
+    let all_in = BcConfig { holdout_fraction: 0.0, epochs: 2, ..cfg };
+    let (_, progress) = train_bc(&samples, &all_in, serde_json::json!({}), None, &Device::flex(), |r| assert!(r.holdout_loss.is_none())).unwrap();
+    assert!(progress.holdout_losses.is_empty());
+}
+
+#[test]
+fn a_policy_file_from_before_totos_choices_reads_as_the_earlier_ones() {
+    let old = r#"{"horizon": 10, "hidden": 2048, "dropout": 0.1, "lr": 0.001, "batch_size": 128, "epochs": 80, "seed": 0}"#;
+    let cfg: BcConfig = serde_json::from_str(old).unwrap();
+    assert_eq!((cfg.windows, cfg.unbiased_std, cfg.holdout_fraction), (Windows::Interior, false, 0.0));
+    let now = BcConfig::default();
+    assert_eq!((now.windows, now.unbiased_std, now.holdout_fraction), (Windows::Toto, true, 0.2));
 }

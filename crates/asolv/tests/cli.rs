@@ -585,6 +585,14 @@ fn bench_table_writes_the_reports_and_resumes() {
     let report2: serde_json::Value = serde_json::from_slice(&again.stdout).unwrap();
     assert_eq!(report2["rows"], report["rows"]);
     assert_eq!(std::fs::metadata(&policy).unwrap().modified().unwrap(), before);
+    // Resumed with other settings (here all windows trained on), the agents are not reused.
+    let o = asolv(&[
+        "bench-table", "--dataset", data.to_str().unwrap(), "--rows", "joints", "--stride", "100", "--epochs", "1", "--hidden", "64",
+        "--agents", "1", "--rollouts", "2", "--holdout-fraction", "0", "--out", out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("trained with other settings") && err.contains("holdout_fraction"), "{err}");
+    assert_eq!(std::fs::metadata(&policy).unwrap().modified().unwrap(), before);
 
     // The same seeds in another folder give the same table (timings aside).
     let other = table_in(&dir.path().join("other"));

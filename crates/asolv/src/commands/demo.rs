@@ -62,7 +62,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         what_only: false,
         where_scale: None,
     };
-    let bc = BcArgs { hidden: 2048, dropout: 0.1, lr: 1e-3, batch_size: 128, epochs: args.epochs };
+    let bc = BcArgs { epochs: args.epochs, ..BcArgs::defaults() };
     let table_args = BenchTableArgs {
         dataset,
         rows: "joints,privileged,asolv-k4".into(),

@@ -7,9 +7,9 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
 use asolv_eval::cache::{Episodes, dataset_trajectories};
-use asolv_eval::plot::line_plot;
+use asolv_eval::plot::{curves_plot, line_plot};
 use asolv_eval::rollout::{EvalConfig, Evaluation, RolloutResult, Start, evaluate};
-use asolv_policy::{BcConfig, IqlConfig, Policy, bc_samples, iql_transitions, train_bc, train_iql};
+use asolv_policy::{BcConfig, IqlConfig, Policy, Windows, bc_samples, iql_transitions, train_bc, train_iql};
 use asolv_sim::Scene;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -151,7 +151,7 @@ impl Algo {
     }
 }
 
-/// TOTO's BC settings (DESIGN §7 defaults).
+/// TOTO's BC settings (DESIGN §7 defaults; TOTO's `train.py` and `dataset_traj.py`).
 #[derive(Args, Debug, Clone)]
 pub struct BcArgs {
     #[arg(long, default_value_t = 2048)]
@@ -164,9 +164,30 @@ pub struct BcArgs {
     pub batch_size: usize,
     #[arg(long, default_value_t = 80)]
     pub epochs: usize,
+    /// Which windows become samples: toto (starts in range(T - H + 1), a trajectory no longer
+    /// than H padded with its last action) or interior (range(T - H), asolv's earlier choice).
+    #[arg(long, default_value = "toto")]
+    pub windows: Windows,
+    /// Normalise by the population std instead of TOTO's unbiased one.
+    #[arg(long)]
+    pub population_std: bool,
+    /// Fraction of the windows held out of training for the held-out loss (TOTO's
+    /// random_split: 0.2; 0 trains on all).
+    #[arg(long, default_value_t = 0.2)]
+    pub holdout_fraction: f64,
 }
 
 impl BcArgs {
+    /// The command-line defaults.
+    pub fn defaults() -> Self {
+        #[derive(clap::Parser)]
+        struct Only {
+            #[command(flatten)]
+            bc: BcArgs,
+        }
+        <Only as clap::Parser>::parse_from(["asolv"]).bc
+    }
+
     pub fn config(&self, horizon: usize, seed: u64) -> BcConfig {
         BcConfig {
             horizon,
@@ -176,6 +197,9 @@ impl BcArgs {
             batch_size: self.batch_size,
             epochs: self.epochs,
             seed,
+            windows: self.windows,
+            unbiased_std: !self.population_std,
+            holdout_fraction: self.holdout_fraction,
         }
     }
 }
@@ -233,17 +257,20 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
     let checkpoint = out.join("train");
     let (samples, trained, final_loss) = match algo {
         Algo::Bc(config) => {
-            let samples = bc_samples(&trajectories, config.horizon)?;
+            let samples = bc_samples(&trajectories, config.horizon, config.windows)?;
             let epochs = bar(config.epochs as u64, "train-bc");
             epochs.set_message(format!("epochs ({} samples)", samples.len()));
             let (policy, done) = train_bc(&samples, config, meta, Some(&checkpoint), &device, |r| {
                 epochs.set_position(r.epoch as u64);
-                epochs.set_message(format!("epochs ({} samples), loss {:.5}", samples.len(), r.loss));
+                let held = r.holdout_loss.map_or(String::new(), |l| format!(", held out {l:.5}"));
+                epochs.set_message(format!("epochs ({} samples), loss {:.5}{held}", samples.len(), r.loss));
             })?;
             epochs.finish_and_clear();
             policy.save(out)?;
-            let curve: Vec<f64> = done.losses.iter().map(|&l| l as f64).collect();
-            line_plot("BC training loss (MSE)", &curve, "epochs").save(out.join("loss.png")).context("writing loss.png and loss.svg")?;
+            let curve = |losses: &[f32]| losses.iter().map(|&l| l as f64).collect::<Vec<f64>>();
+            let (train, held) = (curve(&done.losses), curve(&done.holdout_losses));
+            let curves: Vec<(&str, &[f64])> = if held.is_empty() { vec![("training", &train)] } else { vec![("training", &train), ("held-out windows", &held)] };
+            curves_plot("BC loss (MSE)", &curves, "epochs").save(out.join("loss.png")).context("writing loss.png and loss.svg")?;
             (samples.len(), done.epochs_done, serde_json::json!(done.losses.last()))
         }
         Algo::Iql(config) => {

@@ -159,6 +159,7 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
             let record = !recorded_video && repr.needs_frames() && saved.is_none();
             tracing::info!(row = %label, seed, "agent");
             let train = if dir.join("policy.json").is_file() {
+                check_trained_as(&dir, &algo(seed)?)?;
                 None
             } else {
                 Some(train_policy(&args.dataset, spec, &built, args.chunk.stride, &algo(seed)?, &dir, &args.cache)?)
@@ -207,6 +208,23 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
     };
     write_reports(&args.out, &report)?;
     Ok(report)
+}
+
+/// Refuses an agent folder whose policy was trained with other settings than `algo` (another
+/// run's, or from before a default changed): its figures would not be this table's.
+fn check_trained_as(dir: &Path, algo: &Algo) -> Result<()> {
+    let path = dir.join("policy.json");
+    let file: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path)?).with_context(|| format!("{}: not a policy file", path.display()))?;
+    let config = file.get("config").cloned().with_context(|| format!("{}: no \"config\"", path.display()))?;
+    let not_ours = || format!("{}: not a {} policy's settings", path.display(), algo.name());
+    let (saved, wanted) = match algo {
+        Algo::Bc(c) => (serde_json::to_value(serde_json::from_value::<asolv_policy::BcConfig>(config).with_context(not_ours)?)?, serde_json::to_value(c)?),
+        Algo::Iql(c) => (serde_json::to_value(serde_json::from_value::<asolv_policy::IqlConfig>(config).with_context(not_ours)?)?, serde_json::to_value(c)?),
+    };
+    if saved != wanted {
+        bail!("{} was trained with other settings ({saved}) than this run asks for ({wanted}); use another --out, or the settings it was trained with", path.display());
+    }
+    Ok(())
 }
 
 /// An agent's evaluation as stored in its folder.
