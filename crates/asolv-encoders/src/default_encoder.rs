@@ -9,23 +9,19 @@
 //!
 //! ```text
 //! asolv train-backbone --out bb
-//! asolv train-slots --backbone-weights bb/backbone.safetensors --sim-episodes 40 --checkpoint-every 10 --select-frames 20 --out crates/asolv-encoders/default
+//! asolv train-backbone --frozen-backbone bb/backbone.safetensors --sim-episodes 20 --steps 600 --out head
+//! asolv train-slots --backbone-weights head/backbone.safetensors --sim-episodes 40 --checkpoint-every 10 --select-frames 20 --pixels moving_colour --out crates/asolv-encoders/default
 //! ```
 //!
-//! and, for the pixel readout [`PIXELS`], its cue head alone on the frozen backbone (a full
-//! `train-backbone` run writes one beside its backbone, which `train-slots` copies to its out
-//! folder; the shipped backbone's was not kept, so it was retrained so):
-//!
-//! ```text
-//! asolv train-backbone --frozen-backbone crates/asolv-encoders/default/backbone.safetensors --sim-episodes 20 --steps 600 --out head
-//! ```
-//!
-//! (`default/train.json` records the run that made the shipped slot model, `default/backbone.json`
-//! the backbone's, `default/cue_head.json` the head's.) The slot model's loss uses no labels; its checkpoint (step 100 of 200) was
-//! kept for its score on labelled validation frames, which [`checkpoint_selection`] reports.
+//! The second command trains the cue head alone on the frozen backbone (the shipped backbone's
+//! first head was not kept); the slot model's clustering loss groups tokens by that head's
+//! values, and its pixels are read with the head's moving mask ([`CUE_HEAD`]).
+//! (`default/backbone.json`, `default/cue_head.json` and `default/train.json` record the three
+//! runs that made the shipped files.) The slot model's loss uses no labels; its checkpoint (step
+//! 110 of 200) was kept for its score on labelled validation frames, which
+//! [`checkpoint_selection`] reports.
 
 use crate::EncoderError;
-use crate::slots::PixelReadout;
 use crate::training::backbone::Supervision;
 use crate::training::selection::CheckpointSelection;
 
@@ -34,13 +30,10 @@ pub const BACKBONE: &[u8] = include_bytes!("../default/backbone.safetensors");
 /// SOLV-format slot model (`slot_config` metadata).
 pub const SLOTS: &[u8] = include_bytes!("../default/slots.safetensors");
 /// The backbone's cue head ([`crate::training::backbone::CUE_HEAD_FILE`]), trained alone on the
-/// frozen backbone after the slot model (`asolv train-backbone --frozen-backbone`,
-/// `default/cue_head.json`): its per-pixel moving mask is what [`PIXELS`] reads.
+/// frozen backbone (`asolv train-backbone --frozen-backbone`, `default/cue_head.json`): the
+/// slot model clusters by its values, and its per-pixel moving mask is what the slot file's
+/// readout (`moving_colour`) reads.
 pub const CUE_HEAD: &[u8] = include_bytes!("../default/cue_head.safetensors");
-/// How the embedded default reads each pixel's slot: by the colour of what moves, not the
-/// chromaticity readout its slot file records (chosen after training, on the validation
-/// frames: docs/experiments.md). `--pixels chromaticity` reads it as trained.
-pub const PIXELS: PixelReadout = PixelReadout::MovingColour;
 
 /// What supervised the embedded backbone, from its metadata.
 pub fn supervision() -> Result<Option<Supervision>, EncoderError> {
@@ -75,8 +68,8 @@ mod tests {
         let encoder = AsolvEncoder::embedded_default(HeadConfig::default(), &Device::flex()).unwrap();
         let trained = TrainConfig::sim_default();
         assert_eq!(encoder.config().backbone, trained.backbone);
-        // Read with the moving mask of its cue head, not the chromaticity its file records.
-        assert_eq!(encoder.config().slots, crate::slots::SlotConfig { pixels: PIXELS, ..trained.slots });
+        // Trained and chosen with `--pixels moving_colour`, which its file records.
+        assert_eq!(encoder.config().slots, crate::slots::SlotConfig { pixels: crate::slots::PixelReadout::MovingColour, ..trained.slots });
         assert_eq!(encoder.dim(), 4 * (128 + 100), "the paper's 912-d representation");
         assert!(BACKBONE.len() + SLOTS.len() + CUE_HEAD.len() <= 20 << 20, "shipped weights stay under 20 MB");
         let frame = image::RgbImage::from_pixel(320, 240, image::Rgb([90, 120, 150]));

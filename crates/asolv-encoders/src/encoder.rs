@@ -157,7 +157,7 @@ impl AsolvEncoder {
         let checkpoint_selection = crate::default_encoder::selection_in(&slots)?;
         let weights = WeightSource::EmbeddedDefault { backbone_sha256: sha256_bytes(BACKBONE), slots_sha256: sha256_bytes(SLOTS), supervision, checkpoint_selection };
         let cue_head = dict(crate::default_encoder::CUE_HEAD, "embedded cue head").map_err(|e| e.to_string());
-        Self::from_dicts(backbone, slots, cue_head, head, weights, &files, device)?.with_readout(None, Some(crate::default_encoder::PIXELS))
+        Self::from_dicts(backbone, slots, cue_head, head, weights, &files, device)
     }
 
     /// `files` name the two dicts in errors; `cue_head` is the backbone's cue head file

@@ -685,8 +685,8 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
 fn the_embedded_default_finds_the_robot_and_the_container_in_held_out_frames() {
     // The bars for the robot (0.7) and the container (0.5), on the first 3 of eval-seg's
     // held-out frames: a regression check of the shipped weights and their readout, not a
-    // benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3) is not reached
-    // (0.06 on these frames), so it is not asserted.
+    // benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3) is reached on
+    // the 20 frames but not on these 3 (0.23), so it is not asserted.
     let dir = tempfile::tempdir().unwrap();
     let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
