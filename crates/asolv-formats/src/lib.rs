@@ -11,6 +11,7 @@ pub mod pickle_write;
 pub mod safetensors_io;
 mod state_dict;
 pub mod torch;
+pub mod variant;
 
 pub use error::FormatError;
 pub use host_tensor::{HostData, HostTensor};

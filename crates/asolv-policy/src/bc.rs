@@ -308,7 +308,7 @@ pub fn train_bc(
             count += b;
         }
         let loss = (sum / count as f64) as f32;
-        // Dropout off and no graph kept, as TOTO's `agent.eval` under torch.no_grad().
+        // Dropout off and no gradient taken, as TOTO's `agent.eval` under torch.no_grad().
         let holdout_loss = (!held_out.is_empty()).then(|| {
             let sum: f64 = held_out
                 .chunks(config.batch_size)

@@ -22,7 +22,7 @@ impl std::str::FromStr for Windows {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, String> {
-        serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown windows {s:?} (toto or interior)"))
+        asolv_formats::variant::by_name(s, "windows", "toto or interior")
     }
 }
 
@@ -117,13 +117,13 @@ pub fn bc_samples(trajectories: &[Trajectory], horizon: usize, windows: Windows)
         if !tr.success {
             continue;
         }
+        let Some(&last) = tr.actions.last() else { continue };
         let starts = match windows {
-            Windows::Toto => (tr.len() + 1).saturating_sub(horizon).max(usize::from(!tr.is_empty())),
+            Windows::Toto => (tr.len() + 1).saturating_sub(horizon).max(1),
             Windows::Interior => tr.len().saturating_sub(horizon),
         };
         for t in (0..starts).step_by(tr.stride) {
             s.inputs.extend_from_slice(tr.observation(t));
-            let last = tr.actions[tr.len() - 1];
             s.labels.extend((t..t + horizon).flat_map(|k| tr.actions.get(k).copied().unwrap_or(last)));
         }
     }

@@ -90,22 +90,17 @@ pub(crate) fn standardised_tokens(tokens: Tensor<3>) -> Tensor<3> {
     centred / std
 }
 
-/// A variant by its configuration name (command-line options take the names the JSON has).
-fn by_name<T: serde::de::DeserializeOwned>(s: &str, what: &str, names: &str) -> Result<T, String> {
-    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| format!("unknown {what} {s:?} ({names})"))
-}
-
 impl std::str::FromStr for Segmentation {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        by_name(s, "segmentation", "decoder or binder")
+        asolv_formats::variant::by_name(s, "segmentation", "decoder or binder")
     }
 }
 
 impl std::str::FromStr for PixelReadout {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        by_name(s, "pixel readout", "upsampled, chromaticity or moving_colour")
+        asolv_formats::variant::by_name(s, "pixel readout", "upsampled, chromaticity or moving_colour")
     }
 }
 

@@ -108,12 +108,7 @@ pub struct IqlArgs {
 impl IqlArgs {
     /// The command-line defaults.
     pub fn defaults() -> Self {
-        #[derive(clap::Parser)]
-        struct Only {
-            #[command(flatten)]
-            iql: IqlArgs,
-        }
-        <Only as clap::Parser>::parse_from(["asolv"]).iql
+        cli_defaults()
     }
 
     pub fn config(&self, horizon: usize, seed: u64) -> IqlConfig {
@@ -133,6 +128,12 @@ impl IqlArgs {
             seed,
         }
     }
+}
+
+/// A group of options as the command line gives them when none is passed.
+fn cli_defaults<T: clap::Args + clap::FromArgMatches>() -> T {
+    let matches = T::augment_args(clap::Command::new("asolv")).get_matches_from(["asolv"]);
+    T::from_arg_matches(&matches).expect("every option has a default")
 }
 
 /// A training algorithm with its settings.
@@ -180,12 +181,7 @@ pub struct BcArgs {
 impl BcArgs {
     /// The command-line defaults.
     pub fn defaults() -> Self {
-        #[derive(clap::Parser)]
-        struct Only {
-            #[command(flatten)]
-            bc: BcArgs,
-        }
-        <Only as clap::Parser>::parse_from(["asolv"]).bc
+        cli_defaults()
     }
 
     pub fn config(&self, horizon: usize, seed: u64) -> BcConfig {
