@@ -40,6 +40,12 @@ pub fn supervision() -> Result<Option<Supervision>, EncoderError> {
     supervision_in(&asolv_formats::safetensors_io::read_bytes(BACKBONE, "embedded backbone")?)
 }
 
+/// The embedded backbone's architecture, from its metadata.
+pub fn backbone_config() -> Result<crate::dinov2::DinoV2Config, EncoderError> {
+    let dict = asolv_formats::safetensors_io::read_bytes(BACKBONE, "embedded backbone")?;
+    crate::dinov2::DinoV2Config::of(&dict).map_err(|reason| EncoderError::Config(format!("<embedded default backbone>: {reason}")))
+}
+
 /// [`supervision`] from the embedded backbone already read.
 pub(crate) fn supervision_in(backbone: &asolv_formats::StateDict) -> Result<Option<Supervision>, EncoderError> {
     Supervision::of(backbone).map_err(|reason| EncoderError::Config(format!("<embedded default backbone>: {reason}")))

@@ -78,6 +78,16 @@ impl WeightSource {
             }
         }
     }
+
+    /// [`Self::identity`] of the backbone alone (the files' "backbone" role), for encoders
+    /// that read the backbone without the slot model.
+    pub fn backbone_identity(&self) -> serde_json::Value {
+        match self {
+            WeightSource::Files(files) => serde_json::json!(files.iter().filter(|f| f.role == "backbone").map(|f| (f.role.clone(), f.sha256.clone())).collect::<std::collections::BTreeMap<_, _>>()),
+            WeightSource::RandomInit { .. } => self.identity(),
+            WeightSource::EmbeddedDefault { backbone_sha256, .. } => serde_json::json!({ "embedded_default": { "backbone": backbone_sha256 } }),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]

@@ -7,6 +7,7 @@ pub mod cue_input;
 pub mod default_encoder;
 pub mod dinov2;
 pub mod encoder;
+pub mod global;
 pub mod head;
 mod kernels;
 pub mod masks;
@@ -21,6 +22,7 @@ use std::path::PathBuf;
 pub use burn;
 pub use baselines::{Baseline, BaselineEncoder};
 pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, WeightSource, WeightsInfo};
+pub use global::BackboneGlobal;
 pub use kernels::amx::available as amx_available;
 pub use kernels::{Matmul, matmul_description, matmul_mode, set_matmul};
 

@@ -24,6 +24,10 @@ pub struct Row {
     pub reward_mean: f64,
     pub reward_std: f64,
     pub per_agent: Vec<AgentResult>,
+    /// Why the row has no figures (no agent was trained or evaluated), e.g. a baseline without
+    /// its weights, whose random-init figures would mean nothing.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub not_run: Option<String>,
 }
 
 /// Mean and population standard deviation.
@@ -37,7 +41,12 @@ impl Row {
     pub fn new(encoder: String, repr_dim: usize, rollouts: usize, per_agent: Vec<AgentResult>) -> Row {
         let (success_rate_mean, success_rate_std) = mean_std(&per_agent.iter().map(|a| a.success_rate).collect::<Vec<_>>());
         let (reward_mean, reward_std) = mean_std(&per_agent.iter().map(|a| a.mean_reward).collect::<Vec<_>>());
-        Row { encoder, repr_dim, agents: per_agent.len(), rollouts, success_rate_mean, success_rate_std, reward_mean, reward_std, per_agent }
+        Row { encoder, repr_dim, agents: per_agent.len(), rollouts, success_rate_mean, success_rate_std, reward_mean, reward_std, per_agent, not_run: None }
+    }
+
+    /// A row without figures, saying why.
+    pub fn not_run(encoder: String, repr_dim: usize, why: String) -> Row {
+        Row { not_run: Some(why), ..Row::new(encoder, repr_dim, 0, vec![]) }
     }
 }
 
@@ -45,6 +54,10 @@ impl Row {
 pub fn markdown(rows: &[Row]) -> String {
     let mut s = String::from("| Encoder | Repr. size | Agents x rollouts | Success rate (%) | Reward |\n|---|---:|---:|---:|---:|\n");
     for r in rows {
+        if let Some(why) = &r.not_run {
+            s += &format!("| {} | {} | - | {why} | - |\n", r.encoder, r.repr_dim);
+            continue;
+        }
         s += &format!(
             "| {} | {} | {} x {} | {:.1} ± {:.1} | {:.1} ± {:.1} |\n",
             r.encoder,
@@ -64,6 +77,10 @@ pub fn csv(rows: &[Row]) -> String {
     let mut s = String::from("encoder,repr_dim,agents,rollouts,success_rate_mean,success_rate_std,reward_mean,reward_std\n");
     for r in rows {
         let name = r.encoder.replace('"', "\"\"");
+        if r.not_run.is_some() {
+            s += &format!("\"{name}\",{},0,0,,,,\n", r.repr_dim);
+            continue;
+        }
         s += &format!(
             "\"{name}\",{},{},{},{},{},{},{}\n",
             r.repr_dim, r.agents, r.rollouts, r.success_rate_mean, r.success_rate_std, r.reward_mean, r.reward_std
@@ -91,5 +108,16 @@ mod tests {
         assert!(md.contains("| x | 912 | 3 x 100 | 60.0 ± 8.2 | 50.0 ± 8.2 |"), "{md}");
         let c = csv(&[r]);
         assert_eq!(c.lines().nth(1).unwrap().split(',').count(), 8);
+    }
+
+    #[test]
+    fn a_row_that_was_not_run_says_why_instead_of_figures() {
+        let r = Row::not_run("clip".into(), 512, "weights needed".into());
+        assert_eq!((r.agents, r.rollouts, r.per_agent.len()), (0, 0, 0));
+        let md = markdown(&[r.clone()]);
+        assert!(md.contains("| clip | 512 | - | weights needed | - |"), "{md}");
+        assert_eq!(csv(&[r.clone()]).lines().nth(1).unwrap(), "\"clip\",512,0,0,,,,");
+        assert_eq!(serde_json::to_value(&r).unwrap()["not_run"], "weights needed");
+        assert!(serde_json::to_value(Row::new("x".into(), 1, 1, vec![agent(0, 1.0, 1.0)])).unwrap().get("not_run").is_none());
     }
 }

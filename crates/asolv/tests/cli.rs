@@ -717,12 +717,14 @@ fn encoders_lists_the_baselines_with_their_sizes_and_files() {
         ("dinov2", 768, "dinov2_vitb14_pretrain.pth"),
         ("asolv-k4", 912, "embedded default"),
         ("asolv-k8-what", 1024, "embedded default"),
+        ("backbone-global", 128, "patch tokens averaged"),
     ] {
         let e = list.iter().find(|e| e["name"] == name).unwrap_or_else(|| panic!("{name} not listed"));
         assert_eq!(e["dim"], dim, "{name}");
         assert!(e["weights"].as_str().unwrap().contains(file), "{name}: {}", e["weights"]);
         // The embedded default says what taught its backbone; the baselines have no such record.
-        assert_eq!(e["supervision"]["labels"].as_bool(), name.starts_with("asolv").then_some(false), "{name}: {}", e["supervision"]);
+        let own = name.starts_with("asolv") || name == "backbone-global";
+        assert_eq!(e["supervision"]["labels"].as_bool(), own.then_some(false), "{name}: {}", e["supervision"]);
         // And how its slot checkpoint was chosen (with labels), where it was.
         assert_eq!(e["checkpoint_selection"]["labels"].as_bool(), name.starts_with("asolv").then_some(true), "{name}: {}", e["checkpoint_selection"]);
     }
@@ -754,9 +756,18 @@ fn encode_with_a_baseline_loads_its_file_or_says_it_is_random() {
     let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some("clip (random init)"), &serde_json::json!([2, 512])));
 
+    // The embedded default's backbone without its slots: one 128-d mean of its tokens.
+    let o = encode(&["--baseline", "backbone-global"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some("backbone-global"), &serde_json::json!([2, 128])));
+    assert!(sidecar["layout"].as_str().unwrap().contains("mean of the backbone's patch tokens"), "{sidecar}");
+    let o = encode(&["--baseline", "backbone-global", "--save-masks", dir.path().join("m").to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("needs slot masks"), "{}", String::from_utf8_lossy(&o.stderr));
+
     let o = encode(&["--baseline", "resnet"]);
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("resnet50, moco, byol, clip or dinov2"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("backbone-global, resnet50, moco, byol, clip or dinov2"), "{}", String::from_utf8_lossy(&o.stderr));
     // A file of another baseline is refused with what is wrong with it.
     let o = encode(&["--baseline", "resnet50", "--baseline-weights", &format!("resnet50={byol}")]);
     assert!(!o.status.success());
@@ -807,6 +818,7 @@ fn bench_table_runs_every_baseline_and_labels_random_ones() {
     for w in &weights {
         args.extend(["--baseline-weights", w.as_str()]);
     }
+    args.push("--random-baselines");
     let o = asolv(&args);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -822,6 +834,22 @@ fn bench_table_runs_every_baseline_and_labels_random_ones() {
     let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let clip = &report["rows"][4]["per_agent"][0];
     assert_eq!((&e["success_rate"], &e["mean_reward"]), (&clip["success_rate"], &clip["mean_reward"]));
+    // Without --random-baselines a baseline given no weights gets no figures, only the reason
+    // (the finished joints agent is reused). The embedded default's backbone without slots is
+    // a row of its own.
+    let mut no_weights = args[..20].to_vec(); // the settings above, without the weight files
+    no_weights[4] = "joints,byol,backbone-global";
+    let o = asolv(&no_weights);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let byol = &report["rows"][1];
+    assert_eq!((byol["encoder"].as_str(), byol["agents"].as_u64(), byol["repr_dim"].as_u64()), (Some("byol"), Some(0), Some(512)), "{byol}");
+    assert!(byol["not_run"].as_str().unwrap().contains("weights needed: --baseline-weights byol=FILE"), "{byol}");
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(md.contains("| byol | 512 | - | weights needed"), "{md}");
+    let global = &report["rows"][2];
+    assert_eq!((global["encoder"].as_str(), global["agents"].as_u64(), global["repr_dim"].as_u64()), (Some("backbone-global"), Some(1), Some(128)), "{global}");
+    assert!(report["weights"]["backbone-global"]["weights"]["embedded_default"]["backbone"].is_string(), "{}", report["weights"]);
 }
 
 #[test]

@@ -68,6 +68,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         rows: "joints,privileged,asolv-k4".into(),
         encoder,
         baselines: BaselineArgs::default(),
+        random_baselines: false,
         algo: "bc".into(),
         chunk: ChunkArgs { stride: 10, horizon: 10 },
         bc,

@@ -4,7 +4,8 @@ use anyhow::{Context, Result, bail};
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::overlay;
 use asolv_encoders::preprocess::{collect_image_paths, load_image};
-use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Encoder, WeightSource};
+use asolv_encoders::global;
+use asolv_encoders::{AsolvConfig, AsolvEncoder, BackboneGlobal, Baseline, BaselineEncoder, Encoder, WeightSource};
 use image::RgbImage;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -23,7 +24,8 @@ pub struct EncodeArgs {
     #[command(flatten)]
     pub encoder: EncoderArgs,
     /// Encode with a baseline of the paper's Table I instead of A-SOLV: resnet50, moco, byol,
-    /// clip or dinov2 (weights from --baseline-weights NAME=FILE).
+    /// clip or dinov2 (weights from --baseline-weights NAME=FILE), or backbone-global (the
+    /// A-SOLV encoder's backbone, from the encoder options, its patch tokens averaged).
     #[arg(long)]
     pub baseline: Option<String>,
     #[command(flatten)]
@@ -67,10 +69,12 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     if paths.is_empty() {
         bail!("no PNG or JPEG images in {:?}", args.inputs);
     }
-    let encoder = match &args.baseline {
+    let encoder = match args.baseline.as_deref() {
         None => Chosen::Asolv(args.encoder.build(&device)?),
+        Some(global::NAME) if args.save_masks.is_some() => bail!("--save-masks needs slot masks: {} gives one global embedding per frame", global::NAME),
+        Some(global::NAME) => Chosen::Global(BackboneGlobal::new(args.encoder.build(&device)?)),
         Some(name) => {
-            let kind = Baseline::parse(name).with_context(|| format!("--baseline {name:?}: not {}", baseline_names()))?;
+            let kind = Baseline::parse(name).with_context(|| format!("--baseline {name:?}: not {}, {}", global::NAME, baseline_names()))?;
             if args.save_masks.is_some() {
                 bail!("--save-masks needs slot masks: {name} gives one global embedding per frame");
             }
@@ -91,6 +95,7 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         let frames = chunk.iter().map(|p| load_image(p)).collect::<Result<Vec<_>, _>>()?;
         match &encoder {
             Chosen::Baseline(e) => all.extend(e.encode(&frames)?),
+            Chosen::Global(e) => all.extend(e.encode(&frames)?),
             Chosen::Asolv(e) => {
                 let representation = match &args.save_masks {
                     Some(dir) => {
@@ -113,6 +118,7 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     let (layout, config, weights) = match &encoder {
         Chosen::Asolv(e) => (asolv_layout(e.config()), serde_json::to_value(e.config())?, e.weights().clone()),
         Chosen::Baseline(e) => (format!("global embedding ({dim})"), serde_json::to_value(e.config())?, e.weights().clone()),
+        Chosen::Global(e) => (format!("global embedding ({dim}): the mean of the backbone's patch tokens"), e.identity()["config"].clone(), e.weights().clone()),
     };
     let sidecar = Sidecar {
         asolv_version: env!("CARGO_PKG_VERSION"),
@@ -136,9 +142,11 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     Ok(sidecar)
 }
 
-/// The encoder `encode` runs: A-SOLV (with slot masks) or a global-embedding baseline.
+/// The encoder `encode` runs: A-SOLV (with slot masks), its backbone pooled, or a
+/// global-embedding baseline.
 enum Chosen {
     Asolv(AsolvEncoder),
+    Global(BackboneGlobal),
     Baseline(BaselineEncoder),
 }
 
@@ -146,6 +154,7 @@ impl Chosen {
     fn get(&self) -> &dyn Encoder {
         match self {
             Chosen::Asolv(e) => e,
+            Chosen::Global(e) => e,
             Chosen::Baseline(e) => e,
         }
     }

@@ -8,6 +8,7 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::dinov2::DinoV2Config;
 use asolv_encoders::head::HeadConfig;
 use asolv_encoders::slots::SlotConfig;
+use asolv_encoders::global::{self, BackboneGlobal};
 use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Encoder};
 use asolv_eval::Representation;
 use clap::Args;
@@ -140,7 +141,8 @@ impl BaselineSpec {
 /// What a policy observes, as given on the command line and recorded in its checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ReprSpec {
-    /// joints, privileged, asolv, or a baseline's name.
+    /// joints, privileged, asolv, backbone-global (the asolv encoder's backbone, pooled), or a
+    /// baseline's name.
     pub kind: String,
     pub encoder: Option<EncoderArgs>,
     #[serde(default)]
@@ -168,16 +170,17 @@ impl ReprSpec {
         let spec = |encoder, baseline| ReprSpec { kind: kind.into(), encoder, baseline };
         match kind {
             "joints" | "privileged" => Ok(spec(None, None)),
-            "asolv" => Ok(spec(Some(encoder.clone()), None)),
+            "asolv" | global::NAME => Ok(spec(Some(encoder.clone()), None)),
             other => match Baseline::parse(other) {
                 Some(b) => Ok(spec(None, Some(baselines.spec(b)?))),
-                None => bail!("unknown representation {other:?}: joints, privileged, asolv, {}", baseline_names()),
+                None => bail!("unknown representation {other:?}: joints, privileged, asolv, {}, {}", global::NAME, baseline_names()),
             },
         }
     }
 
     pub fn build(&self, device: &Device) -> Result<Built> {
         let encoder: Option<Box<dyn Encoder>> = match (&self.encoder, &self.baseline) {
+            (Some(e), _) if self.kind == global::NAME => Some(Box::new(BackboneGlobal::new(e.build(device)?))),
             (Some(e), _) => Some(Box::new(e.build(device)?)),
             (None, Some(b)) => Some(Box::new(b.build(device)?)),
             (None, None) => None,

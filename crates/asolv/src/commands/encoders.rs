@@ -2,6 +2,7 @@
 
 use anyhow::Result;
 use asolv_encoders::Baseline;
+use asolv_encoders::global;
 use asolv_encoders::head::HeadConfig;
 use asolv_encoders::slots::SlotConfig;
 use asolv_encoders::training::backbone::Supervision;
@@ -41,6 +42,13 @@ pub fn list() -> Result<Vec<EncoderEntry>> {
             out.push(EncoderEntry { name, dim: asolv(k, what_only), weights: asolv_weights.into(), supervision: supervision.clone(), checkpoint_selection: selection.clone() });
         }
     }
+    out.push(EncoderEntry {
+        name: global::NAME.into(),
+        dim: asolv_encoders::default_encoder::backbone_config()?.embed_dim,
+        weights: "the asolv rows' backbone without the slots, its patch tokens averaged (the embedded default's width; 768 with DINOv2 ViT-B/14)".into(),
+        supervision: supervision.clone(),
+        checkpoint_selection: None,
+    });
     for b in Baseline::ALL {
         out.push(EncoderEntry { name: b.name().into(), dim: b.dim(), weights: format!("--baseline-weights {}=FILE: {}", b.name(), b.weights()), supervision: None, checkpoint_selection: None });
     }

@@ -24,8 +24,9 @@ pub struct TrainCommon {
     #[arg(long, default_value = "out/dataset")]
     pub dataset: PathBuf,
     /// What the policy sees beside the joints: joints (nothing), privileged (the container
-    /// position), asolv (the A-SOLV representation of the camera frame), or a baseline
-    /// encoder's embedding of it (resnet50, moco, byol, clip, dinov2).
+    /// position), asolv (the A-SOLV representation of the camera frame), backbone-global (the
+    /// A-SOLV encoder's backbone without slots, its tokens averaged), or a baseline encoder's
+    /// embedding of it (resnet50, moco, byol, clip, dinov2).
     #[arg(long, default_value = "asolv")]
     pub repr: String,
     #[command(flatten)]

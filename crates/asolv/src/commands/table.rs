@@ -19,6 +19,7 @@ use serde::Serialize;
 
 use super::encoder_args::{BaselineArgs, EncoderArgs, ReprSpec, baseline_names};
 use asolv_encoders::Baseline;
+use asolv_encoders::global;
 use super::policy::{Algo, BcArgs, ChunkArgs, IqlArgs, RolloutArgs, evaluate_policy, train_policy, write_gif};
 
 #[derive(Args, Debug, Clone)]
@@ -27,8 +28,9 @@ pub struct BenchTableArgs {
     #[arg(long, default_value = "out/dataset")]
     pub dataset: PathBuf,
     /// Comma-separated rows: joints, privileged, asolv-kK (K = 4/6/8), asolv-kK-what (what
-    /// vectors only), and the baselines resnet50, moco, byol, clip, dinov2 (or "baselines" for
-    /// all five); the asolv rows share the encoder options below, the baselines
+    /// vectors only), backbone-global (the asolv rows' backbone without slots, its tokens
+    /// averaged), and the baselines resnet50, moco, byol, clip, dinov2 (or "baselines" for all
+    /// five); the asolv and backbone-global rows share the encoder options below, the baselines
     /// --baseline-weights.
     #[arg(long, default_value = "joints,asolv-k4")]
     pub rows: String,
@@ -36,6 +38,11 @@ pub struct BenchTableArgs {
     pub encoder: EncoderArgs,
     #[command(flatten)]
     pub baselines: BaselineArgs,
+    /// Train and evaluate baseline rows given no --baseline-weights on randomly initialised
+    /// networks (for tests: such figures mean nothing). Without it those rows are reported as
+    /// "weights needed", with no figures.
+    #[arg(long)]
+    pub random_baselines: bool,
     /// Policy learning: bc (TOTO's behaviour cloning) or iql (implicit Q-learning).
     #[arg(long, default_value = "bc")]
     pub algo: String,
@@ -79,11 +86,11 @@ fn parse_rows(rows: &str, encoder: &EncoderArgs, baselines: &BaselineArgs) -> Re
     }
     for name in names {
         let spec = match name {
-            "joints" | "privileged" => ReprSpec::new(name, encoder, baselines)?,
+            "joints" | "privileged" | global::NAME => ReprSpec::new(name, encoder, baselines)?,
             _ if Baseline::parse(name).is_some() => ReprSpec::new(name, encoder, baselines)?,
             _ => {
                 let rest = name.strip_prefix("asolv-k").with_context(|| {
-                    format!("unknown row {name:?}: joints, privileged, asolv-kK, asolv-kK-what, baselines, {}", baseline_names())
+                    format!("unknown row {name:?}: joints, privileged, asolv-kK, asolv-kK-what, {}, baselines, {}", global::NAME, baseline_names())
                 })?;
                 let (k, what_only) = match rest.strip_suffix("-what") {
                     Some(k) => (k, true),
@@ -145,6 +152,12 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
     let mut weights = serde_json::Map::new();
     let mut recorded_video = false;
     for (label, spec) in &rows {
+        if let Some(b) = spec.baseline.as_ref().filter(|b| b.weights.is_none() && !args.random_baselines) {
+            let why = format!("weights needed: --baseline-weights {}=FILE ({})", b.kind.name(), b.kind.weights());
+            tracing::warn!(row = %label, "{why}; no agents trained (--random-baselines for random-init figures)");
+            table.push(Row::not_run(b.kind.name().into(), b.kind.dim(), why));
+            continue;
+        }
         let built = spec.build(&device)?;
         let repr = built.representation();
         weights.insert(label.clone(), repr.identity());
@@ -251,7 +264,7 @@ pub fn write_reports(out: &Path, report: &TableReport) -> Result<()> {
     md += &format!(
         "\nSuccess: final reward > 0. Mean ± std over agents (population std); each agent is evaluated on the same {} rollouts. \
          MuJoCo {}; dataset `{}`; wall time {:.0} s.\n\n## Weights\n\n",
-        rows.first().map_or(0, |r| r.rollouts),
+        rows.iter().find(|r| r.not_run.is_none()).map_or(0, |r| r.rollouts),
         report.mujoco,
         report.dataset.display(),
         report.wall_seconds
@@ -268,6 +281,10 @@ pub fn write_reports(out: &Path, report: &TableReport) -> Result<()> {
     asolv_formats::write_atomic(&out.join("table.md"), md.as_bytes())?;
     asolv_formats::write_atomic(&out.join("table.csv"), csv(rows).as_bytes())?;
     asolv_formats::write_atomic(&out.join("report.json"), serde_json::to_string_pretty(report)?.as_bytes())?;
+    let rows: Vec<Row> = rows.iter().filter(|r| r.not_run.is_none()).cloned().collect();
+    if rows.is_empty() {
+        return Ok(());
+    }
     let labels: Vec<String> = rows.iter().map(|r| r.encoder.clone()).collect();
     let pct = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| 100.0 * f(r)).collect::<Vec<_>>();
     bar_plot("Success rate (%)", &labels, &pct(&|r| r.success_rate_mean), &pct(&|r| r.success_rate_std), 100.0, &PALETTE)
