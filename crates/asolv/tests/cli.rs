@@ -617,6 +617,44 @@ fn bench_table_writes_the_reports_and_resumes() {
     assert_eq!(e["rollouts"].as_array().unwrap().len(), 2);
 }
 
+/// IQL end to end on a tiny dataset: `train-iql`, `eval` of the stored policy, and the same
+/// agent as a `bench-table --algo iql` row, which must reproduce it.
+#[test]
+fn iql_trains_evaluates_and_makes_a_table_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, policy, table, cache) = (dir.path().join("data"), dir.path().join("iql"), dir.path().join("table"), dir.path().join("cache"));
+    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "1", "--failures", "1", "--max-noise", "8"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let iql = ["--stride", "10", "--iql-steps", "20", "--iql-hidden", "32", "--iql-batch-size", "16", "--cache", cache.to_str().unwrap()];
+    let mut args = vec!["train-iql", "--dataset", data.to_str().unwrap(), "--repr", "privileged", "--checkpoint-every", "10", "--out", policy.to_str().unwrap(), "--json"];
+    args.extend(iql);
+    let o = asolv(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let trained: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((trained["algo"].as_str(), trained["trained"].as_u64(), trained["repr_dim"].as_u64()), (Some("iql"), Some(20), Some(3)), "{trained}");
+    // The value, critic and actor losses of the last step.
+    let losses = trained["final_loss"].as_array().unwrap();
+    assert!(losses.len() == 3 && losses.iter().all(|l| l.as_f64().is_some_and(f64::is_finite)), "{trained}");
+
+    let o = asolv(&["eval", "--policy", policy.to_str().unwrap(), "--rollouts", "2", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let e: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(e["rollouts"].as_array().unwrap().len(), 2);
+    assert!((0.0..=1.0).contains(&e["success_rate"].as_f64().unwrap()), "{e}");
+
+    let mut args = vec!["bench-table", "--algo", "iql", "--dataset", data.to_str().unwrap(), "--rows", "privileged", "--agents", "1", "--rollouts", "2", "--out", table.to_str().unwrap(), "--json"];
+    args.extend(iql);
+    let o = asolv(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["settings"]["algo"], "iql");
+    assert_eq!(report["settings"]["training"]["steps"], 20, "{}", report["settings"]);
+    let row = &report["rows"][0];
+    assert_eq!((row["encoder"].as_str(), row["agents"].as_u64(), row["rollouts"].as_u64()), (Some("privileged (container position)"), Some(1), Some(2)));
+    // Seed 0 with the same settings: the table's agent is the policy trained above.
+    assert_eq!((&row["per_agent"][0]["success_rate"], &row["per_agent"][0]["mean_reward"]), (&e["success_rate"], &e["mean_reward"]), "{row}");
+}
+
 #[test]
 fn eval_seg_prints_its_scores_and_writes_overlays() {
     let dir = tempfile::tempdir().unwrap();
