@@ -125,6 +125,11 @@ impl<'a> ParamLoader<'a> {
         parts.join(".")
     }
 
+    /// The full name `name` has in the current scope (`layer1.0.bn1`).
+    pub fn name_of(&self, name: &str) -> String {
+        self.full_name(name)
+    }
+
     /// Runs `f` with `scope.` prepended to every name it asks for.
     pub fn scope<R>(&mut self, scope: impl fmt::Display, f: impl FnOnce(&mut Self) -> R) -> R {
         self.prefix.push(scope.to_string());

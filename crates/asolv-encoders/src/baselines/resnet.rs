@@ -25,7 +25,7 @@ pub enum BlockKind {
 }
 
 impl BlockKind {
-    fn expansion(self) -> usize {
+    pub(crate) fn expansion(self) -> usize {
         match self {
             BlockKind::Basic => 1,
             BlockKind::Bottleneck => 4,

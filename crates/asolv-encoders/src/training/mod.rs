@@ -23,6 +23,7 @@
 
 pub mod adam;
 pub mod backbone;
+pub mod resnet_train;
 mod checkpoint;
 pub mod schedule;
 pub mod selection;
