@@ -22,6 +22,7 @@
 //! Not reproduced: PyTorch's dropout on the temporal transformer's attention weights.
 
 pub mod adam;
+pub mod augment;
 pub mod backbone;
 pub mod resnet_train;
 mod checkpoint;
