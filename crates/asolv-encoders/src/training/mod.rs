@@ -24,6 +24,7 @@
 pub mod adam;
 pub mod augment;
 pub mod backbone;
+pub mod byol;
 pub mod resnet_train;
 mod checkpoint;
 pub mod schedule;

@@ -184,13 +184,19 @@ impl RunningStats {
 impl ResNetParts {
     /// torchvision's state dict (no `fc`): the parameters and the running estimates.
     pub fn state_dict(&self) -> StateDict {
-        let mut dict = export_state_dict(&self.model, &self.records);
-        for r in &self.running.0 {
-            dict.insert(format!("{}.running_mean", r.name), HostTensor::f32(vec![r.mean.len()], r.mean.clone()));
-            dict.insert(format!("{}.running_var", r.name), HostTensor::f32(vec![r.var.len()], r.var.clone()));
-        }
-        dict
+        resnet_state_dict(&self.model, &self.records, &self.running)
     }
+}
+
+/// [`ResNetParts::state_dict`] of parts held apart; `model` may be a module that holds the
+/// ResNet among other parts (the running estimates' names then carry its scope).
+pub fn resnet_state_dict<M: Module>(model: &M, records: &[ParamRecord], running: &RunningStats) -> StateDict {
+    let mut dict = export_state_dict(model, records);
+    for r in &running.0 {
+        dict.insert(format!("{}.running_mean", r.name), HostTensor::f32(vec![r.mean.len()], r.mean.clone()));
+        dict.insert(format!("{}.running_var", r.name), HostTensor::f32(vec![r.var.len()], r.var.clone()));
+    }
+    dict
 }
 
 #[cfg(test)]
