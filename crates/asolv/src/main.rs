@@ -71,6 +71,8 @@ enum Command {
     TrainBackbone(commands::train_backbone::TrainBackboneArgs),
     /// Train SOLV's slot model on videos (frame folders, a dataset, or expert rollouts).
     TrainSlots(commands::train_slots::TrainSlotsArgs),
+    /// Train a self-supervised baseline (BYOL on a ResNet-18) on expert rollouts' frames.
+    TrainBaseline(commands::train_baseline::TrainBaselineArgs),
     /// Benchmark the encoder (frames/s), beside PyTorch where it is installed.
     Bench(commands::bench::BenchArgs),
     /// Benchmark the simulator (env steps/s, ms per frame), beside MuJoCo's Python bindings.
@@ -144,6 +146,7 @@ fn main() -> std::process::ExitCode {
         Command::BenchTable(args) => commands::table::run(&args),
         Command::EvalSeg(args) => commands::seg::run(&args),
         Command::TrainBackbone(args) => commands::train_backbone::run(&args),
+        Command::TrainBaseline(args) => commands::train_baseline::run(&args),
         Command::TrainSlots(args) => commands::train_slots::run(&args),
         Command::Expert(args) => commands::collect::run_expert(&args),
     };

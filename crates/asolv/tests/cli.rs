@@ -466,7 +466,7 @@ fn encode_reports_undecodable_images_by_name() {
 
 #[test]
 fn every_subcommand_has_help() {
-    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim", "export-toto", "train-bc", "train-iql", "eval", "bench-table", "eval-seg"] {
+    for sub in ["encode", "demo", "bench", "render", "collect", "expert", "sim-check", "bench-sim", "export-toto", "train-bc", "train-iql", "eval", "bench-table", "eval-seg", "train-baseline"] {
         let o = asolv(&[sub, "--help"]);
         assert!(o.status.success() && !o.stdout.is_empty(), "{sub} --help");
     }
@@ -810,6 +810,34 @@ fn encode_with_a_baseline_loads_its_file_or_says_it_is_random() {
     let o = encode(&["--baseline", "resnet50", "--baseline-weights", &format!("resnet50={byol}")]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("holds BasicBlocks"), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// `train-baseline byol` on one rollout's frames, a few steps at 32x32: the file it writes
+/// is the byol baseline's, encoding frames at the size it was trained at.
+#[test]
+fn train_baseline_byol_writes_weights_the_byol_baseline_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("byol");
+    let o = asolv(&[
+        "train-baseline", "byol", "--sim-episodes", "1", "--frame-step", "100", "--steps", "2", "--batch-size", "2", "--image-side", "32",
+        "--checkpoint-every", "1", "--out", out.to_str().unwrap(), "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["steps"], 2);
+    assert!(report["final_loss"].as_f64().is_some_and(|l| (0.0..=8.0).contains(&l)), "{report}");
+    assert!(out.join("loss.png").is_file() && out.join("train.json").is_file());
+    let inputs = dir.path().join("in");
+    frames(&inputs, 2);
+    let npy = dir.path().join("x.npy");
+    let weights = format!("byol={}", out.join("byol.safetensors").display());
+    let o = asolv(&["encode", inputs.to_str().unwrap(), "--out", npy.to_str().unwrap(), "--baseline", "byol", "--baseline-weights", &weights, "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some("byol"), &serde_json::json!([2, 512])));
+    // Killed runs resume; a finished folder is not overwritten without --resume.
+    let o = asolv(&["train-baseline", "byol", "--sim-episodes", "1", "--frame-step", "100", "--steps", "2", "--batch-size", "2", "--image-side", "32", "--checkpoint-every", "1", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--resume"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 /// The shared tiny DINOv2 with its configuration as metadata (its 24-wide heads cannot be read

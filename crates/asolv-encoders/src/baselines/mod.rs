@@ -173,12 +173,18 @@ impl ModelConfig {
     }
 }
 
+/// The metadata key of a weight file that names the input size (H, W) a convolutional
+/// baseline was trained at, as `[H, W]` (asolv's `train-baseline` writes it); without it, 224x224.
+pub const INPUT_SIZE_KEY: &str = "input_size";
+
 /// A baseline as an [`Encoder`]: frames -> (B, dim) global embeddings.
 #[derive(Debug)]
 pub struct BaselineEncoder {
     kind: Baseline,
     model: Model,
     config: ModelConfig,
+    /// Frames are resized to this (H, W).
+    input: (usize, usize),
     weights: WeightSource,
     device: Device,
 }
@@ -189,11 +195,19 @@ impl BaselineEncoder {
     pub fn from_file(kind: Baseline, path: &Path, device: &Device) -> Result<Self, EncoderError> {
         let dict = kind.encoder_part(StateDict::load(path)?);
         let config = ModelConfig::infer(kind, &dict).map_err(|reason| EncoderError::Config(format!("{}: {reason}", path.display())))?;
+        let input = match (dict.info.get(INPUT_SIZE_KEY), config) {
+            (None, _) => config.input_size(),
+            (Some(v), ModelConfig::ResNet(_)) => match serde_json::from_value::<(usize, usize)>(v.clone()) {
+                Ok((h, w)) if h >= 32 && w >= 32 => (h, w),
+                _ => return Err(EncoderError::Config(format!("{}: metadata {INPUT_SIZE_KEY} {v} is not [H, W] of at least 32 each", path.display()))),
+            },
+            (Some(v), _) => return Err(EncoderError::Config(format!("{}: metadata {INPUT_SIZE_KEY} {v}: only the ResNet baselines take another input size", path.display()))),
+        };
         let mut l = ParamLoader::from_dict(&dict, device);
         let model = config.build(&mut l);
         l.finish().map_err(|error| EncoderError::Load { path: path.to_path_buf(), error })?;
         let weights = WeightSource::Files(vec![WeightsInfo { role: kind.name().into(), path: path.to_path_buf(), sha256: sha256_file(path)? }]);
-        Ok(BaselineEncoder { kind, model, config, weights, device: device.clone() })
+        Ok(BaselineEncoder { kind, model, config, input, weights, device: device.clone() })
     }
 
     /// The official architecture with random weights (deterministic for a seed): for runs
@@ -201,7 +215,7 @@ impl BaselineEncoder {
     pub fn random(kind: Baseline, seed: u64, device: &Device) -> Self {
         let config = ModelConfig::official(kind);
         let model = config.build(&mut ParamLoader::random(seed, device));
-        BaselineEncoder { kind, model, config, weights: WeightSource::RandomInit { seed }, device: device.clone() }
+        BaselineEncoder { kind, model, config, input: config.input_size(), weights: WeightSource::RandomInit { seed }, device: device.clone() }
     }
 
     pub fn kind(&self) -> Baseline {
@@ -216,7 +230,13 @@ impl BaselineEncoder {
         &self.weights
     }
 
-    /// Normalised images (B, 3, H, W) at [`ModelConfig::input_size`] -> embeddings (B, dim).
+    /// Frames are resized to this (H, W): [`ModelConfig::input_size`], or the size a ResNet
+    /// file's metadata names ([`INPUT_SIZE_KEY`]).
+    pub fn input_size(&self) -> (usize, usize) {
+        self.input
+    }
+
+    /// Normalised images (B, 3, H, W) at [`Self::input_size`] -> embeddings (B, dim).
     pub fn forward(&self, images: Tensor<4>) -> Result<Tensor<2>, EncoderError> {
         let [_, c, h, w] = images.dims();
         let expected = self.config.input_size();
@@ -252,7 +272,7 @@ impl Encoder for BaselineEncoder {
     }
 
     fn identity(&self) -> serde_json::Value {
-        serde_json::json!({ "encoder": self.name(), "config": self.config, "weights": self.weights.identity() })
+        serde_json::json!({ "encoder": self.name(), "config": self.config, "input_size": self.input, "weights": self.weights.identity() })
     }
 
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError> {
@@ -260,7 +280,7 @@ impl Encoder for BaselineEncoder {
             return Err(EncoderError::Config("no frames to encode".into()));
         }
         let (mean, std) = self.kind.normalisation();
-        let images = to_tensor(frames, self.config.input_size(), mean, std, &self.device);
+        let images = to_tensor(frames, self.input, mean, std, &self.device);
         read_floats(self.forward(images)?)
     }
 }

@@ -58,8 +58,10 @@ pub struct ByolConfig {
 }
 
 impl ByolConfig {
-    /// BYOL on a ResNet-18 at 112x112 (a quarter of 224x224's cost: 2 cores train about 1.6
-    /// frames' two views a second there).
+    /// BYOL on a ResNet-18 at 112x112, a quarter of 224x224's cost: a step of 32 frames took
+    /// 20 s on 2 AMD EPYC cores (a rollout job beside it), so the 1,000 steps are hours, run in
+    /// parts (`--resume`). TOTO's BYOL_18_pour_100 saw 100 epochs of its data; 1,000 steps are
+    /// about 6 epochs of the 40 default videos' 5,600 frames.
     pub fn resnet18_sim() -> Self {
         ByolConfig {
             resnet: ResNetConfig::resnet18(),
@@ -67,7 +69,7 @@ impl ByolConfig {
             projection_hidden: 4096,
             projection_dim: 256,
             batch_size: 32,
-            steps: 2000,
+            steps: 1000,
             lr: 3e-4,
             target_decay: 0.99,
             seed: 0,
@@ -416,8 +418,8 @@ mod tests {
             ..ByolConfig::resnet18_sim()
         };
         let frames: Vec<RgbImage> = (0..5).map(|i| RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 4) as u8, (y * 5 + i * 40) as u8, (i * 50) as u8]))).collect();
-        let meta = HashMap::new();
         let (whole, parts) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let meta = HashMap::from([(crate::baselines::INPUT_SIZE_KEY.to_string(), "[32,32]".to_string())]);
         let run = train_byol(&frames, "five frames", &config, whole.path(), false, &meta, &device, |_| {}).unwrap();
         assert_eq!(run.losses.len(), 4);
         assert!(run.losses.iter().all(|l| (0.0..=8.0).contains(l)), "{:?}", run.losses);
@@ -434,8 +436,14 @@ mod tests {
         assert_eq!(a.tensors, b.tensors, "identical weights after the kill");
         // The file is the byol baseline's format.
         let encoder = BaselineEncoder::from_file(Baseline::Byol, &whole.path().join(BYOL_FILE), &device).unwrap();
-        assert_eq!(encoder.dim(), 32);
+        assert_eq!((encoder.dim(), encoder.input_size()), (32, (32, 32)));
         let out = encoder.encode(&frames[..2]).unwrap();
         assert!(out.iter().all(|x| x.is_finite()));
+        // It encodes at the size it was trained at, which the file names; a size it cannot
+        // take is refused, naming the key.
+        let resized = whole.path().join("small.safetensors");
+        safetensors_io::write(&resized, &a, HashMap::from([(crate::baselines::INPUT_SIZE_KEY.to_string(), "[8,8]".to_string())])).unwrap();
+        let err = BaselineEncoder::from_file(Baseline::Byol, &resized, &device).err().unwrap().to_string();
+        assert!(err.contains("input_size [8,8] is not [H, W] of at least 32"), "{err}");
     }
 }

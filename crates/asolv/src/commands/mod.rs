@@ -12,4 +12,5 @@ pub mod table;
 pub mod seg;
 pub mod select;
 pub mod train_backbone;
+pub mod train_baseline;
 pub mod train_slots;

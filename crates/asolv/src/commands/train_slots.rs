@@ -461,18 +461,30 @@ fn dataset_videos(dir: &Path, frame_step: usize, config: &TrainConfig) -> Result
 fn expert_videos(args: &TrainSlotsArgs, n: usize, config: &TrainConfig) -> Result<InMemoryVideos> {
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut recorder = Recorder::new(&env, config)?;
+    expert_rollouts(&mut env, args.first_seed, n, args.max_noise, args.frame_step, |env, first| {
+        if first {
+            recorder.start_video();
+        }
+        recorder.record(env)
+    })?;
+    Ok(recorder.finish(format!("{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", n, args.scene, args.first_seed, args.max_noise, args.frame_step)))
+}
+
+/// `n` scripted-expert rollouts from seeds `first_seed`.., each with noise drawn from
+/// [0, max_noise] by its seed, `record(env, first)` called every `frame_step` steps (`first`
+/// at a rollout's first frame), with a progress bar. A rollout whose noisy targets are out of
+/// reach is skipped, as `collect` does; each runs the plan's steps (after them the arm only
+/// holds still) or until the episode ends.
+pub(crate) fn expert_rollouts(env: &mut PourEnv, first_seed: u64, n: usize, max_noise: f64, frame_step: usize, mut record: impl FnMut(&PourEnv, bool) -> Result<()>) -> Result<()> {
     let bar = ProgressBar::new(n as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
     for i in 0..n as u64 {
-        let seed = args.first_seed + i;
-        let noise = args.max_noise * rand_chacha::ChaCha8Rng::seed_from_u64(seed).random::<f64>();
+        let seed = first_seed + i;
+        let noise = max_noise * rand_chacha::ChaCha8Rng::seed_from_u64(seed).random::<f64>();
         env.reset(seed)?;
-        // Noisy targets can be out of reach: such a rollout is skipped, as `collect` does.
-        let Ok(mut expert) = Expert::plan(&env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
-        // The plan's steps (after it the arm only holds still), or until the episode ends.
-        recorder.start_video();
+        let Ok(mut expert) = Expert::plan(env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
         for t in 0..expert.len() {
-            if t % args.frame_step == 0 {
-                recorder.record(&env)?;
+            if t % frame_step == 0 {
+                record(env, t == 0)?;
             }
             if env.step(&expert.act())?.done {
                 break;
@@ -481,5 +493,5 @@ fn expert_videos(args: &TrainSlotsArgs, n: usize, config: &TrainConfig) -> Resul
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(recorder.finish(format!("{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", n, args.scene, args.first_seed, args.max_noise, args.frame_step)))
+    Ok(())
 }
