@@ -31,7 +31,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::adam::adam;
-use super::checkpoint::{checkpoint_err, load_checkpoint, read_progress, save_checkpoint};
+use super::checkpoint::{Resume, checkpoint_err, resume_point, save_checkpoint};
 use super::schedule::{clip_global_norm, learning_rate};
 use crate::EncoderError;
 use crate::kernels::linear;
@@ -515,18 +515,11 @@ fn train(frames: &CueFrames, config: &BackboneTrainConfig, frozen: Option<&State
     let ckpt = dir.join("checkpoint");
     std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
     let data = frames.fingerprint();
-    let (mut built, mut optim, mut progress): (CueBuilt, ModuleOptimizer, BackboneProgress) = match read_progress::<BackboneProgress>(&ckpt)? {
-        Some(_) if !resume => return Err(checkpoint_err(&ckpt, "already holds a run; pass --resume to continue it, or use another folder")),
-        Some(found) if found.config != *config || found.data != data => {
-            return Err(checkpoint_err(&ckpt, format!("holds a run with other settings or data ({}); use another folder", found.data)));
-        }
-        Some(found) if found.steps_done > 0 => {
-            let (all, opt) = load_checkpoint(&ckpt, found.steps_done)?;
-            let optim = adam().load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
-            (CueBuilt::new(config, Some(&all), &ad)?, optim, found)
-        }
-        Some(found) => (CueBuilt::from_parts(config, frozen, None, &ad)?, adam(), found),
-        None => {
+    let same_run = |found: &BackboneProgress| if found.config == *config && found.data == data { Ok(()) } else { Err(found.data.clone()) };
+    let (mut built, mut optim, mut progress): (CueBuilt, ModuleOptimizer, BackboneProgress) = match resume_point(&ckpt, resume, same_run, |p: &BackboneProgress| p.steps_done)? {
+        Resume::At(found, all, optim) => (CueBuilt::new(config, Some(&all), &ad)?, optim, found),
+        Resume::Started(found) => (CueBuilt::from_parts(config, frozen, None, &ad)?, adam(), found),
+        Resume::Fresh => {
             let (cue_mean, cue_std) = cue_statistics(frames, config)?;
             let progress = BackboneProgress { config: config.clone(), data, cue_mean, cue_std, steps_done: 0, losses: vec![], seconds: 0.0 };
             (CueBuilt::from_parts(config, frozen, None, &ad)?, adam(), progress)

@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 
 use super::adam::adam;
 use super::augment::Augmentations;
-use super::checkpoint::{checkpoint_err, load_checkpoint, read_progress, save_checkpoint};
+use super::checkpoint::{Resume, checkpoint_err, resume_point, save_checkpoint};
 use super::resnet_train::{ResNetParts, RunningStats, TrainResNet, resnet_state_dict};
 use crate::EncoderError;
 use crate::baselines::resnet::ResNetConfig;
@@ -289,17 +289,10 @@ pub fn train_byol(frames: &[RgbImage], data: &str, config: &ByolConfig, dir: &Pa
     let ad = device.clone().autodiff();
     let ckpt = dir.join("checkpoint");
     std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
-    let (mut built, mut optim, mut progress): (ByolBuilt, ModuleOptimizer, ByolProgress) = match read_progress::<ByolProgress>(&ckpt)? {
-        Some(_) if !resume => return Err(checkpoint_err(&ckpt, "already holds a run; pass --resume to continue it, or use another folder")),
-        Some(found) if found.config != *config || found.data != data => {
-            return Err(checkpoint_err(&ckpt, format!("holds a run with other settings or data ({}); use another folder", found.data)));
-        }
-        Some(found) if found.steps_done > 0 => {
-            let (all, opt) = load_checkpoint(&ckpt, found.steps_done)?;
-            let optim = adam().load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
-            (ByolBuilt::new(config, Some(&all), &ad)?, optim, found)
-        }
-        _ => (ByolBuilt::new(config, None, &ad)?, adam(), ByolProgress { config: config.clone(), data: data.to_string(), steps_done: 0, losses: vec![], seconds: 0.0 }),
+    let same_run = |found: &ByolProgress| if found.config == *config && found.data == data { Ok(()) } else { Err(found.data.clone()) };
+    let (mut built, mut optim, mut progress): (ByolBuilt, ModuleOptimizer, ByolProgress) = match resume_point(&ckpt, resume, same_run, |p: &ByolProgress| p.steps_done)? {
+        Resume::At(found, all, optim) => (ByolBuilt::new(config, Some(&all), &ad)?, optim, found),
+        Resume::Started(_) | Resume::Fresh => (ByolBuilt::new(config, None, &ad)?, adam(), ByolProgress { config: config.clone(), data: data.to_string(), steps_done: 0, losses: vec![], seconds: 0.0 }),
     };
     let (started, seconds_before) = (Instant::now(), progress.seconds);
     for step in progress.steps_done..config.steps {

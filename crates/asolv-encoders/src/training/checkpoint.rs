@@ -54,3 +54,33 @@ pub(crate) fn save_checkpoint(ckpt: &Path, step: usize, model: &StateDict, optim
 pub(crate) fn load_checkpoint(ckpt: &Path, step: usize) -> Result<(StateDict, PathBuf), EncoderError> {
     Ok((StateDict::load(&step_file(ckpt, step, "safetensors"))?, step_file(ckpt, step, "optim")))
 }
+
+/// Where a run in `ckpt` stands, for a trainer about to start.
+pub(crate) enum Resume<P> {
+    /// No run there: start afresh.
+    Fresh,
+    /// A run stopped before its first checkpoint: its progress, no weights.
+    Started(P),
+    /// A run's progress with its last checkpoint's weights and optimizer.
+    At(P, StateDict, ModuleOptimizer),
+}
+
+/// [`Resume`] of the run in `ckpt`. A run already there is an error without `resume`, and
+/// with it unless `same_run` says it has this run's settings and data (`Err(its data)` if not);
+/// `steps_done` reads how far it got.
+pub(crate) fn resume_point<P: DeserializeOwned>(ckpt: &Path, resume: bool, same_run: impl FnOnce(&P) -> Result<(), String>, steps_done: impl FnOnce(&P) -> usize) -> Result<Resume<P>, EncoderError> {
+    let Some(found) = read_progress::<P>(ckpt)? else { return Ok(Resume::Fresh) };
+    if !resume {
+        return Err(checkpoint_err(ckpt, "already holds a run; pass --resume to continue it, or use another folder"));
+    }
+    if let Err(data) = same_run(&found) {
+        return Err(checkpoint_err(ckpt, format!("holds a run with other settings or data ({data}); use another folder")));
+    }
+    let steps = steps_done(&found);
+    if steps == 0 {
+        return Ok(Resume::Started(found));
+    }
+    let (all, opt) = load_checkpoint(ckpt, steps)?;
+    let optim = crate::training::adam::adam().load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
+    Ok(Resume::At(found, all, optim))
+}
