@@ -12,6 +12,7 @@
 //! bf16 on AMX ([`amx`]).
 
 pub mod amx;
+pub(crate) mod binder;
 pub mod conv;
 
 use std::sync::atomic::{AtomicU8, Ordering};

@@ -8,6 +8,7 @@ use burn::tensor::activation::{relu, sigmoid, softmax, tanh};
 use burn::tensor::{Int, Tensor};
 
 use super::{SlotConfig, abs_grid_values};
+use crate::kernels::binder::RelativeAttention;
 use crate::weights::{Init, ParamLoader};
 
 /// SOLV's `sigma`: relative positions are divided by `S_s * 5`.
@@ -238,25 +239,40 @@ impl SpatialBinder {
         let w2_t = self.f2.weight.val().transpose(); // (out, in)
         let b2 = self.f2.bias.as_ref().expect("f.2 has a bias").val();
         let grid = self.token_grid(b, token_indices); // (B, 1, N', 2)
+        // Inference builds keys and values token by token; training, burn's (B, S, N', D) tensors.
+        let fused = RelativeAttention::new(&k0, &v0, &grid, [&rel_x, &rel_y, &rel_bias], SIGMA);
 
         let (mut slots, mut s_p, mut s_s) = self.starts(seed_inputs, embedded, grid.clone());
         let mut last = None;
         for t in 0..=self.iters {
             let prev = slots.clone();
             slots = self.norm.forward(slots);
-            let rel = relative(grid.clone(), s_p.clone(), s_s.clone()); // (B, S, N', 2)
-            let rel = rel.clone().narrow(3, 0, 1) * rel_x.clone() + rel.narrow(3, 1, 1) * rel_y.clone() + rel_bias.clone(); // (B, S, N', D)
-            let hk = relu(k0.clone() + rel.clone());
-            let hv = relu(v0.clone() + rel);
             let q = self.q.forward(slots.clone()); // (B, S, D)
             let q_in = q.clone().reshape([b * s, d]).matmul(w2_t.clone()).reshape([b, s, d]); // W_2 q
             let q_b = (q * b2.clone().unsqueeze::<3>()).sum_dim(2); // b_2 . q, (B, S, 1)
-            let dots = (hk.matmul(q_in.unsqueeze_dim::<4>(3)).reshape([b, s, n]) + q_b) * (d as f32).powf(-0.5);
+            // Each token's position relative to each slot, mapped to D channels: (B, S, N', D).
+            let code = |s_p: &Tensor<4>, s_s: &Tensor<4>| {
+                let rel = relative(grid.clone(), s_p.clone(), s_s.clone()); // (B, S, N', 2)
+                rel.clone().narrow(3, 0, 1) * rel_x.clone() + rel.narrow(3, 1, 1) * rel_y.clone() + rel_bias.clone()
+            };
+            let (scores, hv) = match fused.as_ref().and_then(|f| f.scores(&s_p, &s_s, &q_in).map(|scores| (f, scores))) {
+                Some((f, scores)) => (scores, Err(f)),
+                None => {
+                    let rel = code(&s_p, &s_s);
+                    let hk = relu(k0.clone() + rel.clone());
+                    (hk.matmul(q_in.unsqueeze_dim::<4>(3)).reshape([b, s, n]), Ok(relu(v0.clone() + rel)))
+                }
+            };
+            let dots = (scores + q_b) * (d as f32).powf(-0.5);
             let assign = softmax(dots, 1);
             let a = assign.clone() + EPSILON;
             let a = a.clone() / a.sum_dim(2); // (B, S, N')
             let a4 = a.clone().unsqueeze_dim::<4>(2); // (B, S, 1, N')
-            let updates = self.f2.forward(a4.clone().matmul(hv).reshape([b, s, d]));
+            let pooled = match hv {
+                Ok(hv) => a4.clone().matmul(hv).reshape([b, s, d]),
+                Err(f) => f.pooled_values(&s_p, &s_s, &a).unwrap_or_else(|| a4.clone().matmul(relu(v0.clone() + code(&s_p, &s_s))).reshape([b, s, d])),
+            };
+            let updates = self.f2.forward(pooled);
             (s_p, s_s) = position_and_spread(a4, grid.clone().expand([b, s, n, 2]));
             if t != self.iters {
                 slots = self.gru.forward(updates, prev);
@@ -293,6 +309,38 @@ pub fn farthest_tokens(tokens: Tensor<3>, count: usize) -> Tensor<2, Int> {
 mod tests {
     use super::*;
     use crate::slots::SlotConfig;
+
+    #[test]
+    fn inference_builds_keys_and_values_as_burns_ops_do() {
+        use rand::{Rng, SeedableRng};
+        let flex = burn::tensor::Device::flex();
+        let autodiff = flex.clone().autodiff();
+        let c = SlotConfig { num_slots: 5, slot_dim: 40, iters: 3, grid: (6, 7), input_dim: 24, context_frames: 0, decoder_hidden: 8, target_dim: 8, background_layer: false, segmentation: Default::default(), pixels: Default::default(), seeded_starts: false };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let values: Vec<f32> = (0..2 * 42 * 24).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let kept: Vec<i64> = (0..2).flat_map(|f| (0..42).filter(move |t| (t + f) % 3 != 0)).collect(); // 28 of 42 per frame
+        for indices in [None, Some(kept)] {
+            let n = indices.as_ref().map_or(42, |k| k.len() / 2);
+            let run = |device: &burn::tensor::Device| {
+                let mut inputs = Tensor::<3>::from_data(burn::tensor::TensorData::new(values.clone(), [2, 42, 24]), device);
+                let indices = indices.clone().map(|k| Tensor::<2, Int>::from_data(burn::tensor::TensorData::new(k, [2, n]), device));
+                if let Some(idx) = &indices {
+                    inputs = inputs.gather(1, idx.clone().unsqueeze_dim::<3>(2).expand([2, n, 24]));
+                }
+                let mut binder = SpatialBinder::load(&mut ParamLoader::random(3, device), &c);
+                binder.mlp.dropout = DropoutConfig::new(0.0).init(); // active on an autodiff device
+                binder.forward(inputs, indices)
+            };
+            let (fused, burn_ops) = (run(&flex), run(&autodiff));
+            assert!(burn_ops.slots.is_tracked() && !fused.slots.is_tracked(), "training's tensors take burn's ops, inference's the fused kernels");
+            for (name, a, b) in [("slots", fused.slots, burn_ops.slots), ("attention", fused.attn, burn_ops.attn), ("assignment", fused.assign, burn_ops.assign)] {
+                let (a, b) = (a.into_data().try_into_vec::<f32>().unwrap(), b.into_data().try_into_vec::<f32>().unwrap());
+                let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let err = a.iter().zip(&b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+                assert!(err <= 1e-5 * scale, "{name}, {n} tokens: max difference {err} against values up to {scale}");
+            }
+        }
+    }
 
     #[test]
     fn farthest_tokens_are_chosen_one_after_another_farthest_from_those_before() {
