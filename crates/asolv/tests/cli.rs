@@ -812,32 +812,36 @@ fn encode_with_a_baseline_loads_its_file_or_says_it_is_random() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("holds BasicBlocks"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
-/// `train-baseline byol` on one rollout's frames, a few steps at 32x32: the file it writes
-/// is the byol baseline's, encoding frames at the size it was trained at.
+/// `train-baseline byol|moco` on one rollout's frames, a few steps at 32x32: the file it
+/// writes is the baseline's, encoding frames at the size it was trained at.
 #[test]
-fn train_baseline_byol_writes_weights_the_byol_baseline_reads() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("byol");
-    let o = asolv(&[
-        "train-baseline", "byol", "--sim-episodes", "1", "--frame-step", "100", "--steps", "2", "--batch-size", "2", "--image-side", "32",
-        "--checkpoint-every", "1", "--out", out.to_str().unwrap(), "--json",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(report["steps"], 2);
-    assert!(report["final_loss"].as_f64().is_some_and(|l| (0.0..=8.0).contains(&l)), "{report}");
-    assert!(out.join("loss.png").is_file() && out.join("train.json").is_file());
-    let inputs = dir.path().join("in");
-    frames(&inputs, 2);
-    let npy = dir.path().join("x.npy");
-    let weights = format!("byol={}", out.join("byol.safetensors").display());
-    let o = asolv(&["encode", inputs.to_str().unwrap(), "--out", npy.to_str().unwrap(), "--baseline", "byol", "--baseline-weights", &weights, "--json"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some("byol"), &serde_json::json!([2, 512])));
-    // Killed runs resume; a finished folder is not overwritten without --resume.
-    let o = asolv(&["train-baseline", "byol", "--sim-episodes", "1", "--frame-step", "100", "--steps", "2", "--batch-size", "2", "--image-side", "32", "--checkpoint-every", "1", "--out", out.to_str().unwrap()]);
-    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--resume"), "{}", String::from_utf8_lossy(&o.stderr));
+fn train_baseline_writes_weights_the_baseline_reads() {
+    for (method, loss_bound) in [("byol", 8.0), ("moco", 2.0 * 5.0 + 1025f64.ln())] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join(method);
+        let train = |extra: &[&str]| {
+            let mut args = vec!["train-baseline", method, "--sim-episodes", "1", "--frame-step", "100", "--steps", "2", "--batch-size", "2", "--image-side", "32", "--checkpoint-every", "1", "--out", out.to_str().unwrap()];
+            args.extend_from_slice(extra);
+            asolv(&args)
+        };
+        let o = train(&["--json"]);
+        assert!(o.status.success(), "{method}: {}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!((report["method"].as_str(), &report["steps"]), (Some(method), &serde_json::json!(2)));
+        assert!(report["final_loss"].as_f64().is_some_and(|l| (0.0..=loss_bound).contains(&l)), "{report}");
+        assert!(out.join("loss.png").is_file() && out.join("train.json").is_file());
+        let inputs = dir.path().join("in");
+        frames(&inputs, 2);
+        let npy = dir.path().join("x.npy");
+        let weights = format!("{method}={}", out.join(format!("{method}.safetensors")).display());
+        let o = asolv(&["encode", inputs.to_str().unwrap(), "--out", npy.to_str().unwrap(), "--baseline", method, "--baseline-weights", &weights, "--json"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let sidecar: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!((sidecar["encoder"].as_str(), &sidecar["shape"]), (Some(method), &serde_json::json!([2, 512])));
+        // Killed runs resume; a finished folder is not overwritten without --resume.
+        let o = train(&[]);
+        assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--resume"), "{}", String::from_utf8_lossy(&o.stderr));
+    }
 }
 
 /// The shared tiny DINOv2 with its configuration as metadata (its 24-wide heads cannot be read

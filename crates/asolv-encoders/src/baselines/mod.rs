@@ -131,18 +131,20 @@ impl ModelConfig {
         }
     }
 
-    /// The architecture a weight file holds; depths and widths are read from the tensors, but a
-    /// ResNet-50 baseline must hold Bottleneck blocks (BYOL may be a ResNet-18 or a ResNet-50).
+    /// The architecture a weight file holds; depths and widths are read from the tensors, but
+    /// the ResNet-50 baseline must hold Bottleneck blocks. BYOL may be a ResNet-18 or a
+    /// ResNet-50, and so may MoCo: the official file is a ResNet-50, `train-baseline moco`'s a
+    /// ResNet-18, which the row's identity (its config) names.
     fn infer(kind: Baseline, dict: &StateDict) -> Result<Self, String> {
         Ok(match kind {
-            Baseline::Resnet50 | Baseline::Moco => {
+            Baseline::Resnet50 => {
                 let c = ResNetConfig::infer(dict)?;
                 if c.block != BlockKind::Bottleneck {
                     return Err(format!("{} is a ResNet-50 but the file holds BasicBlocks (a ResNet-18/34: no layer1.0.conv3.weight)", kind.name()));
                 }
                 ModelConfig::ResNet(c)
             }
-            Baseline::Byol => ModelConfig::ResNet(ResNetConfig::infer(dict)?),
+            Baseline::Moco | Baseline::Byol => ModelConfig::ResNet(ResNetConfig::infer(dict)?),
             Baseline::Clip => ModelConfig::Clip(ClipVisualConfig::infer(dict)?),
             Baseline::Dinov2 => ModelConfig::Dinov2(DinoV2Config::of(dict)?),
         })

@@ -5,6 +5,7 @@
 //! draws one per view), grayscale, and a Gaussian blur.
 //! Output: a normalised (3, S, S) image, row-major, as the networks read it.
 
+use burn::tensor::{Device, Tensor, TensorData};
 use image::imageops::FilterType;
 use image::{RgbImage, imageops};
 use rand::Rng;
@@ -24,15 +25,27 @@ pub struct Augmentations {
     pub jitter: f64,
     pub jitter_strength: [f64; 4],
     pub grayscale: f64,
-    /// Gaussian blur (3x3, sigma 1-2).
+    /// Gaussian blur: probability, the range its sigma is drawn from (pixels of the view), and
+    /// the kernel's half-width (None: 3 sigma, the extent of PIL's Gaussian).
     pub blur: f64,
+    pub blur_sigma: [f64; 2],
+    pub blur_radius: Option<usize>,
 }
 
 impl Augmentations {
     /// byol-pytorch's `DEFAULT_AUG`: jitter (0.8, 0.8, 0.8, 0.2) with p 0.3, grayscale 0.2,
     /// flip 0.5, blur 0.2, a crop of 8-100% of the frame.
     pub fn byol(side: usize) -> Self {
-        Augmentations { side, min_scale: 0.08, flip: 0.5, jitter: 0.3, jitter_strength: [0.8, 0.8, 0.8, 0.2], grayscale: 0.2, blur: 0.2 }
+        Augmentations { side, min_scale: 0.08, flip: 0.5, jitter: 0.3, jitter_strength: [0.8, 0.8, 0.8, 0.2], grayscale: 0.2, blur: 0.2, blur_sigma: [1.0, 2.0], blur_radius: Some(1) }
+    }
+
+    /// MoCo v2's `augmentation` (`--aug-plus` of facebookresearch/moco's `main_moco.py`): a crop
+    /// of 20-100% of the frame, jitter (0.4, 0.4, 0.4, 0.1) with p 0.8, grayscale 0.2, PIL's
+    /// Gaussian blur with sigma 0.1-2 and p 0.5, flip 0.5. MoCo blurs 224-pixel views; the sigma
+    /// range is scaled to `side`, so that a view is blurred as much for its size.
+    pub fn moco_v2(side: usize) -> Self {
+        let scale = side as f64 / 224.0;
+        Augmentations { side, min_scale: 0.2, flip: 0.5, jitter: 0.8, jitter_strength: [0.4, 0.4, 0.4, 0.1], grayscale: 0.2, blur: 0.5, blur_sigma: [0.1 * scale, 2.0 * scale], blur_radius: None }
     }
 
     /// One augmented view of `frame`: (3, S, S) floats normalised by ImageNet's statistics.
@@ -56,8 +69,9 @@ impl Augmentations {
             px.iter_mut().for_each(|p| *p = [gray(*p); 3]);
         }
         if rng.random::<f64>() < self.blur {
-            let sigma = rng.random_range(1.0..=2.0f32);
-            px = blur3(&px, self.side, sigma);
+            let sigma = rng.random_range(self.blur_sigma[0]..=self.blur_sigma[1]) as f32;
+            let radius = self.blur_radius.unwrap_or((3.0 * sigma).ceil().max(1.0) as usize);
+            px = blur(&px, self.side, sigma, radius);
         }
         let n = self.side * self.side;
         let mut out = vec![0.0; 3 * n];
@@ -68,6 +82,16 @@ impl Augmentations {
         }
         out
     }
+}
+
+/// Two views of each of `batch` frames drawn at random: (2B, 3, S, S), the first views then
+/// the second, as the two-view objectives (BYOL, MoCo) take them.
+pub fn paired_views(frames: &[RgbImage], augment: &Augmentations, batch: usize, rng: &mut impl Rng, device: &Device) -> Tensor<4> {
+    let picks: Vec<usize> = (0..batch).map(|_| rng.random_range(0..frames.len())).collect();
+    let views: Vec<[Vec<f32>; 2]> = picks.iter().map(|&i| [augment.view(&frames[i], rng), augment.view(&frames[i], rng)]).collect();
+    let s = augment.side;
+    let data: Vec<f32> = (0..2).flat_map(|v| views.iter().flat_map(move |pair| pair[v].iter().copied())).collect();
+    Tensor::from_data(TensorData::new(data, [2 * batch, 3, s, s]), device)
 }
 
 /// torchvision's `RandomResizedCrop.get_params`: ten tries at an area of
@@ -150,12 +174,13 @@ fn hsv_to_rgb(h: f32, s: f32, v: f32) -> [f32; 3] {
     }
 }
 
-/// A 3x3 Gaussian blur with reflected borders (torchvision's `gaussian_blur` pads by
-/// reflection).
-fn blur3(px: &[[f32; 3]], side: usize, sigma: f32) -> Vec<[f32; 3]> {
-    let k = [(-0.5 / (sigma * sigma)).exp(), 1.0, (-0.5 / (sigma * sigma)).exp()];
+/// A Gaussian blur over (2 radius + 1)^2 pixels with reflected borders (torchvision's
+/// `gaussian_blur` pads by reflection); the radius is at most side - 1.
+fn blur(px: &[[f32; 3]], side: usize, sigma: f32, radius: usize) -> Vec<[f32; 3]> {
+    let r = radius.min(side - 1) as isize;
+    let k: Vec<f32> = (-r..=r).map(|o| (-0.5 * (o * o) as f32 / (sigma * sigma)).exp()).collect();
     let sum: f32 = k.iter().sum();
-    let k = k.map(|x| x / sum);
+    let k: Vec<f32> = k.iter().map(|x| x / sum).collect();
     let reflect = |i: isize| -> usize {
         let n = side as isize;
         (if i < 0 { -i } else if i >= n { 2 * n - 2 - i } else { i }) as usize
@@ -165,7 +190,7 @@ fn blur3(px: &[[f32; 3]], side: usize, sigma: f32) -> Vec<[f32; 3]> {
             .map(|idx| {
                 let (y, x) = ((idx / side) as isize, (idx % side) as isize);
                 let mut acc = [0.0; 3];
-                for (o, w) in (-1..=1).zip(k) {
+                for (o, &w) in (-r..=r).zip(&k) {
                     let j = if horizontal { y as usize * side + reflect(x + o) } else { reflect(y + o) * side + x as usize };
                     (0..3).for_each(|c| acc[c] += w * src[j][c]);
                 }
@@ -207,12 +232,20 @@ mod tests {
     #[test]
     fn a_blur_keeps_a_flat_image_and_spreads_a_point_symmetrically() {
         let flat = vec![[0.5; 3]; 9];
-        assert!(blur3(&flat, 3, 1.5).iter().all(|p| p.iter().all(|&c| (c - 0.5).abs() < 1e-6)));
+        assert!(blur(&flat, 3, 1.5, 1).iter().all(|p| p.iter().all(|&c| (c - 0.5).abs() < 1e-6)));
         let mut point = vec![[0.0; 3]; 25];
         point[12] = [1.0; 3];
-        let b = blur3(&point, 5, 1.0);
+        let b = blur(&point, 5, 1.0, 1);
         assert!((b[7][0] - b[11][0]).abs() < 1e-7 && (b[11][0] - b[13][0]).abs() < 1e-7 && b[12][0] > b[7][0] && b[0][0] == 0.0);
         assert!((b.iter().map(|p| p[0]).sum::<f32>() - 1.0).abs() < 1e-5, "mass is kept away from the border");
+        // A wider kernel: the 3x3 neighbours of the centre by hand, e^(-1/2) and e^(-1) of the
+        // centre's weight for sigma 1, and mass two pixels out.
+        let mut point = vec![[0.0; 3]; 49];
+        point[24] = [1.0; 3];
+        let b = blur(&point, 7, 1.0, 2);
+        assert!((b[23][0] / b[24][0] - (-0.5f32).exp()).abs() < 1e-5 && (b[16][0] / b[24][0] - (-1.0f32).exp()).abs() < 1e-5);
+        assert!(b[22][0] > 0.0 && b[21][0] == 0.0, "radius 2 reaches two pixels, not three");
+        assert!((b.iter().map(|p| p[0]).sum::<f32>() - 1.0).abs() < 1e-5);
     }
 
     #[test]

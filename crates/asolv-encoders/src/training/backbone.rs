@@ -516,7 +516,7 @@ fn train(frames: &CueFrames, config: &BackboneTrainConfig, frozen: Option<&State
     std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
     let data = frames.fingerprint();
     let same_run = |found: &BackboneProgress| if found.config == *config && found.data == data { Ok(()) } else { Err(found.data.clone()) };
-    let (mut built, mut optim, mut progress): (CueBuilt, ModuleOptimizer, BackboneProgress) = match resume_point(&ckpt, resume, same_run, |p: &BackboneProgress| p.steps_done)? {
+    let (mut built, mut optim, mut progress): (CueBuilt, ModuleOptimizer, BackboneProgress) = match resume_point(&ckpt, resume, same_run, |p: &BackboneProgress| p.steps_done, adam())? {
         Resume::At(found, all, optim) => (CueBuilt::new(config, Some(&all), &ad)?, optim, found),
         Resume::Started(found) => (CueBuilt::from_parts(config, frozen, None, &ad)?, adam(), found),
         Resume::Fresh => {

@@ -15,22 +15,19 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
-use asolv_formats::{StateDict, safetensors_io};
+use asolv_formats::StateDict;
 use burn::module::{Module, Param};
 use burn::nn::Linear;
-use burn::optim::{GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
 use image::RgbImage;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::adam::adam;
-use super::augment::Augmentations;
-use super::checkpoint::{Resume, checkpoint_err, resume_point, save_checkpoint};
-use super::resnet_train::{ResNetParts, RunningStats, TrainResNet, resnet_state_dict};
+use super::augment::{Augmentations, paired_views};
+use super::two_view::{RunProgress, RunStep, start, step_rng};
+use super::resnet_train::{ResNetParts, RunningStats, TrainResNet, follow, resnet_state_dict};
 use crate::EncoderError;
 use crate::baselines::resnet::ResNetConfig;
 use crate::weights::{Init, ParamLoader, ParamRecord};
@@ -230,71 +227,31 @@ impl ByolBuilt {
     /// The target moves towards the online network: `target = tau target + (1 - tau) online`.
     fn update_target(&mut self, tau: f64) {
         let online = self.target_part();
-        let tau = tau as f32;
-        for (name, t) in self.target.tensors.iter_mut() {
-            // Running estimates are copied, not averaged: the target normalises by its batches.
-            let Some(o) = online.tensors.get(name) else { continue };
-            if name.ends_with(".running_mean") || name.ends_with(".running_var") {
-                continue;
-            }
-            if let (asolv_formats::HostData::F32(t), asolv_formats::HostData::F32(o)) = (&mut t.data, &o.data) {
-                t.iter_mut().zip(o).for_each(|(t, o)| *t = tau * *t + (1.0 - tau) * o);
-            }
-        }
+        follow(&mut self.target, &online, tau);
     }
 }
 
 /// `DIR/checkpoint/progress.json` of a BYOL run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ByolProgress {
-    pub config: ByolConfig,
-    pub data: String,
-    pub steps_done: usize,
-    pub losses: Vec<f32>,
-    pub seconds: f64,
-}
-
-pub struct ByolStep {
-    pub step: usize,
-    pub steps: usize,
-    pub loss: f32,
-}
-
-fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xb701_0b5e);
-    rng.set_stream(step as u64 + 1);
-    rng
-}
+pub type ByolProgress = RunProgress<ByolConfig>;
 
 /// Step `step`'s two views of B frames, drawn from (seed, step) alone: (2B, 3, S, S), the
 /// first views then the second.
 pub fn step_views(frames: &[RgbImage], config: &ByolConfig, step: usize, device: &Device) -> Tensor<4> {
-    let mut rng = step_rng(config.seed, step);
-    let picks: Vec<usize> = (0..config.batch_size).map(|_| rng.random_range(0..frames.len())).collect();
-    let views: Vec<[Vec<f32>; 2]> = picks.iter().map(|&i| [config.augment.view(&frames[i], &mut rng), config.augment.view(&frames[i], &mut rng)]).collect();
-    let s = config.augment.side;
-    let data: Vec<f32> = (0..2).flat_map(|v| views.iter().flat_map(move |pair| pair[v].iter().copied())).collect();
-    Tensor::from_data(TensorData::new(data, [2 * config.batch_size, 3, s, s]), device)
+    paired_views(frames, &config.augment, config.batch_size, &mut step_rng(config.seed, 0xb701_0b5e, step), device)
 }
 
 /// Trains BYOL on `frames` (fingerprinted `data`) into `dir`: `DIR/byol.safetensors`
 /// ([`BYOL_FILE`]) with `metadata` and the run's settings, checkpoints in `DIR/checkpoint`.
 /// With `resume`, a run already in `dir` with the same settings and data continues from its
 /// last checkpoint; without it, such a run is an error rather than overwritten.
-pub fn train_byol(frames: &[RgbImage], data: &str, config: &ByolConfig, dir: &Path, resume: bool, metadata: &HashMap<String, String>, device: &Device, mut on_step: impl FnMut(&ByolStep)) -> Result<ByolProgress, EncoderError> {
+pub fn train_byol(frames: &[RgbImage], data: &str, config: &ByolConfig, dir: &Path, resume: bool, metadata: &HashMap<String, String>, device: &Device, mut on_step: impl FnMut(&RunStep)) -> Result<ByolProgress, EncoderError> {
     config.validate()?;
     if frames.is_empty() {
         return Err(EncoderError::Config("no frames to train on".into()));
     }
     let ad = device.clone().autodiff();
-    let ckpt = dir.join("checkpoint");
-    std::fs::create_dir_all(&ckpt).map_err(|e| checkpoint_err(&ckpt, e))?;
-    let same_run = |found: &ByolProgress| if found.config == *config && found.data == data { Ok(()) } else { Err(found.data.clone()) };
-    let (mut built, mut optim, mut progress): (ByolBuilt, ModuleOptimizer, ByolProgress) = match resume_point(&ckpt, resume, same_run, |p: &ByolProgress| p.steps_done)? {
-        Resume::At(found, all, optim) => (ByolBuilt::new(config, Some(&all), &ad)?, optim, found),
-        Resume::Started(_) | Resume::Fresh => (ByolBuilt::new(config, None, &ad)?, adam(), ByolProgress { config: config.clone(), data: data.to_string(), steps_done: 0, losses: vec![], seconds: 0.0 }),
-    };
-    let (started, seconds_before) = (Instant::now(), progress.seconds);
+    let (run, init, mut optim, mut progress) = start(dir, BYOL_FILE, "byol_config", metadata, config, data, (config.checkpoint_every, config.steps), resume, adam)?;
+    let mut built = ByolBuilt::new(config, init.as_ref(), &ad)?;
     for step in progress.steps_done..config.steps {
         let views = step_views(frames, config, step, &ad);
         let z_target = built.target_projections(config, views.clone(), &ad)?;
@@ -302,24 +259,11 @@ pub fn train_byol(frames: &[RgbImage], data: &str, config: &ByolConfig, dir: &Pa
         let p = built.online.predictor.forward(built.online.projector.forward(y));
         let loss = byol_loss(p, z_target);
         let value: f32 = loss.clone().into_scalar();
-        if !value.is_finite() {
-            return Err(EncoderError::Diverged { step, loss: value });
-        }
         let grads = GradientsParams::from_grads(loss.backward(), &built.online);
         built.online = optim.step(config.lr, built.online, grads);
         built.running.update(&stats);
         built.update_target(config.target_decay);
-        progress.steps_done = step + 1;
-        progress.losses.push(value);
-        progress.seconds = seconds_before + started.elapsed().as_secs_f64();
-        if progress.steps_done % config.checkpoint_every == 0 || progress.steps_done == config.steps {
-            save_checkpoint(&ckpt, progress.steps_done, &built.combined(), &optim, &progress)?;
-            let mut meta = metadata.clone();
-            meta.insert("byol_config".into(), serde_json::to_string(config).expect("serialisable"));
-            meta.insert("steps".into(), progress.steps_done.to_string());
-            safetensors_io::write(&dir.join(BYOL_FILE), &built.encoder_dict(), meta)?;
-        }
-        on_step(&ByolStep { step: step + 1, steps: config.steps, loss: value });
+        on_step(&run.end_step(&mut progress, step, value, &optim, || built.combined(), || built.encoder_dict())?);
     }
     Ok(progress)
 }
@@ -327,8 +271,9 @@ pub fn train_byol(frames: &[RgbImage], data: &str, config: &ByolConfig, dir: &Pa
 #[cfg(test)]
 mod tests {
     use super::*;
+    use asolv_formats::safetensors_io;
+    use burn::tensor::TensorData;
     use crate::baselines::resnet::BlockKind;
-    use crate::encoder::read_floats;
     use crate::{Baseline, BaselineEncoder, Encoder, EncoderError};
 
     fn t2(values: Vec<f32>, shape: [usize; 2]) -> Tensor<2> {
@@ -349,21 +294,12 @@ mod tests {
 
     #[test]
     fn the_loss_gradient_matches_finite_differences() {
-        let device = Device::flex().autodiff();
-        let values = vec![0.3f32, -1.2, 0.8, 0.5, 1.1, 0.2, -0.4, 0.9, 0.7, -0.3, 0.1, 1.4];
-        let z = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.2, -0.5, 0.3, 0.9, 0.4, -0.8, 0.6, 0.2, 1.0, -0.1, 0.5], [4, 3]), &device);
-        let p = Tensor::<2>::from_data(TensorData::new(values.clone(), [4, 3]), &device).require_grad();
-        let grads = byol_loss(p.clone(), z.clone()).backward();
-        let g = read_floats(p.grad(&grads).unwrap()).unwrap();
-        let f = |v: Vec<f32>| byol_loss(Tensor::from_data(TensorData::new(v, [4, 3]), &device), z.clone()).into_scalar::<f32>() as f64;
-        for i in 0..values.len() {
-            let h = 1e-3;
-            let (mut up, mut down) = (values.clone(), values.clone());
-            up[i] += h;
-            down[i] -= h;
-            let fd = (f(up) - f(down)) / (2.0 * h as f64);
-            assert!((fd - g[i] as f64).abs() < 2e-3, "{i}: {fd} vs {}", g[i]);
-        }
+        let values = [0.3f32, -1.2, 0.8, 0.5, 1.1, 0.2, -0.4, 0.9, 0.7, -0.3, 0.1, 1.4];
+        let z = vec![1.0f32, 0.2, -0.5, 0.3, 0.9, 0.4, -0.8, 0.6, 0.2, 1.0, -0.1, 0.5];
+        crate::training::two_view::assert_gradient_matches(&values, [4, 3], 2e-3, |p| {
+            let z = Tensor::<2>::from_data(TensorData::new(z.clone(), [4, 3]), &p.device());
+            byol_loss(p, z)
+        });
     }
 
     #[test]

@@ -67,8 +67,9 @@ pub(crate) enum Resume<P> {
 
 /// [`Resume`] of the run in `ckpt`. A run already there is an error without `resume`, and
 /// with it unless `same_run` says it has this run's settings and data (`Err(its data)` if not);
-/// `steps_done` reads how far it got.
-pub(crate) fn resume_point<P: DeserializeOwned>(ckpt: &Path, resume: bool, same_run: impl FnOnce(&P) -> Result<(), String>, steps_done: impl FnOnce(&P) -> usize) -> Result<Resume<P>, EncoderError> {
+/// `steps_done` reads how far it got, and the checkpoint's optimizer state is loaded into
+/// `optimizer` (the run's kind, fresh).
+pub(crate) fn resume_point<P: DeserializeOwned>(ckpt: &Path, resume: bool, same_run: impl FnOnce(&P) -> Result<(), String>, steps_done: impl FnOnce(&P) -> usize, optimizer: ModuleOptimizer) -> Result<Resume<P>, EncoderError> {
     let Some(found) = read_progress::<P>(ckpt)? else { return Ok(Resume::Fresh) };
     if !resume {
         return Err(checkpoint_err(ckpt, "already holds a run; pass --resume to continue it, or use another folder"));
@@ -81,6 +82,6 @@ pub(crate) fn resume_point<P: DeserializeOwned>(ckpt: &Path, resume: bool, same_
         return Ok(Resume::Started(found));
     }
     let (all, opt) = load_checkpoint(ckpt, steps)?;
-    let optim = crate::training::adam::adam().load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
+    let optim = optimizer.load(&opt).map_err(|e| checkpoint_err(&opt, format!("{e:?}")))?;
     Ok(Resume::At(found, all, optim))
 }

@@ -25,10 +25,12 @@ pub mod adam;
 pub mod augment;
 pub mod backbone;
 pub mod byol;
+pub mod moco;
 pub mod resnet_train;
 mod checkpoint;
 pub mod schedule;
 pub mod selection;
+pub mod two_view;
 pub mod videos;
 
 use std::collections::HashMap;

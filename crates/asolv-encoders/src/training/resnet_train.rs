@@ -6,7 +6,10 @@
 //!
 //! Batch norm follows `torch.nn.BatchNorm2d` in training mode: each batch is normalised by its
 //! own mean and biased variance over (B, H, W), and the running estimates move by momentum 0.1
-//! towards the batch mean and the unbiased variance.
+//! towards the batch mean and the unbiased variance. Split into G groups of B/G samples (the
+//! MoCo demo's `SplitBatchNorm`, which stands in on one device for one batch norm per GPU),
+//! each group is normalised by its own statistics and the running estimates move towards
+//! their mean over the groups.
 
 use asolv_formats::{HostTensor, StateDict};
 use burn::module::{Module, Param};
@@ -66,20 +69,22 @@ impl ConvBn {
         ConvBn { weight, gamma, beta, stride, padding: k / 2 }
     }
 
-    /// (B, C_in, H, W) -> (B, C_out, H', W'), normalised by the batch's statistics (pushed to
-    /// `stats`), then ReLU if `relu`.
-    fn forward(&self, x: Tensor<4>, relu: bool, stats: &mut Vec<BatchStats>) -> Tensor<4> {
+    /// (B, C_in, H, W) -> (B, C_out, H', W'), each of `groups` consecutive groups of samples
+    /// normalised by its own statistics (their mean over the groups pushed to `stats`), then
+    /// ReLU if `relu`.
+    fn forward(&self, x: Tensor<4>, relu: bool, stats: &mut Vec<BatchStats>, groups: usize) -> Tensor<4> {
         let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
         let y = conv2d(x, self.weight.val(), None, options);
         let [b, c, h, w] = y.dims();
-        let mean = y.clone().mean_dim(0).mean_dim(2).mean_dim(3); // (1, C, 1, 1)
+        let y = y.reshape([groups, b / groups, c, h, w]);
+        let mean = y.clone().mean_dim(1).mean_dim(3).mean_dim(4); // (G, 1, C, 1, 1)
         let centred = y - mean.clone();
-        let var = centred.clone().powi_scalar(2).mean_dim(0).mean_dim(2).mean_dim(3); // biased
-        let n = (b * h * w) as f32;
-        let read = |t: Tensor<4>| t.detach().reshape([c]).try_into_vec_as::<f32>().expect("f32 statistics");
-        stats.push(BatchStats { mean: read(mean), var: read(var.clone()).into_iter().map(|v| v * n / (n - 1.0).max(1.0)).collect(), count: b * h * w });
-        let scale = self.gamma.val().reshape([1, c, 1, 1]) / (var + BN_EPS).sqrt();
-        let out = centred * scale + self.beta.val().reshape([1, c, 1, 1]);
+        let var = centred.clone().powi_scalar(2).mean_dim(1).mean_dim(3).mean_dim(4); // biased
+        let n = (b / groups * h * w) as f32;
+        let read = |t: Tensor<5>| t.detach().mean_dim(0).reshape([c]).try_into_vec_as::<f32>().expect("f32 statistics");
+        stats.push(BatchStats { mean: read(mean), var: read(var.clone() * (n / (n - 1.0).max(1.0))), count: b / groups * h * w });
+        let scale = self.gamma.val().reshape([1, 1, c, 1, 1]) / (var + BN_EPS).sqrt();
+        let out = (centred * scale + self.beta.val().reshape([1, 1, c, 1, 1])).reshape([b, c, h, w]);
         if relu { out.clamp_min(0.0) } else { out }
     }
 }
@@ -108,15 +113,15 @@ impl Block {
         Block { convs, downsample }
     }
 
-    fn forward(&self, x: Tensor<4>, stats: &mut Vec<BatchStats>) -> Tensor<4> {
+    fn forward(&self, x: Tensor<4>, stats: &mut Vec<BatchStats>, groups: usize) -> Tensor<4> {
         let last = self.convs.len() - 1;
         let mut h = x.clone();
         for (i, conv) in self.convs.iter().enumerate() {
-            h = conv.forward(h, i < last, stats);
+            h = conv.forward(h, i < last, stats, groups);
         }
         // torchvision's order: the main path's norms, then the downsample's.
         let identity = match &self.downsample {
-            Some(d) => d.forward(x, false, stats),
+            Some(d) => d.forward(x, false, stats, groups),
             None => x,
         };
         (h + identity).clamp_min(0.0)
@@ -158,11 +163,17 @@ impl TrainResNet {
     /// Normalised images (B, 3, H, W) -> pooled features (B, dim), batch norms in training
     /// mode, and each batch norm's statistics in forward order (for [`RunningStats::update`]).
     pub fn forward(&self, images: Tensor<4>) -> (Tensor<2>, Vec<BatchStats>) {
+        self.forward_split(images, 1)
+    }
+
+    /// [`Self::forward`] with every batch norm split into `groups` groups of consecutive
+    /// samples (B a multiple of `groups`).
+    pub fn forward_split(&self, images: Tensor<4>, groups: usize) -> (Tensor<2>, Vec<BatchStats>) {
         let mut stats = Vec::new();
-        let x = self.stem.forward(images, true, &mut stats);
+        let x = self.stem.forward(images, true, &mut stats, groups);
         let mut x = max_pool2d(x, MaxPoolOptions::new([3, 3]).with_stride([2, 2]).with_padding([1, 1]));
         for block in &self.blocks {
-            x = block.forward(x, &mut stats);
+            x = block.forward(x, &mut stats, groups);
         }
         let [b, c, _, _] = x.dims();
         (x.mean_dim(3).mean_dim(2).reshape([b, c]), stats)
@@ -197,6 +208,22 @@ pub fn resnet_state_dict<M: Module>(model: &M, records: &[ParamRecord], running:
         dict.insert(format!("{}.running_var", r.name), HostTensor::f32(vec![r.var.len()], r.var.clone()));
     }
     dict
+}
+
+/// `target = tau target + (1 - tau) online` for every parameter both dicts hold: a momentum
+/// (target, key) network following the one that learns. Batch norms' running estimates are
+/// left as they are: each network's come from its own batches.
+pub(crate) fn follow(target: &mut StateDict, online: &StateDict, tau: f64) {
+    let tau = tau as f32;
+    for (name, t) in target.tensors.iter_mut() {
+        let Some(o) = online.tensors.get(name) else { continue };
+        if name.ends_with(".running_mean") || name.ends_with(".running_var") {
+            continue;
+        }
+        if let (asolv_formats::HostData::F32(t), asolv_formats::HostData::F32(o)) = (&mut t.data, &o.data) {
+            t.iter_mut().zip(o).for_each(|(t, o)| *t = tau * *t + (1.0 - tau) * o);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -236,6 +263,27 @@ mod tests {
         running.update(&stats);
         assert!((running.0[0].mean[1] as f64 - 0.1 * mean).abs() < 1e-6);
         assert!((running.0[0].var[1] as f64 - (0.9 + 0.1 * unbiased)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn a_split_batch_norm_normalises_each_group_as_a_batch_of_its_own() {
+        let device = Device::flex();
+        let parts = TrainResNet::load(&mut ParamLoader::random(4, &device), &tiny(BlockKind::Basic));
+        let batch = images(4, 32, &device);
+        let (split, stats) = parts.model.forward_split(batch.clone(), 2);
+        let (first, first_stats) = parts.model.forward(batch.clone().narrow(0, 0, 2));
+        let (second, second_stats) = parts.model.forward(batch.narrow(0, 2, 2));
+        let (split, whole) = (read_floats(split).unwrap(), read_floats(Tensor::cat(vec![first, second], 0)).unwrap());
+        let worst = split.iter().zip(&whole).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{worst}");
+        // The statistics for the running estimates: the groups' means and unbiased variances, averaged.
+        for ((s, a), b) in stats.iter().zip(&first_stats).zip(&second_stats) {
+            assert_eq!(s.count, a.count);
+            for ch in 0..s.mean.len() {
+                assert!((s.mean[ch] - (a.mean[ch] + b.mean[ch]) / 2.0).abs() < 1e-5);
+                assert!((s.var[ch] - (a.var[ch] + b.var[ch]) / 2.0).abs() < 1e-4 * s.var[ch].max(1.0));
+            }
+        }
     }
 
     #[test]

@@ -1,9 +1,9 @@
-//! `asolv train-baseline byol`: a self-supervised baseline trained on the same simulator
+//! `asolv train-baseline byol|moco`: a self-supervised baseline trained on the same simulator
 //! videos as the embedded default's slot model (scripted-expert rollouts from seeds
 //! 2,000,000.., never the collection's or the evaluation's), as TOTO trained its BYOL ResNet-18
-//! on its own pouring data (issue 23). It writes `OUT/byol.safetensors`, which
-//! `--baseline-weights byol=OUT/byol.safetensors` reads in `encode`, `train-bc` and
-//! `bench-table`. (MoCo v2 is not implemented yet.)
+//! on its own pouring data (issue 23). It writes `OUT/byol.safetensors` or
+//! `OUT/moco.safetensors`, which `--baseline-weights byol=FILE` or `moco=FILE` reads in
+//! `encode`, `train-bc` and `bench-table`.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -13,7 +13,8 @@ use anyhow::{Context, Result, bail};
 use asolv_encoders::baselines::INPUT_SIZE_KEY;
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::training::augment::Augmentations;
-use asolv_encoders::training::byol::{BYOL_FILE, ByolConfig, ByolStep, train_byol};
+use asolv_encoders::training::byol::{BYOL_FILE, ByolConfig, train_byol};
+use asolv_encoders::training::moco::{MOCO_FILE, MocoConfig, train_moco};
 use asolv_eval::plot::line_plot;
 use asolv_sim::{PourEnv, Renderer, Scene};
 use clap::{Args, ValueEnum};
@@ -27,6 +28,18 @@ use super::train_slots::{expert_rollouts, smoothed, write_report};
 pub enum BaselineMethod {
     /// BYOL on a ResNet-18 (512-d), the `byol` baseline's architecture.
     Byol,
+    /// MoCo v2 on a ResNet-18 (512-d; the paper's MoCo is a ResNet-50, 2048-d, which does not
+    /// train in the budget on 2 cores): `--baseline-weights moco=OUT/moco.safetensors`.
+    Moco,
+}
+
+impl BaselineMethod {
+    fn name(self) -> &'static str {
+        match self {
+            BaselineMethod::Byol => "byol",
+            BaselineMethod::Moco => "moco",
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -72,19 +85,17 @@ pub struct TrainBaselineArgs {
 /// is resized down to the view's side.
 const KEPT_SIZE: (u32, u32) = (160, 120);
 
+/// What a run gives back, whichever the method.
+struct Trained {
+    steps_done: usize,
+    losses: Vec<f32>,
+    seconds: f64,
+    data: String,
+    config: serde_json::Value,
+}
+
 pub fn run(args: &TrainBaselineArgs) -> Result<()> {
     let started = Instant::now();
-    let BaselineMethod::Byol = args.method;
-    let defaults = ByolConfig::resnet18_sim();
-    let config = ByolConfig {
-        augment: Augmentations { side: args.image_side.unwrap_or(defaults.augment.side), ..defaults.augment },
-        steps: args.steps.unwrap_or(defaults.steps),
-        batch_size: args.batch_size.unwrap_or(defaults.batch_size),
-        lr: args.lr.unwrap_or(defaults.lr),
-        seed: args.seed,
-        checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
-        ..defaults
-    };
     if args.frame_step == 0 || args.sim_episodes == 0 {
         bail!("--frame-step and --sim-episodes must be at least 1");
     }
@@ -99,38 +110,81 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
     })?;
     let data = format!("{} frames of {} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", frames.len(), args.sim_episodes, args.scene, args.first_seed, args.max_noise, args.frame_step);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let side = config.augment.side;
-    let supervision = format!("BYOL (self-supervised, no labels) on {data}");
-    let metadata = HashMap::from([(INPUT_SIZE_KEY.to_string(), format!("[{side},{side}]")), ("supervision".to_string(), supervision)]);
-    let bar = ProgressBar::new(config.steps as u64).with_style(ProgressStyle::with_template("train-baseline byol [{bar:30}] {pos}/{len} steps, {msg}, {elapsed}, eta {eta}").expect("valid template"));
-    let progress = train_byol(&frames, &data, &config, &args.out, args.resume, &metadata, &Device::flex(), |s: &ByolStep| {
-        bar.set_position(s.step as u64);
-        bar.set_message(format!("loss {:.4}", s.loss));
-    })?;
+    let method = args.method.name();
+    let (label, file, loss_title) = match args.method {
+        BaselineMethod::Byol => ("BYOL", BYOL_FILE, "BYOL loss (2 - 2 cos, both views)"),
+        BaselineMethod::Moco => ("MoCo v2", MOCO_FILE, "MoCo v2 loss (InfoNCE against the queue)"),
+    };
+    let steps = |default: usize| args.steps.unwrap_or(default);
+    let total = match args.method {
+        BaselineMethod::Byol => steps(ByolConfig::resnet18_sim().steps),
+        BaselineMethod::Moco => steps(MocoConfig::resnet18_sim().steps),
+    };
+    let bar = ProgressBar::new(total as u64).with_style(ProgressStyle::with_template(&format!("train-baseline {method} [{{bar:30}}] {{pos}}/{{len}} steps, {{msg}}, {{elapsed}}, eta {{eta}}")).expect("valid template"));
+    let on_step = |step: usize, loss: f32| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+    };
+    let metadata = |side: usize| HashMap::from([(INPUT_SIZE_KEY.to_string(), format!("[{side},{side}]")), ("supervision".to_string(), format!("{label} (self-supervised, no labels) on {data}"))]);
+    let device = Device::flex();
+    let trained = match args.method {
+        BaselineMethod::Byol => {
+            let defaults = ByolConfig::resnet18_sim();
+            let config = ByolConfig {
+                augment: Augmentations { side: args.image_side.unwrap_or(defaults.augment.side), ..defaults.augment },
+                steps: total,
+                batch_size: args.batch_size.unwrap_or(defaults.batch_size),
+                lr: args.lr.unwrap_or(defaults.lr),
+                seed: args.seed,
+                checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
+                ..defaults
+            };
+            let p = train_byol(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| on_step(s.step, s.loss))?;
+            Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
+        }
+        BaselineMethod::Moco => {
+            let defaults = MocoConfig::resnet18_sim();
+            let batch_size = args.batch_size.unwrap_or(defaults.batch_size);
+            let config = MocoConfig {
+                augment: Augmentations::moco_v2(args.image_side.unwrap_or(defaults.augment.side)),
+                steps: total,
+                batch_size,
+                // MoCo's rule: 0.03 per 256 samples; the queue and the norm groups follow a smaller batch.
+                lr: args.lr.unwrap_or(0.03 * batch_size as f64 / 256.0),
+                queue: defaults.queue.div_ceil(batch_size) * batch_size,
+                bn_groups: if batch_size % defaults.bn_groups == 0 && batch_size / defaults.bn_groups >= 2 { defaults.bn_groups } else { 1 },
+                seed: args.seed,
+                checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
+                ..defaults
+            };
+            let p = train_moco(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| on_step(s.step, s.loss))?;
+            Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
+        }
+    };
     bar.finish_and_clear();
-    let window = (progress.losses.len() / 100).max(1);
-    line_plot("BYOL loss (2 - 2 cos, both views)", &smoothed(&progress.losses, window), &format!("x{window} steps")).save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
-    let weights = args.out.join(BYOL_FILE);
+    let window = (trained.losses.len() / 100).max(1);
+    line_plot(loss_title, &smoothed(&trained.losses, window), &format!("x{window} steps")).save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
+    let weights = args.out.join(file);
     let report = serde_json::json!({
-        "method": "byol",
+        "method": method,
         "weights": weights,
-        "use_with": format!("--baseline-weights byol={}", weights.display()),
-        "steps": progress.steps_done,
+        "use_with": format!("--baseline-weights {method}={}", weights.display()),
+        "steps": trained.steps_done,
         "frames": frames.len(),
-        "data": progress.data,
-        "first_loss": progress.losses.first(),
-        "final_loss": progress.losses.last(),
-        "train_seconds": progress.seconds,
+        "data": trained.data,
+        "first_loss": trained.losses.first(),
+        "final_loss": trained.losses.last(),
+        "train_seconds": trained.seconds,
         "wall_seconds": started.elapsed().as_secs_f64(),
-        "config": progress.config,
+        "config": trained.config,
     });
     let summary = format!(
-        "trained BYOL {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {} (--baseline-weights byol={})",
-        progress.steps_done,
+        "trained {label} {} steps on {} frames in {:.0} s: loss {:.4} -> {:.4}; weights in {} (--baseline-weights {method}={})",
+        trained.steps_done,
         frames.len(),
-        progress.seconds,
-        progress.losses.first().copied().unwrap_or(f32::NAN),
-        progress.losses.last().copied().unwrap_or(f32::NAN),
+        trained.seconds,
+        trained.losses.first().copied().unwrap_or(f32::NAN),
+        trained.losses.last().copied().unwrap_or(f32::NAN),
         weights.display(),
         weights.display()
     );
