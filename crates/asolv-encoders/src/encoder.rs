@@ -33,8 +33,10 @@ pub trait Encoder {
     fn identity(&self) -> serde_json::Value;
     /// Encodes a batch of RGB frames: B * dim floats, row-major.
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError>;
-    /// The representation plus, for slot encoders, each frame with its slot masks overlaid.
-    fn encode_with_overlays(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<Vec<RgbImage>>), EncoderError> {
+    /// The representation plus, for slot encoders, the first frame with its slot masks
+    /// overlaid (a rollout GIF follows one rollout of a batch; reading every frame's pixels
+    /// into slots was 7% of an evaluation's time).
+    fn encode_with_first_overlay(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<RgbImage>), EncoderError> {
         Ok((self.encode(frames)?, None))
     }
 }
@@ -264,6 +266,11 @@ impl AsolvEncoder {
     /// tokens, which favours small slots.
     /// Each frame's pixels then go to slots as [`Segmented::labels`] says.
     pub fn segment(&self, frames: &[RgbImage]) -> Result<Segmented, EncoderError> {
+        self.segment_first(frames, frames.len())
+    }
+
+    /// [`Self::segment`] with [`Segmented::labels`] for the first `labelled` frames only.
+    fn segment_first(&self, frames: &[RgbImage], labelled: usize) -> Result<Segmented, EncoderError> {
         let features = self.features_of(self.preprocess(frames)?)?;
         let moving = match (self.config.slots.pixels, &self.pixel_cues) {
             (PixelReadout::MovingColour, Ok(head)) => head.moving_pixels(features.clone(), self.config.slots.grid).map(read_floats).transpose()?,
@@ -276,6 +283,7 @@ impl AsolvEncoder {
         let input = self.config.input_size();
         let labels = frames
             .iter()
+            .take(labelled)
             .enumerate()
             .map(|(i, frame)| {
                 let size = (frame.height() as usize, frame.width() as usize);
@@ -372,10 +380,10 @@ impl Encoder for AsolvEncoder {
         read_floats(out.representation)
     }
 
-    fn encode_with_overlays(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<Vec<RgbImage>>), EncoderError> {
-        let segmented = self.segment(frames)?;
-        let overlays = frames.iter().zip(&segmented.labels).map(|(f, labels)| crate::masks::overlay(f, labels, self.config.head.k)).collect();
-        Ok((read_floats(segmented.output.representation)?, Some(overlays)))
+    fn encode_with_first_overlay(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<RgbImage>), EncoderError> {
+        let segmented = self.segment_first(frames, 1)?;
+        let overlay = frames.first().zip(segmented.labels.first()).map(|(f, labels)| crate::masks::overlay(f, labels, self.config.head.k));
+        Ok((read_floats(segmented.output.representation)?, overlay))
     }
 }
 

@@ -53,8 +53,8 @@ impl Representation<'_> {
             Representation::Encoded(encoder) => {
                 let renderer = renderer.ok_or_else(|| EvalError::Invalid("an image encoder needs a renderer".into()))?;
                 let frames: Vec<RgbImage> = envs.iter_mut().map(|e| render(renderer, e)).collect::<Result<_, _>>()?;
-                let (rows, overlays) = if overlay_first { encoder.encode_with_overlays(&frames)? } else { (encoder.encode(&frames)?, None) };
-                let first = if overlay_first { Some(overlays.and_then(|o| o.into_iter().next()).unwrap_or_else(|| frames[0].clone())) } else { None };
+                let (rows, overlay) = if overlay_first { encoder.encode_with_first_overlay(&frames)? } else { (encoder.encode(&frames)?, None) };
+                let first = overlay_first.then(|| overlay.unwrap_or_else(|| frames[0].clone()));
                 let d = encoder.dim();
                 return Ok(Observed { rows: join(envs, rows.chunks_exact(d).map(<[f32]>::to_vec).collect()), first_frame: first });
             }
