@@ -360,6 +360,23 @@ mod tests {
     }
 
     #[test]
+    fn the_queue_starts_as_random_unit_keys_and_each_batch_replaces_the_oldest() {
+        let config = tiny(); // a queue of 8 keys of 8, batches of 4
+        let mut built = MocoBuilt::new(&config, None, &Device::flex()).unwrap();
+        assert!(built.queue.chunks(8).all(|r| (r.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-5));
+        let start = built.queue.clone();
+        let batch = |v: f32| vec![v; 4 * 8];
+        built.enqueue(&config, 0, &batch(1.0));
+        assert_eq!((&built.queue[..32], &built.queue[32..]), (&batch(1.0)[..], &start[32..]), "step 0 fills keys 0-3");
+        built.enqueue(&config, 1, &batch(2.0));
+        built.enqueue(&config, 2, &batch(3.0));
+        assert_eq!((&built.queue[..32], &built.queue[32..]), (&batch(3.0)[..], &batch(2.0)[..]), "step 2 wraps round to the oldest");
+        // And the queue comes back from a checkpoint's dict.
+        let again = MocoBuilt::new(&config, Some(&built.combined(&config)), &Device::flex()).unwrap();
+        assert_eq!(again.queue, built.queue);
+    }
+
+    #[test]
     fn keys_are_shuffled_for_the_split_norms_and_put_back_in_order() {
         let device = Device::flex();
         let config = tiny();
