@@ -16,13 +16,13 @@ use asolv_encoders::training::augment::Augmentations;
 use asolv_encoders::training::byol::{BYOL_FILE, ByolConfig, train_byol};
 use asolv_encoders::training::moco::{MOCO_FILE, MocoConfig, train_moco};
 use asolv_eval::plot::line_plot;
-use asolv_sim::{PourEnv, Renderer, Scene};
+use asolv_sim::Renderer;
 use clap::{Args, ValueEnum};
 use image::RgbImage;
 use image::imageops::FilterType;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use super::train_slots::{expert_rollouts, smoothed, write_report};
+use super::train_slots::{ExpertVideoArgs, smoothed, write_report};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum BaselineMethod {
@@ -50,14 +50,8 @@ pub struct TrainBaselineArgs {
     /// model was trained on.
     #[arg(long, default_value_t = 40)]
     pub sim_episodes: usize,
-    #[arg(long, default_value_t = 2_000_000)]
-    pub first_seed: u64,
-    #[arg(long, default_value_t = 3.0)]
-    pub max_noise: f64,
-    #[arg(long, default_value_t = 10)]
-    pub frame_step: usize,
-    #[arg(long, default_value = "asolv")]
-    pub scene: String,
+    #[command(flatten)]
+    pub expert: ExpertVideoArgs,
     /// Side of the square augmented views, and the input the baseline then encodes frames at
     /// (default 112: a quarter of 224x224's cost).
     #[arg(long)]
@@ -96,19 +90,19 @@ struct Trained {
 
 pub fn run(args: &TrainBaselineArgs) -> Result<()> {
     let started = Instant::now();
-    if args.frame_step == 0 || args.sim_episodes == 0 {
+    if args.expert.frame_step == 0 || args.sim_episodes == 0 {
         bail!("--frame-step and --sim-episodes must be at least 1");
     }
-    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+    let mut env = args.expert.env()?;
     let mut renderer = Renderer::task_camera(&env)?;
     let mut frames = Vec::new();
-    expert_rollouts(&mut env, args.first_seed, args.sim_episodes, args.max_noise, args.frame_step, |env, _| {
+    args.expert.rollouts(&mut env, args.sim_episodes, |env, _| {
         let f = renderer.render(env)?;
         let image = RgbImage::from_raw(f.width as u32, f.height as u32, f.rgb).context("a rendered frame has the wrong size")?;
         frames.push(image::imageops::resize(&image, KEPT_SIZE.0, KEPT_SIZE.1, FilterType::Triangle));
         Ok(())
     })?;
-    let data = format!("{} frames of {} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", frames.len(), args.sim_episodes, args.scene, args.first_seed, args.max_noise, args.frame_step);
+    let data = format!("{} frames of {}", frames.len(), args.expert.describe(args.sim_episodes));
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let method = args.method.name();
     let (label, file, loss_title) = match args.method {

@@ -46,15 +46,8 @@ pub struct TrainSlotsArgs {
     /// steps, from seeds --first-seed.. (far from the collection's, evaluation's and eval-seg's).
     #[arg(long)]
     pub sim_episodes: Option<usize>,
-    #[arg(long, default_value_t = 2_000_000)]
-    pub first_seed: u64,
-    #[arg(long, default_value_t = 3.0)]
-    pub max_noise: f64,
-    /// Simulator steps (10 ms) between consecutive video frames.
-    #[arg(long, default_value_t = 10)]
-    pub frame_step: usize,
-    #[arg(long, default_value = "asolv")]
-    pub scene: String,
+    #[command(flatten)]
+    pub expert: ExpertVideoArgs,
     /// DINOv2 weights for the backbone (official `.pth` or safetensors).
     #[arg(long)]
     pub backbone_weights: Option<PathBuf>,
@@ -275,7 +268,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         None => {}
     }
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
-    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, criterion, args.select_frames, args.select_first_seed, &args.scene, args.resume)).transpose()?;
+    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, criterion, args.select_frames, args.select_first_seed, &args.expert.scene, args.resume)).transpose()?;
     let resumed_at = if args.resume { checkpointed_steps(&args.out)? } else { None };
     if let (Some(selector), Some(step)) = (&mut selector, resumed_at) {
         // A kill between a checkpoint and its score would otherwise leave it unscored.
@@ -381,12 +374,12 @@ pub(crate) fn smoothed(values: &[f32], window: usize) -> Vec<f64> {
 }
 
 fn videos(args: &TrainSlotsArgs, config: &TrainConfig) -> Result<Box<dyn VideoSource>> {
-    if args.frame_step == 0 {
+    if args.expert.frame_step == 0 {
         bail!("--frame-step must be at least 1");
     }
     match (&args.videos, &args.dataset, args.sim_episodes) {
         (Some(dir), None, None) => Ok(Box::new(FrameFolders::open(dir)?)),
-        (None, Some(dir), None) => dataset_videos(dir, args.frame_step, config).map(|v| Box::new(v) as Box<dyn VideoSource>),
+        (None, Some(dir), None) => dataset_videos(dir, args.expert.frame_step, config).map(|v| Box::new(v) as Box<dyn VideoSource>),
         (None, None, Some(n)) => expert_videos(args, n, config).map(|v| Box::new(v) as Box<dyn VideoSource>),
         _ => bail!("say what to train on: --videos DIR, --dataset DIR or --sim-episodes N"),
     }
@@ -459,15 +452,48 @@ fn dataset_videos(dir: &Path, frame_step: usize, config: &TrainConfig) -> Result
 }
 
 fn expert_videos(args: &TrainSlotsArgs, n: usize, config: &TrainConfig) -> Result<InMemoryVideos> {
-    let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
+    let mut env = args.expert.env()?;
     let mut recorder = Recorder::new(&env, config)?;
-    expert_rollouts(&mut env, args.first_seed, n, args.max_noise, args.frame_step, |env, first| {
+    args.expert.rollouts(&mut env, n, |env, first| {
         if first {
             recorder.start_video();
         }
         recorder.record(env)
     })?;
-    Ok(recorder.finish(format!("{} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", n, args.scene, args.first_seed, args.max_noise, args.frame_step)))
+    Ok(recorder.finish(args.expert.describe(n)))
+}
+
+/// Which scripted-expert rollouts a trainer renders, and how: `train-slots` and
+/// `train-baseline` (the embedded default's slot model and the baselines learn from the same
+/// videos by default).
+#[derive(Args, Debug, Clone)]
+pub struct ExpertVideoArgs {
+    #[arg(long, default_value_t = 2_000_000)]
+    pub first_seed: u64,
+    #[arg(long, default_value_t = 3.0)]
+    pub max_noise: f64,
+    /// Simulator steps (10 ms) between consecutive video frames.
+    #[arg(long, default_value_t = 10)]
+    pub frame_step: usize,
+    #[arg(long, default_value = "asolv")]
+    pub scene: String,
+}
+
+impl ExpertVideoArgs {
+    /// An environment of the scene.
+    pub(crate) fn env(&self) -> Result<PourEnv> {
+        Ok(PourEnv::new(&Scene::parse(&self.scene)?)?)
+    }
+
+    /// [`expert_rollouts`] of `n` rollouts as these arguments say.
+    pub(crate) fn rollouts(&self, env: &mut PourEnv, n: usize, record: impl FnMut(&PourEnv, bool) -> Result<()>) -> Result<()> {
+        expert_rollouts(env, self.first_seed, n, self.max_noise, self.frame_step, record)
+    }
+
+    /// How the videos were made, for records and fingerprints.
+    pub(crate) fn describe(&self, n: usize) -> String {
+        format!("{n} expert rollouts of scene {} from seed {}, noise <= {}, every {} steps", self.scene, self.first_seed, self.max_noise, self.frame_step)
+    }
 }
 
 /// `n` scripted-expert rollouts from seeds `first_seed`.., each with noise drawn from
@@ -475,7 +501,7 @@ fn expert_videos(args: &TrainSlotsArgs, n: usize, config: &TrainConfig) -> Resul
 /// at a rollout's first frame), with a progress bar. A rollout whose noisy targets are out of
 /// reach is skipped, as `collect` does; each runs the plan's steps (after them the arm only
 /// holds still) or until the episode ends.
-pub(crate) fn expert_rollouts(env: &mut PourEnv, first_seed: u64, n: usize, max_noise: f64, frame_step: usize, mut record: impl FnMut(&PourEnv, bool) -> Result<()>) -> Result<()> {
+fn expert_rollouts(env: &mut PourEnv, first_seed: u64, n: usize, max_noise: f64, frame_step: usize, mut record: impl FnMut(&PourEnv, bool) -> Result<()>) -> Result<()> {
     let bar = ProgressBar::new(n as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
     for i in 0..n as u64 {
         let seed = first_seed + i;
