@@ -272,8 +272,10 @@ impl AsolvEncoder {
     /// [`Self::segment`] with [`Segmented::labels`] for the first `labelled` frames only.
     fn segment_first(&self, frames: &[RgbImage], labelled: usize) -> Result<Segmented, EncoderError> {
         let features = self.features_of(self.preprocess(frames)?)?;
+        let labelled = labelled.min(frames.len());
+        // The readout's moving mask, for the frames to label only.
         let moving = match (self.config.slots.pixels, &self.pixel_cues) {
-            (PixelReadout::MovingColour, Ok(head)) => head.moving_pixels(features.clone(), self.config.slots.grid).map(read_floats).transpose()?,
+            (PixelReadout::MovingColour, Ok(head)) => head.moving_pixels(features.clone().narrow(0, 0, labelled), self.config.slots.grid).map(read_floats).transpose()?,
             _ => None,
         };
         let (output, segments) = self.slots_on(features, true)?;

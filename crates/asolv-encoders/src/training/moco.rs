@@ -11,7 +11,8 @@
 //!   `CE([q . k, q . queue] / T, 0)`, T = 0.2; the batch's keys then replace the queue's oldest;
 //! - "shuffle BN" on one device: every batch norm is split into G groups of B/G samples (the
 //!   MoCo demo's `SplitBatchNorm`), and the keys' batch is permuted before the key encoder and
-//!   restored after, so that a query and its key are never normalised by the same samples;
+//!   restored after, so that a query and its key are normalised by different groups of
+//!   samples, as the queries and keys on MoCo's GPUs are;
 //! - SGD (momentum 0.9, weight decay 1e-4), the learning rate 0.03 scaled to the batch
 //!   (0.03 x B / 256) with MoCo's cosine schedule.
 //!

@@ -15,6 +15,7 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::training::augment::Augmentations;
 use asolv_encoders::training::byol::{BYOL_FILE, ByolConfig, train_byol};
 use asolv_encoders::training::moco::{MOCO_FILE, MocoConfig, train_moco};
+use asolv_encoders::training::two_view::RunStep;
 use asolv_eval::plot::line_plot;
 use asolv_sim::Renderer;
 use clap::{Args, ValueEnum};
@@ -79,6 +80,15 @@ pub struct TrainBaselineArgs {
 /// is resized down to the view's side.
 const KEPT_SIZE: (u32, u32) = (160, 120);
 
+fn progress_bar(method: &str, steps: usize) -> ProgressBar {
+    ProgressBar::new(steps as u64).with_style(ProgressStyle::with_template(&format!("train-baseline {method} [{{bar:30}}] {{pos}}/{{len}} steps, {{msg}}, {{elapsed}}, eta {{eta}}")).expect("valid template"))
+}
+
+fn show(bar: &ProgressBar, s: &RunStep) {
+    bar.set_position(s.step as u64);
+    bar.set_message(format!("loss {:.4}", s.loss));
+}
+
 /// What a run gives back, whichever the method.
 struct Trained {
     steps_done: usize,
@@ -109,16 +119,6 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
         BaselineMethod::Byol => ("BYOL", BYOL_FILE, "BYOL loss (2 - 2 cos, both views)"),
         BaselineMethod::Moco => ("MoCo v2", MOCO_FILE, "MoCo v2 loss (InfoNCE against the queue)"),
     };
-    let steps = |default: usize| args.steps.unwrap_or(default);
-    let total = match args.method {
-        BaselineMethod::Byol => steps(ByolConfig::resnet18_sim().steps),
-        BaselineMethod::Moco => steps(MocoConfig::resnet18_sim().steps),
-    };
-    let bar = ProgressBar::new(total as u64).with_style(ProgressStyle::with_template(&format!("train-baseline {method} [{{bar:30}}] {{pos}}/{{len}} steps, {{msg}}, {{elapsed}}, eta {{eta}}")).expect("valid template"));
-    let on_step = |step: usize, loss: f32| {
-        bar.set_position(step as u64);
-        bar.set_message(format!("loss {loss:.4}"));
-    };
     let metadata = |side: usize| HashMap::from([(INPUT_SIZE_KEY.to_string(), format!("[{side},{side}]")), ("supervision".to_string(), format!("{label} (self-supervised, no labels) on {data}"))]);
     let device = Device::flex();
     let trained = match args.method {
@@ -126,14 +126,16 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
             let defaults = ByolConfig::resnet18_sim();
             let config = ByolConfig {
                 augment: Augmentations { side: args.image_side.unwrap_or(defaults.augment.side), ..defaults.augment },
-                steps: total,
+                steps: args.steps.unwrap_or(defaults.steps),
                 batch_size: args.batch_size.unwrap_or(defaults.batch_size),
                 lr: args.lr.unwrap_or(defaults.lr),
                 seed: args.seed,
                 checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
                 ..defaults
             };
-            let p = train_byol(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| on_step(s.step, s.loss))?;
+            let bar = progress_bar(method, config.steps);
+            let p = train_byol(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
+            bar.finish_and_clear();
             Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
         }
         BaselineMethod::Moco => {
@@ -141,7 +143,7 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
             let batch_size = args.batch_size.unwrap_or(defaults.batch_size);
             let config = MocoConfig {
                 augment: Augmentations::moco_v2(args.image_side.unwrap_or(defaults.augment.side)),
-                steps: total,
+                steps: args.steps.unwrap_or(defaults.steps),
                 batch_size,
                 // MoCo's rule: 0.03 per 256 samples; the queue and the norm groups follow a smaller batch.
                 lr: args.lr.unwrap_or(0.03 * batch_size as f64 / 256.0),
@@ -151,11 +153,12 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
                 checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
                 ..defaults
             };
-            let p = train_moco(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| on_step(s.step, s.loss))?;
+            let bar = progress_bar(method, config.steps);
+            let p = train_moco(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
+            bar.finish_and_clear();
             Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
         }
     };
-    bar.finish_and_clear();
     let window = (trained.losses.len() / 100).max(1);
     line_plot(loss_title, &smoothed(&trained.losses, window), &format!("x{window} steps")).save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
     let weights = args.out.join(file);
