@@ -816,11 +816,13 @@ fn encode_with_a_baseline_loads_its_file_or_says_it_is_random() {
 /// writes is the baseline's, encoding frames at the size it was trained at.
 #[test]
 fn train_baseline_writes_weights_the_baseline_reads() {
-    for (method, loss_bound) in [("byol", 8.0), ("moco", 2.0 * 5.0 + 1025f64.ln())] {
+    // A batch of 2 cannot split into MoCo's 4 norm groups: MoCo runs it with shuffle BN off.
+    for (method, groups, loss_bound) in [("byol", &[][..], 8.0), ("moco", &["--bn-groups", "1"][..], 2.0 * 5.0 + 1025f64.ln())] {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join(method);
         let train = |extra: &[&str]| {
             let mut args = vec!["train-baseline", method, "--sim-episodes", "1", "--frame-step", "100", "--steps", "2", "--batch-size", "2", "--image-side", "32", "--checkpoint-every", "1", "--out", out.to_str().unwrap()];
+            args.extend_from_slice(groups);
             args.extend_from_slice(extra);
             asolv(&args)
         };
@@ -842,6 +844,26 @@ fn train_baseline_writes_weights_the_baseline_reads() {
         let o = train(&[]);
         assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--resume"), "{}", String::from_utf8_lossy(&o.stderr));
     }
+}
+
+/// Norm groups the batch does not split into are refused before any frame is rendered, not
+/// quietly turned off; BYOL has no such option.
+#[test]
+fn train_baseline_refuses_norm_groups_the_batch_cannot_hold() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    for (method, extra, expected) in [
+        ("moco", &["--batch-size", "6"][..], "a batch of 6 must split into 4 batch-norm groups"),
+        ("moco", &["--batch-size", "8", "--bn-groups", "8"][..], "a batch of 8 must split into 8 batch-norm groups"),
+        ("byol", &["--bn-groups", "2"][..], "--bn-groups applies to moco only"),
+    ] {
+        let mut args = vec!["train-baseline", method, "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = asolv(&args);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && stderr.contains(expected), "{method} {extra:?}: {stderr}");
+    }
+    assert!(!out.exists(), "a refused run must not start");
 }
 
 /// The shared tiny DINOv2 with its configuration as metadata (its 24-wide heads cannot be read

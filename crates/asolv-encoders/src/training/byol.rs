@@ -74,7 +74,7 @@ impl ByolConfig {
         }
     }
 
-    fn validate(&self) -> Result<(), EncoderError> {
+    pub fn validate(&self) -> Result<(), EncoderError> {
         let problem = if self.batch_size < 2 {
             Some("a batch needs at least 2 frames (batch norm over one sample is undefined)".to_string())
         } else if self.steps == 0 || self.checkpoint_every == 0 {

@@ -98,7 +98,7 @@ impl MocoConfig {
         }
     }
 
-    fn validate(&self) -> Result<(), EncoderError> {
+    pub fn validate(&self) -> Result<(), EncoderError> {
         let (b, g) = (self.batch_size, self.bn_groups);
         let problem = if g == 0 || b % g != 0 || b / g < 2 {
             Some(format!("a batch of {b} must split into {g} batch-norm groups of at least 2 samples"))

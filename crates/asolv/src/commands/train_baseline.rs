@@ -63,6 +63,10 @@ pub struct TrainBaselineArgs {
     pub batch_size: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
+    /// MoCo only: groups each batch norm splits the batch into, MoCo's shuffle BN on one device
+    /// (default 4, as 4 GPUs; each group needs at least 2 samples). 1 turns shuffle BN off.
+    #[arg(long)]
+    pub bn_groups: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(long)]
@@ -98,11 +102,68 @@ struct Trained {
     config: serde_json::Value,
 }
 
+/// A method's configuration from the defaults and the flags, checked before any frame is rendered.
+enum Plan {
+    Byol(ByolConfig),
+    Moco(MocoConfig),
+}
+
+impl Plan {
+    fn new(args: &TrainBaselineArgs) -> Result<Plan> {
+        if args.bn_groups.is_some() && args.method != BaselineMethod::Moco {
+            bail!("--bn-groups applies to moco only (BYOL's batch norms see the whole batch)");
+        }
+        let plan = match args.method {
+            BaselineMethod::Byol => {
+                let defaults = ByolConfig::resnet18_sim();
+                let config = ByolConfig {
+                    augment: Augmentations { side: args.image_side.unwrap_or(defaults.augment.side), ..defaults.augment },
+                    steps: args.steps.unwrap_or(defaults.steps),
+                    batch_size: args.batch_size.unwrap_or(defaults.batch_size),
+                    lr: args.lr.unwrap_or(defaults.lr),
+                    seed: args.seed,
+                    checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
+                    ..defaults
+                };
+                config.validate()?;
+                Plan::Byol(config)
+            }
+            BaselineMethod::Moco => {
+                let defaults = MocoConfig::resnet18_sim();
+                let batch_size = args.batch_size.unwrap_or(defaults.batch_size);
+                let config = MocoConfig {
+                    augment: Augmentations::moco_v2(args.image_side.unwrap_or(defaults.augment.side)),
+                    steps: args.steps.unwrap_or(defaults.steps),
+                    batch_size,
+                    // MoCo's rule: 0.03 per 256 samples; the queue follows a smaller batch.
+                    lr: args.lr.unwrap_or(0.03 * batch_size as f64 / 256.0),
+                    queue: defaults.queue.div_ceil(batch_size) * batch_size,
+                    bn_groups: args.bn_groups.unwrap_or(defaults.bn_groups),
+                    seed: args.seed,
+                    checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
+                    ..defaults
+                };
+                config.validate().map_err(|e| anyhow::anyhow!("{e} (choose them with --batch-size and --bn-groups; --bn-groups 1 turns shuffle BN off)"))?;
+                Plan::Moco(config)
+            }
+        };
+        Ok(plan)
+    }
+
+    fn steps(&self) -> usize {
+        match self {
+            Plan::Byol(c) => c.steps,
+            Plan::Moco(c) => c.steps,
+        }
+    }
+}
+
 pub fn run(args: &TrainBaselineArgs) -> Result<()> {
     let started = Instant::now();
     if args.expert.frame_step == 0 || args.sim_episodes == 0 {
         bail!("--frame-step and --sim-episodes must be at least 1");
     }
+    let plan = Plan::new(args)?;
     let mut env = args.expert.env()?;
     let mut renderer = Renderer::task_camera(&env)?;
     let mut frames = Vec::new();
@@ -121,44 +182,18 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
     };
     let metadata = |side: usize| HashMap::from([(INPUT_SIZE_KEY.to_string(), format!("[{side},{side}]")), ("supervision".to_string(), format!("{label} (self-supervised, no labels) on {data}"))]);
     let device = Device::flex();
-    let trained = match args.method {
-        BaselineMethod::Byol => {
-            let defaults = ByolConfig::resnet18_sim();
-            let config = ByolConfig {
-                augment: Augmentations { side: args.image_side.unwrap_or(defaults.augment.side), ..defaults.augment },
-                steps: args.steps.unwrap_or(defaults.steps),
-                batch_size: args.batch_size.unwrap_or(defaults.batch_size),
-                lr: args.lr.unwrap_or(defaults.lr),
-                seed: args.seed,
-                checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
-                ..defaults
-            };
-            let bar = progress_bar(method, config.steps);
-            let p = train_byol(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
-            bar.finish_and_clear();
+    let bar = progress_bar(method, plan.steps());
+    let trained = match &plan {
+        Plan::Byol(config) => {
+            let p = train_byol(&frames, &data, config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
             Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
         }
-        BaselineMethod::Moco => {
-            let defaults = MocoConfig::resnet18_sim();
-            let batch_size = args.batch_size.unwrap_or(defaults.batch_size);
-            let config = MocoConfig {
-                augment: Augmentations::moco_v2(args.image_side.unwrap_or(defaults.augment.side)),
-                steps: args.steps.unwrap_or(defaults.steps),
-                batch_size,
-                // MoCo's rule: 0.03 per 256 samples; the queue and the norm groups follow a smaller batch.
-                lr: args.lr.unwrap_or(0.03 * batch_size as f64 / 256.0),
-                queue: defaults.queue.div_ceil(batch_size) * batch_size,
-                bn_groups: if batch_size % defaults.bn_groups == 0 && batch_size / defaults.bn_groups >= 2 { defaults.bn_groups } else { 1 },
-                seed: args.seed,
-                checkpoint_every: args.checkpoint_every.unwrap_or(defaults.checkpoint_every),
-                ..defaults
-            };
-            let bar = progress_bar(method, config.steps);
-            let p = train_moco(&frames, &data, &config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
-            bar.finish_and_clear();
+        Plan::Moco(config) => {
+            let p = train_moco(&frames, &data, config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
             Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
         }
     };
+    bar.finish_and_clear();
     let window = (trained.losses.len() / 100).max(1);
     line_plot(loss_title, &smoothed(&trained.losses, window), &format!("x{window} steps")).save(args.out.join("loss.png")).context("writing loss.png and loss.svg")?;
     let weights = args.out.join(file);
