@@ -198,6 +198,42 @@ fn with_the_moving_cues_tokens_cluster_by_the_colour_of_what_moves_in_them() {
     assert_eq!(values(&head_for([0.0, 1.0, 0.0, 0.0], [1.5, 1.2, 0.3])), vec![0.0; 3]);
 }
 
+/// [`frames`] with the object cue's 4 maps: the square is the "robot", nothing else is shown.
+fn object_frames() -> CueFrames {
+    let mut frames = frames();
+    frames.maps = frames.maps.iter().map(|m| [m.clone(), vec![0.0; 3 * 24]].concat()).collect();
+    frames.background = None;
+    frames
+}
+
+#[test]
+fn with_the_object_cue_tokens_cluster_by_their_objects_and_the_file_says_labels_went_in() {
+    let config = BackboneTrainConfig { cues: vec![Cue::Objects], ..tiny() };
+    let cues = object_frames().cues(&config, 0).unwrap();
+    assert_eq!(cues.len(), 4 * 24);
+    assert!(cues[..24].iter().enumerate().all(|(i, &v)| v == f32::from(u8::from([6usize, 7, 12, 13].contains(&i)))) && cues[24..].iter().all(|&v| v == 0.0));
+    let backbone = CueBuilt::new(&config, None, &Device::flex()).unwrap().backbone_dict();
+    // Pixels: robot, robot, cup, stage -> the token's object fractions (1/2, 1/4, 0, 0), raw.
+    let (mean, std) = ([0.2f32, 0.1, 0.05, 0.0], [0.4f32, 0.3, 0.2, 1.0]);
+    let raw = [[1.0f32, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0; 4], [0.0; 4]].concat();
+    let head = constant_head(&backbone, &["objects"], &raw, mean, std);
+    let got = head.clustering_values(Tensor::<3>::zeros([1, 1, 16], &Device::flex())).try_into_vec_as::<f32>().unwrap();
+    assert!(got.iter().zip([0.5, 0.25, 0.0, 0.0]).all(|(g, e)| (g - e).abs() < 1e-5), "{got:?}");
+    assert!(!head.gives_colours());
+    // With the moving cues too, the objects are what tokens group by.
+    let mut dict = StateDict::default();
+    for (cues, channels) in [(serde_json::json!(["moving", "objects", "moving_chromaticity"]), 4), (serde_json::json!(["moving", "moving_chromaticity"]), 3)] {
+        dict.info.insert("cues".into(), cues);
+        assert_eq!(CueHead::value_channels_in(&dict).unwrap(), channels);
+    }
+    // The weights' record: labels went in.
+    let dir = tempfile::tempdir().unwrap();
+    train_backbone(&object_frames(), &BackboneTrainConfig { steps: 2, affinity_weight: 1.0, ..config }, dir.path(), false, &Device::flex(), |_| {}).unwrap();
+    let supervision = Supervision::of(&StateDict::load(&dir.path().join("backbone.safetensors")).unwrap()).unwrap().unwrap();
+    assert!(supervision.labels && supervision.summary().starts_with("with labels: objects"), "{supervision:?}");
+    assert!(supervision.method.contains("object ids"), "{}", supervision.method);
+}
+
 #[test]
 fn every_gradient_matches_finite_differences() {
     check_gradients(&tiny(), &frames());
@@ -206,6 +242,11 @@ fn every_gradient_matches_finite_differences() {
 #[test]
 fn every_gradient_matches_finite_differences_with_the_feature_affinity_loss() {
     check_gradients(&BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], affinity_weight: 2.0, ..tiny() }, &moving_frames());
+}
+
+#[test]
+fn every_gradient_matches_finite_differences_with_the_affinity_by_objects() {
+    check_gradients(&BackboneTrainConfig { cues: vec![Cue::Objects], affinity_weight: 2.0, ..tiny() }, &object_frames());
 }
 
 #[test]

@@ -136,6 +136,23 @@ fn train_slots_trains_on_frame_folders_resumes_and_gives_an_encoder() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// The object cue is the ray-cast ids, one plane per object, and the file records labels.
+#[test]
+fn train_backbone_with_the_object_cue_says_labels_went_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = asolv(&["train-backbone", "--sim-episodes", "1", "--frame-step", "50", "--cues", "objects", "--steps", "1", "--batch-size", "1", "--out", dir.path().to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let backbone = asolv_formats::StateDict::load(&dir.path().join("backbone.safetensors")).unwrap();
+    let supervision = &backbone.info["supervision"];
+    assert_eq!((&supervision["labels"], &supervision["cues"]), (&serde_json::json!(true), &serde_json::json!(["objects"])), "{supervision}");
+    // Each frame's fraction of robot, cup, container and spheres pixels, averaged: the robot
+    // and the container are in view in every frame, the spheres in the cup.
+    let head = asolv_formats::StateDict::load(&dir.path().join("cue_head.safetensors")).unwrap();
+    let mean: Vec<f64> = serde_json::from_value(head.info["cue_mean"].clone()).unwrap();
+    assert_eq!(mean.len(), 4);
+    assert!((0.05..0.5).contains(&mean[0]) && (0.001..0.1).contains(&mean[1]) && (0.001..0.1).contains(&mean[2]) && mean[3] < mean[1], "{mean:?}");
+}
+
 #[test]
 fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_names_its_backbone() {
     let dir = tempfile::tempdir().unwrap();

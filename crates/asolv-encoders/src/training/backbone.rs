@@ -69,12 +69,20 @@ pub enum Cue {
     /// Chromaticity where the pixel's surface point moves ([`Cue::Moving`]), 0 elsewhere (3
     /// channels): the colour of what moves, the static stage one thing whatever its colours.
     MovingChromaticity,
+    /// Which object the pixel shows, one-hot (4 channels: robot, cup, container, spheres; 0 on
+    /// the stage), from the simulator's ray-cast object ids: **labels**, the last
+    /// resort, recorded as such in the backbone's `supervision`.
+    Objects,
 }
+
+/// [`Cue::Objects`]'s channels: the scene's objects but the stage.
+pub const OBJECT_CHANNELS: usize = 4;
 
 impl Cue {
     pub fn channels(self) -> usize {
         match self {
             Cue::Chromaticity | Cue::ForegroundChromaticity | Cue::MovingChromaticity => 3,
+            Cue::Objects => OBJECT_CHANNELS,
             Cue::Flow => 2,
             Cue::Travel | Cue::Depth | Cue::Foreground | Cue::Moving => 1,
         }
@@ -85,15 +93,16 @@ impl Cue {
     pub fn map_channels(self) -> usize {
         match self {
             Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity => 0,
-            Cue::Flow | Cue::Travel | Cue::Depth => self.channels(),
+            Cue::Flow | Cue::Travel | Cue::Depth | Cue::Objects => self.channels(),
             Cue::Moving | Cue::MovingChromaticity => 1,
         }
     }
 
-    /// Whether a person's labels went into it (none of these: object ids never reach the
-    /// learner; flow and travel follow each point on whatever body it is).
+    /// Whether labels went into it: the object ids of [`Cue::Objects`]. The others use none
+    /// (flow and travel follow each point on whatever body it is, `moving` only whether it
+    /// moves).
     pub fn uses_labels(self) -> bool {
-        false
+        self == Cue::Objects
     }
 
     /// Whether the frames alone give it (no simulator map).
@@ -150,9 +159,10 @@ pub struct BackboneTrainConfig {
     pub grad_clip: f32,
     pub seed: u64,
     pub checkpoint_every: usize,
-    /// Weight of the feature-affinity loss ([`affinity_loss`]; 0: none). It needs the
-    /// [`Cue::Moving`] and [`Cue::MovingChromaticity`] cues, whose per-token colour of what
-    /// moves ([`moving_colour`]) sets which tokens' features should agree.
+    /// Weight of the feature-affinity loss ([`affinity_loss`]; 0: none). It needs values to
+    /// group tokens by ([`grouping_values`]): [`Cue::Objects`], or the [`Cue::Moving`] and
+    /// [`Cue::MovingChromaticity`] cues, whose per-token colour of what moves
+    /// ([`moving_colour`]) then sets which tokens' features should agree.
     #[serde(default)]
     pub affinity_weight: f64,
     /// Train the cue head alone, on a frozen backbone with this [`tensor_digest`]
@@ -204,8 +214,8 @@ impl BackboneTrainConfig {
             Some(format!("affinity weight {} must be finite and at least 0", self.affinity_weight))
         } else if self.affinity_weight > 0.0 && self.frozen_backbone.is_some() {
             Some("the feature-affinity loss trains the backbone's features; a frozen backbone has none to train".into())
-        } else if self.affinity_weight > 0.0 && !has_moving_cues(&self.cues) {
-            Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree)".into())
+        } else if self.affinity_weight > 0.0 && grouping_channels(&self.cues).is_none() {
+            Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree) or objects".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
             Some(format!("learning rate {} and gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.lr, self.grad_clip, self.warmup_fraction))
         } else {
@@ -265,7 +275,7 @@ impl CueFrames {
                     let (chroma, fg) = (chroma(), foreground()?);
                     (0..3).for_each(|c| out.extend(chroma.iter().zip(&fg).map(|(v, f)| v[c] * f)));
                 }
-                Cue::Flow | Cue::Travel | Cue::Depth | Cue::Moving => {
+                Cue::Flow | Cue::Travel | Cue::Depth | Cue::Moving | Cue::Objects => {
                     let n = cue.channels() * h * w;
                     out.extend_from_slice(&maps[at..at + n]);
                     at += n;
@@ -430,13 +440,14 @@ pub fn step_loss(built: &CueBuilt, frames: &CueFrames, progress: &BackboneProgre
     // batch's tokens, drawn after the frames.
     let [_, n, _] = target.dims();
     let token_cues = target.reshape([b, n, c, p * p]).mean_dim(3).reshape([b, n, c]);
-    let values = moving_colour_of(&config.cues, &progress.cue_mean, &progress.cue_std, token_cues).expect("validated: the moving cues are there");
+    let values = grouping_values(&config.cues, &progress.cue_mean, &progress.cue_std, token_cues).expect("validated: the grouping cues are there");
+    let v = values.dims()[2];
     let count = AFFINITY_TOKENS.min(b * n);
     let picked: Vec<i64> = rand::seq::index::sample(&mut rng, b * n, count).into_iter().map(|i| i as i64).collect();
     let picked = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(picked, [count]), device);
     let d = features.dims()[2];
     let features = features.reshape([b * n, d]).select(0, picked.clone());
-    let values = values.reshape([b * n, 3]).select(0, picked);
+    let values = values.reshape([b * n, v]).select(0, picked);
     Ok(loss + affinity_loss(features, values) * config.affinity_weight)
 }
 
@@ -557,7 +568,12 @@ fn train(frames: &CueFrames, config: &BackboneTrainConfig, frozen: Option<&State
 fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
     let config = &progress.config;
     let supervision = Supervision {
-        method: if config.affinity_weight > 0.0 { "dense cue regression and feature affinity by the colour of what moves, on simulator videos" } else { "dense cue regression on simulator videos" }.into(),
+        method: match (config.affinity_weight > 0.0, config.cues.contains(&Cue::Objects)) {
+            (true, true) => "dense cue regression and feature affinity by the ray-cast object ids, on simulator videos",
+            (true, false) => "dense cue regression and feature affinity by the colour of what moves, on simulator videos",
+            (false, _) => "dense cue regression on simulator videos",
+        }
+        .into(),
         cues: config.cues.clone(),
         labels: config.cues.iter().any(|c| c.uses_labels()),
         data: progress.data.clone(),
@@ -626,16 +642,33 @@ fn has_moving_cues(cues: &[Cue]) -> bool {
     cues.contains(&Cue::Moving) && cues.contains(&Cue::MovingChromaticity)
 }
 
-/// [`moving_colour`] of per-token cues (B, N, C) standardised by `mean` and `std`, in the
-/// channel order of `cues`; None unless `cues` has both moving cues.
-fn moving_colour_of(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3>) -> Option<Tensor<3>> {
+/// Channels of the values tokens are grouped by ([`grouping_values`]) for `cues`: the object
+/// ids' 4 where [`Cue::Objects`] is among them, else the colour of what moves (3) where both
+/// moving cues are, else None.
+fn grouping_channels(cues: &[Cue]) -> Option<usize> {
+    if cues.contains(&Cue::Objects) {
+        Some(OBJECT_CHANNELS)
+    } else {
+        has_moving_cues(cues).then_some(3)
+    }
+}
+
+/// The values tokens are grouped by, from per-token cues (B, N, C) standardised by `mean` and
+/// `std` in the channel order of `cues`: each token's object fractions ([`Cue::Objects`], raw:
+/// one object's tokens at its one-hot, the stage at 0) where the cues have them, else the colour
+/// of what moves in it ([`moving_colour`]); None where they have neither
+/// ([`grouping_channels`]).
+fn grouping_values(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3>) -> Option<Tensor<3>> {
     let offset = |cue: Cue| cues.iter().position(|&c| c == cue).map(|at| cues[..at].iter().map(|c| c.channels()).sum::<usize>());
-    let (m, mc) = (offset(Cue::Moving)?, offset(Cue::MovingChromaticity)?);
     let device = token_cues.device();
     let raw = |from: usize, len: usize| {
         let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v[from..from + len].to_vec(), [1, 1, len]), &device);
         token_cues.clone().narrow(2, from, len) * row(std) + row(mean)
     };
+    if let Some(at) = offset(Cue::Objects) {
+        return Some(raw(at, OBJECT_CHANNELS));
+    }
+    let (m, mc) = (offset(Cue::Moving)?, offset(Cue::MovingChromaticity)?);
     Some(moving_colour(raw(m, 1), raw(mc, 3)))
 }
 
@@ -674,30 +707,32 @@ impl CueHead {
     /// metadata alone (building it checks the rest).
     pub fn value_channels_in(dict: &StateDict) -> Result<usize, EncoderError> {
         let cues = Self::cues_in(dict)?;
-        Ok(if has_moving_cues(&cues) { 3 } else { cues.iter().map(|c| c.channels()).sum() })
+        Ok(grouping_channels(&cues).unwrap_or_else(|| cues.iter().map(|c| c.channels()).sum()))
     }
 
     /// Channels of [`Self::clustering_values`].
     pub fn value_channels(&self) -> usize {
-        if self.gives_colours() { 3 } else { self.channels() }
+        grouping_channels(&self.cues).unwrap_or(self.channels())
     }
 
     fn channels(&self) -> usize {
         self.mean.len()
     }
 
-    /// Whether its clustering values are colours (it predicts both moving cues).
+    /// Whether its clustering values are colours (it predicts both moving cues, not the
+    /// object ids).
     pub fn gives_colours(&self) -> bool {
-        has_moving_cues(&self.cues)
+        grouping_channels(&self.cues) == Some(3)
     }
 
     /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),
-    /// (B, N, V) for tokens (B, N, D): the colour of what moves in each ([`moving_colour`],
-    /// 3 values) where the head predicts [`Cue::Moving`] and [`Cue::MovingChromaticity`];
-    /// otherwise each token's standardised cues ([`Self::token_cues`]).
+    /// (B, N, V) for tokens (B, N, D): its predicted object fractions (4 values) where the head
+    /// predicts [`Cue::Objects`], else the colour of what moves in each ([`moving_colour`],
+    /// 3 values) where it predicts [`Cue::Moving`] and [`Cue::MovingChromaticity`]; otherwise
+    /// each token's standardised cues ([`Self::token_cues`]).
     pub fn clustering_values(&self, tokens: Tensor<3>) -> Tensor<3> {
         let cues = self.token_cues(tokens);
-        moving_colour_of(&self.cues, &self.mean, &self.std, cues.clone()).unwrap_or(cues)
+        grouping_values(&self.cues, &self.mean, &self.std, cues.clone()).unwrap_or(cues)
     }
 
     /// Whether it predicts [`Cue::Moving`] ([`Self::moving_pixels`]).

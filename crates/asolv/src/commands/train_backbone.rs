@@ -18,7 +18,7 @@ use asolv_eval::plot::line_plot;
 use super::train_slots::{smoothed, write_report};
 use asolv_sim::expert::{Expert, ExpertConfig};
 use asolv_sim::motion::{BodyPoses, Surface, moving_bodies};
-use asolv_sim::{PourEnv, Renderer, Scene};
+use asolv_sim::{PourEnv, Renderer, Scene, SceneObject};
 use clap::Args;
 use image::RgbImage;
 use image::imageops::FilterType;
@@ -48,7 +48,9 @@ pub struct TrainBackboneArgs {
     #[arg(long, default_value = "asolv")]
     pub scene: String,
     /// The cues to predict, comma-separated: chromaticity, flow, travel, depth, foreground,
-    /// foreground_chromaticity, moving, moving_chromaticity.
+    /// foreground_chromaticity, moving, moving_chromaticity, and objects (the ray-cast object
+    /// ids, one-hot: labels, recorded so in the weights' supervision; the feature affinity then
+    /// follows them).
     #[arg(long, value_delimiter = ',', default_value = "moving,moving_chromaticity")]
     pub cues: Vec<String>,
     /// Transformer blocks (default 2).
@@ -63,9 +65,10 @@ pub struct TrainBackboneArgs {
     pub batch_size: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity):
-    /// tokens' features correlate as the colour of what moves in them agrees (0: none; the
-    /// default is 1, and 0 with --frozen-backbone).
+    /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity, or
+    /// objects): tokens' features correlate as the colour of what moves in them agrees, or
+    /// with objects as their objects do (0: none; the default is 1, and 0 with
+    /// --frozen-backbone).
     #[arg(long)]
     pub affinity_weight: Option<f64>,
     /// Train only a cue head on this frozen backbone (an `asolv train-backbone` file, e.g. the
@@ -111,7 +114,7 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     config.cues = args
         .cues
         .iter()
-        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground, foreground_chromaticity, moving or moving_chromaticity")))
+        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground, foreground_chromaticity, moving, moving_chromaticity or objects")))
         .collect::<Result<_>>()?;
     config.backbone.depth = args.depth.unwrap_or(config.backbone.depth);
     config.positions = !args.no_positions;
@@ -187,6 +190,15 @@ fn frozen_backbone(path: &std::path::Path, config: &mut BackboneTrainConfig) -> 
     Ok(dict)
 }
 
+/// [`Cue::Objects`]'s planes from a ray-cast object map at `from` (row-major): one per object
+/// but the stage, 1 where the pixel shows it, resized to `to`.
+fn object_planes(map: &[SceneObject], from: (usize, usize), to: (usize, usize)) -> Vec<f32> {
+    [SceneObject::Robot, SceneObject::Cup, SceneObject::Container, SceneObject::Spheres]
+        .into_iter()
+        .flat_map(|object| resize_plane(&map.iter().map(|&o| f32::from(u8::from(o == object))).collect::<Vec<_>>(), from, to))
+        .collect()
+}
+
 /// Renders the rollouts with the cues the configuration asks for.
 fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueFrames> {
     let (h, w) = config.input;
@@ -198,6 +210,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
     let needs_motion = needs_moving || config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
     let (mut tracks, mut pending) = (Vec::<BodyPoses>::new(), Vec::<PendingMask>::new());
     let needs_depth = config.cues.contains(&Cue::Depth);
+    let needs_objects = config.cues.contains(&Cue::Objects);
     let mut out = CueFrames { images: vec![], maps: vec![], background: None, label: String::new() };
     let bar = ProgressBar::new(args.sim_episodes as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
     for i in 0..args.sim_episodes as u64 {
@@ -206,7 +219,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
         env.reset(seed)?;
         // Noisy targets can be out of reach: such a rollout is skipped, as `collect` does.
         let Ok(mut expert) = Expert::plan(&env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
-        let (mut surfaces, mut depths) = (Vec::<Surface>::new(), Vec::<Vec<f32>>::new());
+        let (mut surfaces, mut depths, mut objects) = (Vec::<Surface>::new(), Vec::<Vec<f32>>::new(), Vec::<Vec<f32>>::new());
         let first_frame = out.images.len();
         for t in 0..expert.len() {
             if t % args.frame_step == 0 {
@@ -218,6 +231,9 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                 }
                 if needs_motion {
                     surfaces.push(rays.surface(&env)?);
+                }
+                if needs_objects {
+                    objects.push(object_planes(&rays.object_map(&env)?, cue_size, (h, w)));
                 }
             }
             if env.step(&expert.act())?.done {
@@ -236,6 +252,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                         maps.extend(std::iter::repeat_n(0.0, h * w));
                     }
                     Cue::Depth => maps.extend(standardised(&depths[t])),
+                    Cue::Objects => maps.extend_from_slice(&objects[t]),
                     Cue::Flow => {
                         let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
                         let flow = surfaces[t].flow_to(later);
