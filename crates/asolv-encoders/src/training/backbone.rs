@@ -214,7 +214,7 @@ impl BackboneTrainConfig {
             Some(format!("affinity weight {} must be finite and at least 0", self.affinity_weight))
         } else if self.affinity_weight > 0.0 && self.frozen_backbone.is_some() {
             Some("the feature-affinity loss trains the backbone's features; a frozen backbone has none to train".into())
-        } else if self.affinity_weight > 0.0 && grouping_channels(&self.cues).is_none() {
+        } else if self.affinity_weight > 0.0 && Grouping::of(&self.cues).is_none() {
             Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree) or objects".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
             Some(format!("learning rate {} and gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.lr, self.grad_clip, self.warmup_fraction))
@@ -568,10 +568,10 @@ fn train(frames: &CueFrames, config: &BackboneTrainConfig, frozen: Option<&State
 fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> Result<(), EncoderError> {
     let config = &progress.config;
     let supervision = Supervision {
-        method: match (config.affinity_weight > 0.0, config.cues.contains(&Cue::Objects)) {
-            (true, true) => "dense cue regression and feature affinity by the ray-cast object ids, on simulator videos",
-            (true, false) => "dense cue regression and feature affinity by the colour of what moves, on simulator videos",
-            (false, _) => "dense cue regression on simulator videos",
+        method: match (config.affinity_weight > 0.0).then(|| Grouping::of(&config.cues)).flatten() {
+            Some(Grouping::Objects) => "dense cue regression and feature affinity by the ray-cast object ids, on simulator videos",
+            Some(Grouping::MovingColour) => "dense cue regression and feature affinity by the colour of what moves, on simulator videos",
+            None => "dense cue regression on simulator videos",
         }
         .into(),
         cues: config.cues.clone(),
@@ -642,22 +642,37 @@ fn has_moving_cues(cues: &[Cue]) -> bool {
     cues.contains(&Cue::Moving) && cues.contains(&Cue::MovingChromaticity)
 }
 
-/// Channels of the values tokens are grouped by ([`grouping_values`]) for `cues`: the object
-/// ids' 4 where [`Cue::Objects`] is among them, else the colour of what moves (3) where both
-/// moving cues are, else None.
-fn grouping_channels(cues: &[Cue]) -> Option<usize> {
-    if cues.contains(&Cue::Objects) {
-        Some(OBJECT_CHANNELS)
-    } else {
-        has_moving_cues(cues).then_some(3)
+/// What tokens are grouped by (the feature affinity, the slot model's clustering), as the cues
+/// allow: the object ids where [`Cue::Objects`] is among them, else the colour of what moves
+/// where both moving cues are. Decided here alone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Grouping {
+    Objects,
+    MovingColour,
+}
+
+impl Grouping {
+    fn of(cues: &[Cue]) -> Option<Grouping> {
+        if cues.contains(&Cue::Objects) {
+            Some(Grouping::Objects)
+        } else {
+            has_moving_cues(cues).then_some(Grouping::MovingColour)
+        }
+    }
+
+    /// Values per token: an object's fraction each, or a colour.
+    fn channels(self) -> usize {
+        match self {
+            Grouping::Objects => OBJECT_CHANNELS,
+            Grouping::MovingColour => 3,
+        }
     }
 }
 
 /// The values tokens are grouped by, from per-token cues (B, N, C) standardised by `mean` and
 /// `std` in the channel order of `cues`: each token's object fractions ([`Cue::Objects`], raw:
-/// one object's tokens at its one-hot, the stage at 0) where the cues have them, else the colour
-/// of what moves in it ([`moving_colour`]); None where they have neither
-/// ([`grouping_channels`]).
+/// one object's tokens at its one-hot, the stage at 0), or the colour of what moves in it
+/// ([`moving_colour`]), as [`Grouping::of`] decides; None where the cues allow neither.
 fn grouping_values(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3>) -> Option<Tensor<3>> {
     let offset = |cue: Cue| cues.iter().position(|&c| c == cue).map(|at| cues[..at].iter().map(|c| c.channels()).sum::<usize>());
     let device = token_cues.device();
@@ -665,11 +680,10 @@ fn grouping_values(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3
         let row = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v[from..from + len].to_vec(), [1, 1, len]), &device);
         token_cues.clone().narrow(2, from, len) * row(std) + row(mean)
     };
-    if let Some(at) = offset(Cue::Objects) {
-        return Some(raw(at, OBJECT_CHANNELS));
-    }
-    let (m, mc) = (offset(Cue::Moving)?, offset(Cue::MovingChromaticity)?);
-    Some(moving_colour(raw(m, 1), raw(mc, 3)))
+    Some(match Grouping::of(cues)? {
+        Grouping::Objects => raw(offset(Cue::Objects)?, OBJECT_CHANNELS),
+        Grouping::MovingColour => moving_colour(raw(offset(Cue::Moving)?, 1), raw(offset(Cue::MovingChromaticity)?, 3)),
+    })
 }
 
 impl CueHead {
@@ -707,12 +721,12 @@ impl CueHead {
     /// metadata alone (building it checks the rest).
     pub fn value_channels_in(dict: &StateDict) -> Result<usize, EncoderError> {
         let cues = Self::cues_in(dict)?;
-        Ok(grouping_channels(&cues).unwrap_or_else(|| cues.iter().map(|c| c.channels()).sum()))
+        Ok(Grouping::of(&cues).map_or_else(|| cues.iter().map(|c| c.channels()).sum(), Grouping::channels))
     }
 
     /// Channels of [`Self::clustering_values`].
     pub fn value_channels(&self) -> usize {
-        grouping_channels(&self.cues).unwrap_or(self.channels())
+        Grouping::of(&self.cues).map_or(self.channels(), Grouping::channels)
     }
 
     fn channels(&self) -> usize {
@@ -722,7 +736,7 @@ impl CueHead {
     /// Whether its clustering values are colours (it predicts both moving cues, not the
     /// object ids).
     pub fn gives_colours(&self) -> bool {
-        grouping_channels(&self.cues) == Some(3)
+        Grouping::of(&self.cues) == Some(Grouping::MovingColour)
     }
 
     /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),

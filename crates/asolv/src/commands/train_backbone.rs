@@ -190,9 +190,11 @@ fn frozen_backbone(path: &std::path::Path, config: &mut BackboneTrainConfig) -> 
     Ok(dict)
 }
 
-/// [`Cue::Objects`]'s planes from a ray-cast object map at `from` (row-major): one per object
-/// but the stage, 1 where the pixel shows it, resized to `to`.
-fn object_planes(map: &[SceneObject], from: (usize, usize), to: (usize, usize)) -> Vec<f32> {
+/// [`Cue::Objects`]'s planes from a ray-cast surface at `from` (row-major), its bodies grouped
+/// into objects as eval-seg's ground truth is ([`PourEnv::object_of_body`]; the sky is
+/// background): one plane per object but the stage, 1 where the pixel shows it, resized to `to`.
+fn object_planes(env: &PourEnv, surface: &Surface, from: (usize, usize), to: (usize, usize)) -> Vec<f32> {
+    let map: Vec<SceneObject> = surface.points.iter().map(|p| p.as_ref().map_or(SceneObject::Background, |p| env.object_of_body(p.body))).collect();
     [SceneObject::Robot, SceneObject::Cup, SceneObject::Container, SceneObject::Spheres]
         .into_iter()
         .flat_map(|object| resize_plane(&map.iter().map(|&o| f32::from(u8::from(o == object))).collect::<Vec<_>>(), from, to))
@@ -207,10 +209,11 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
     let mut camera = Renderer::task_camera(&env)?;
     let mut rays = Renderer::new(&env, asolv_sim::render::CAMERA, cue_size.1, cue_size.0)?;
     let needs_moving = config.cues.iter().any(|c| matches!(c, Cue::Moving | Cue::MovingChromaticity));
-    let needs_motion = needs_moving || config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
+    let needs_objects = config.cues.contains(&Cue::Objects);
+    // One ray cast per frame gives both the motion cues' surface points and the objects they lie on.
+    let needs_surface = needs_moving || needs_objects || config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
     let (mut tracks, mut pending) = (Vec::<BodyPoses>::new(), Vec::<PendingMask>::new());
     let needs_depth = config.cues.contains(&Cue::Depth);
-    let needs_objects = config.cues.contains(&Cue::Objects);
     let mut out = CueFrames { images: vec![], maps: vec![], background: None, label: String::new() };
     let bar = ProgressBar::new(args.sim_episodes as u64).with_style(ProgressStyle::with_template("render [{bar:30}] {pos}/{len} expert rollouts, eta {eta}").expect("valid template"));
     for i in 0..args.sim_episodes as u64 {
@@ -219,7 +222,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
         env.reset(seed)?;
         // Noisy targets can be out of reach: such a rollout is skipped, as `collect` does.
         let Ok(mut expert) = Expert::plan(&env, &ExpertConfig { noise, ..Default::default() }, seed) else { continue };
-        let (mut surfaces, mut depths, mut objects) = (Vec::<Surface>::new(), Vec::<Vec<f32>>::new(), Vec::<Vec<f32>>::new());
+        let (mut surfaces, mut depths) = (Vec::<Surface>::new(), Vec::<Vec<f32>>::new());
         let first_frame = out.images.len();
         for t in 0..expert.len() {
             if t % args.frame_step == 0 {
@@ -229,11 +232,8 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                 if let Some(d) = depth {
                     depths.push(resize_plane(&d, (frame.height, frame.width), (h, w)));
                 }
-                if needs_motion {
+                if needs_surface {
                     surfaces.push(rays.surface(&env)?);
-                }
-                if needs_objects {
-                    objects.push(object_planes(&rays.object_map(&env)?, cue_size, (h, w)));
                 }
             }
             if env.step(&expert.act())?.done {
@@ -252,7 +252,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                         maps.extend(std::iter::repeat_n(0.0, h * w));
                     }
                     Cue::Depth => maps.extend(standardised(&depths[t])),
-                    Cue::Objects => maps.extend_from_slice(&objects[t]),
+                    Cue::Objects => maps.extend(object_planes(&env, &surfaces[t], cue_size, (h, w))),
                     Cue::Flow => {
                         let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
                         let flow = surfaces[t].flow_to(later);
