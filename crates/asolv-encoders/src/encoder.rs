@@ -236,7 +236,7 @@ impl AsolvEncoder {
     fn checked_readout(self) -> Result<Self, EncoderError> {
         match (&self.config.slots.pixels, &self.pixel_cues) {
             (PixelReadout::MovingColour, Err(why)) => Err(EncoderError::Config(format!("the moving_colour pixel readout needs the backbone's cue head, the per-pixel moving mask it predicts ({why})"))),
-            (PixelReadout::MovingColour, Ok(head)) if !head.predicts_moving() => Err(EncoderError::Config("the moving_colour pixel readout needs a cue head that predicts the cue \"moving\"; this one does not".into())),
+            (PixelReadout::MovingColour, Ok(head)) if !head.predicts_mask() => Err(EncoderError::Config("the moving_colour pixel readout needs a cue head that predicts the cue \"moving\" or \"raised\"; this one predicts neither".into())),
             _ => Ok(self),
         }
     }
@@ -275,7 +275,7 @@ impl AsolvEncoder {
         let labelled = labelled.min(frames.len());
         // The readout's moving mask, for the frames to label only.
         let moving = match (self.config.slots.pixels, &self.pixel_cues) {
-            (PixelReadout::MovingColour, Ok(head)) => head.moving_pixels(features.clone().narrow(0, 0, labelled), self.config.slots.grid).map(read_floats).transpose()?,
+            (PixelReadout::MovingColour, Ok(head)) => head.mask_pixels(features.clone().narrow(0, 0, labelled), self.config.slots.grid).map(read_floats).transpose()?,
             _ => None,
         };
         let (output, segments) = self.slots_on(features, true)?;

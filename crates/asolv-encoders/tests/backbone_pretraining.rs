@@ -198,6 +198,31 @@ fn with_the_moving_cues_tokens_cluster_by_the_colour_of_what_moves_in_them() {
     assert_eq!(values(&head_for([0.0, 1.0, 0.0, 0.0], [1.5, 1.2, 0.3])), vec![0.0; 3]);
 }
 
+#[test]
+fn with_the_raised_cues_tokens_cluster_by_the_colour_of_what_stands_above_the_table() {
+    // The same maps as the moving cues (the mask once per cue), the same values from them.
+    let config = BackboneTrainConfig { cues: vec![Cue::Raised, Cue::RaisedChromaticity], ..tiny() };
+    let moving = BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], ..tiny() };
+    assert_eq!(moving_frames().cues(&config, 2).unwrap(), moving_frames().cues(&moving, 2).unwrap());
+    let backbone = CueBuilt::new(&config, None, &Device::flex()).unwrap().backbone_dict();
+    let (mean, std) = ([0.1f32, 0.2, 0.2, 0.1], [0.3f32, 0.5, 0.5, 0.4]);
+    let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| { let m = [1.0, 1.0, 0.0, 1.0][px]; if ch == 0 { m } else { [0.9, 1.1, 1.0][ch - 1] * m } })).collect();
+    let head = constant_head(&backbone, &["raised", "raised_chromaticity"], &raw, mean, std);
+    let got = head.clustering_values(Tensor::<3>::zeros([1, 1, 16], &Device::flex())).try_into_vec_as::<f32>().unwrap();
+    assert!(got.iter().zip([0.9, 1.1, 1.0]).all(|(g, e)| (g - e).abs() < 1e-4), "{got:?}");
+    assert!(head.gives_colours() && head.predicts_mask());
+    // With both masks, the raised one is the readout's: pixel 1 of each patch raised, pixel 2 moving.
+    let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| f32::from(u8::from((ch == 0 && px == 2) || (ch == 1 && px == 1))))).collect();
+    let head = constant_head(&backbone, &["moving", "raised", "depth", "travel"], &raw, [0.0; 4], [1.0; 4]);
+    let plane = head.mask_pixels(Tensor::<3>::zeros([1, 1, 16], &Device::flex()), (1, 1)).unwrap().try_into_vec_as::<f32>().unwrap();
+    assert_eq!(plane, vec![0.0, 1.0, 0.0, 0.0]);
+    // The weights' record names the colour it grouped by, and no labels.
+    let dir = tempfile::tempdir().unwrap();
+    train_backbone(&moving_frames(), &BackboneTrainConfig { steps: 2, affinity_weight: 1.0, ..config }, dir.path(), false, &Device::flex(), |_| {}).unwrap();
+    let supervision = Supervision::of(&StateDict::load(&dir.path().join("backbone.safetensors")).unwrap()).unwrap().unwrap();
+    assert!(!supervision.labels && supervision.method.contains("stands above the table"), "{supervision:?}");
+}
+
 /// [`frames`] with the object cue's 4 maps: the square is the "robot", nothing else is shown.
 fn object_frames() -> CueFrames {
     let mut frames = frames();
@@ -242,6 +267,11 @@ fn every_gradient_matches_finite_differences() {
 #[test]
 fn every_gradient_matches_finite_differences_with_the_feature_affinity_loss() {
     check_gradients(&BackboneTrainConfig { cues: vec![Cue::Moving, Cue::MovingChromaticity], affinity_weight: 2.0, ..tiny() }, &moving_frames());
+}
+
+#[test]
+fn every_gradient_matches_finite_differences_with_the_affinity_by_what_stands_above_the_table() {
+    check_gradients(&BackboneTrainConfig { cues: vec![Cue::Raised, Cue::RaisedChromaticity], affinity_weight: 2.0, ..tiny() }, &moving_frames());
 }
 
 #[test]
@@ -417,7 +447,7 @@ fn a_cue_head_trained_on_a_frozen_backbone_leaves_it_bit_for_bit_and_reads_it() 
     // a backbone of that digest: the frozen one, unchanged.
     assert!(!probe.path().join("backbone.safetensors").exists(), "a head-only run writes no backbone");
     let head = StateDict::load(&probe.path().join(CUE_HEAD_FILE)).unwrap();
-    assert!(CueHead::from_dict(&head, &backbone, 16, 2, &device).unwrap().predicts_moving());
+    assert!(CueHead::from_dict(&head, &backbone, 16, 2, &device).unwrap().predicts_mask());
     // Its killed run resumes to the same head.
     let killed = tempfile::tempdir().unwrap();
     let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| train_cue_head(&frames, &config, &backbone, killed.path(), false, &device, |s| assert!(s.step < 7, "killed at step 7"))));
@@ -443,7 +473,7 @@ fn the_heads_moving_mask_lies_at_its_pixels_places() {
     let (mean, std) = ([0.0f32, 0.0, 0.0, 0.25], [1.0f32, 1.0, 1.0, 0.5]);
     let raw: Vec<f32> = (0..4).flat_map(|ch| (0..4).map(move |px| if ch == 3 && px == 1 { 1.0 } else if ch == 3 { 0.0 } else { 1.0 })).collect();
     let head = constant_head(&backbone, &["chromaticity", "moving"], &raw, mean, std);
-    let plane = head.moving_pixels(Tensor::<3>::zeros([1, 6, 16], &Device::flex()), (2, 3)).unwrap();
+    let plane = head.mask_pixels(Tensor::<3>::zeros([1, 6, 16], &Device::flex()), (2, 3)).unwrap();
     assert_eq!(plane.dims(), [1, 4, 6]);
     let got = plane.try_into_vec_as::<f32>().unwrap();
     // Rows 0 and 2 of the 4x6 image start each token's patch; its column 1 is moving.

@@ -129,6 +129,34 @@ impl Surface {
     }
 }
 
+/// The height bands, in metres, that [`Surface::raised`] counts points in.
+const LEVEL_M: f64 = 0.01;
+
+/// A height band holding at least this fraction of a frame's surface points is a support
+/// surface (the table top, the floor): no object covers that much of the view at one height.
+const SUPPORT_FRACTION: f64 = 0.1;
+
+impl Surface {
+    /// Per pixel (row-major), whether its surface point stands above the highest support
+    /// surface in view by more than one band (1 cm): the highest 1 cm height band holding at
+    /// least a tenth of the frame's points is the support (the table top), and whatever rises
+    /// above it (the robot with its static base, the container, the cup) is raised, while the
+    /// table, its legs and the floor are not. Geometry alone (the points' world heights, which
+    /// unprojecting the depth buffer gives as well), no body ids. The sky is not raised; a frame
+    /// with no such band has nothing raised.
+    pub fn raised(&self) -> Vec<bool> {
+        let band = |z: f64| (z / LEVEL_M).floor() as i64;
+        let mut counts = std::collections::HashMap::<i64, usize>::new();
+        let heights: Vec<Option<f64>> = self.points.iter().map(|p| p.map(|p| p.world[2])).collect();
+        heights.iter().flatten().for_each(|&z| *counts.entry(band(z)).or_default() += 1);
+        let seen = heights.iter().flatten().count();
+        let support = counts.iter().filter(|&(_, &n)| n as f64 >= SUPPORT_FRACTION * seen as f64).map(|(&b, _)| b).max();
+        // Above the support's band and the one over it.
+        let Some(support) = support else { return vec![false; heights.len()] };
+        heights.iter().map(|z| z.is_some_and(|z| band(z) > support + 1)).collect()
+    }
+}
+
 /// Per body, whether its pose changes anywhere over `tracks` (every instant of a set of videos,
 /// in any order): more than `tolerance` in position (metres) or in any rotation-matrix entry.
 /// A point on a rigid body moves iff its body does (up to points on a rotation axis), so this is
@@ -211,5 +239,25 @@ mod tests {
         nudged.position[1][2] += 1e-9;
         assert_eq!(moving_bodies([&now, &turned, &nudged], 1e-6), vec![true, false]);
         assert!(moving_bodies(std::iter::empty(), 1e-6).is_empty());
+    }
+
+    #[test]
+    fn raised_points_stand_more_than_a_band_above_the_highest_support() {
+        let poses = BodyPoses { position: vec![[0.0; 3]], rotation: vec![[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]] };
+        let at = |z: f64| Some(SurfacePoint { body: 0, world: [0.0, 0.0, z], local: [0.0; 3] });
+        // 40 pixels: 30 on a table top at 0.755 m (band 75), 5 on the floor (band 0, also a
+        // support but lower), one just over the top's band (band 76: not raised), one in band 77
+        // (raised), two well above (raised: 2 of 39 points are too few to be a support), and
+        // one sky pixel.
+        let mut points = vec![at(0.755); 30];
+        points.extend(vec![at(0.0); 5]);
+        points.extend([at(0.7695), at(0.7705), at(0.9), at(1.2), None]);
+        let surface = Surface { points, poses: poses.clone(), camera: camera() };
+        let raised = surface.raised();
+        let expected: Vec<bool> = (0..40).map(|i| (36..39).contains(&i)).collect();
+        assert_eq!(raised, expected);
+        // No band holds a tenth of the points: no support, nothing raised.
+        let scattered = Surface { points: (0..20).map(|i| at(0.1 * i as f64)).collect(), poses, camera: camera() };
+        assert_eq!(scattered.raised(), vec![false; 20]);
     }
 }

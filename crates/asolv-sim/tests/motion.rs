@@ -87,3 +87,32 @@ fn over_two_episodes_the_objects_move_and_the_stage_does_not() {
     }
     assert!(robot_still <= 1, "{robot_still} visible robot bodies never moved (only the base is fixed)");
 }
+
+/// `Surface::raised` on real frames (the reset pose and mid-pour): the whole robot, its fixed
+/// base included (which `moving` misses), the cup and the container stand above the table top;
+/// the table and the floor do not. Object ids only check it here.
+#[test]
+fn the_objects_and_the_robots_base_stand_above_the_table_and_the_stage_does_not() {
+    let mut env = PourEnv::new(&Scene::Asolv).unwrap();
+    let mut renderer = Renderer::new(&env, "newerview", 128, 96).unwrap();
+    let seed = 7_000_003;
+    env.reset(seed).unwrap();
+    let mut expert = Expert::plan(&env, &ExpertConfig::default(), seed).unwrap();
+    for t in 0..=600 {
+        if t % 300 == 0 {
+            let (surface, objects) = (renderer.surface(&env).unwrap(), renderer.object_map(&env).unwrap());
+            let raised = surface.raised();
+            let share = |of: &dyn Fn(SceneObject) -> bool| {
+                let (n, up) = objects.iter().zip(&raised).filter(|(o, _)| of(**o)).fold((0, 0), |(n, up), (_, &r)| (n + 1, up + usize::from(r)));
+                (up as f64 / n.max(1) as f64, n)
+            };
+            let (robot, n) = share(&|o| o == SceneObject::Robot);
+            let (objects_up, m) = share(&|o| matches!(o, SceneObject::Cup | SceneObject::Container));
+            let (stage, _) = share(&|o| o == SceneObject::Background);
+            assert!(n > 200 && m > 20, "step {t}: {n} robot and {m} cup or container pixels");
+            assert!(robot > 0.95 && objects_up > 0.8, "step {t}: raised robot {robot:.3}, cup and container {objects_up:.3}");
+            assert!(stage < 0.01, "step {t}: {stage:.4} of the stage raised");
+        }
+        env.step(&expert.act()).unwrap();
+    }
+}

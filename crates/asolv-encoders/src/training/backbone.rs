@@ -69,6 +69,14 @@ pub enum Cue {
     /// Chromaticity where the pixel's surface point moves ([`Cue::Moving`]), 0 elsewhere (3
     /// channels): the colour of what moves, the static stage one thing whatever its colours.
     MovingChromaticity,
+    /// Whether the pixel's surface point stands above the table top (1 channel, 0 or 1), from
+    /// the points' heights alone (`Surface::raised`: geometry, as the depth buffer gives it):
+    /// the robot with its fixed base, the cup and the container against the table and the
+    /// floor. Unlike [`Cue::Moving`] it keeps the robot's base, which never moves, with the arm.
+    Raised,
+    /// Chromaticity where the pixel is [`Cue::Raised`], 0 elsewhere (3 channels): the colour of
+    /// what stands above the table.
+    RaisedChromaticity,
     /// Which object the pixel shows, one-hot (4 channels: robot, cup, container, spheres; 0 on
     /// the stage), from the simulator's ray-cast object ids: **labels**, the last
     /// resort, recorded as such in the backbone's `supervision`.
@@ -81,26 +89,27 @@ pub const OBJECT_CHANNELS: usize = 4;
 impl Cue {
     pub fn channels(self) -> usize {
         match self {
-            Cue::Chromaticity | Cue::ForegroundChromaticity | Cue::MovingChromaticity => 3,
+            Cue::Chromaticity | Cue::ForegroundChromaticity | Cue::MovingChromaticity | Cue::RaisedChromaticity => 3,
             Cue::Objects => OBJECT_CHANNELS,
             Cue::Flow => 2,
-            Cue::Travel | Cue::Depth | Cue::Foreground | Cue::Moving => 1,
+            Cue::Travel | Cue::Depth | Cue::Foreground | Cue::Moving | Cue::Raised => 1,
         }
     }
 
     /// Channels of the simulator's map it is made from ([`CueFrames::maps`]): 0 for the cues
-    /// the frames give; the moving mask for both moving cues.
+    /// the frames give; the moving mask for both moving cues, the raised mask for both raised
+    /// ones.
     pub fn map_channels(self) -> usize {
         match self {
             Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity => 0,
             Cue::Flow | Cue::Travel | Cue::Depth | Cue::Objects => self.channels(),
-            Cue::Moving | Cue::MovingChromaticity => 1,
+            Cue::Moving | Cue::MovingChromaticity | Cue::Raised | Cue::RaisedChromaticity => 1,
         }
     }
 
     /// Whether labels went into it: the object ids of [`Cue::Objects`]. The others use none
     /// (flow and travel follow each point on whatever body it is, `moving` only whether it
-    /// moves).
+    /// moves, `raised` only its height).
     pub fn uses_labels(self) -> bool {
         self == Cue::Objects
     }
@@ -215,7 +224,7 @@ impl BackboneTrainConfig {
         } else if self.affinity_weight > 0.0 && self.frozen_backbone.is_some() {
             Some("the feature-affinity loss trains the backbone's features; a frozen backbone has none to train".into())
         } else if self.affinity_weight > 0.0 && Grouping::of(&self.cues).is_none() {
-            Some("the feature-affinity loss needs the cues moving and moving_chromaticity (the colour of what moves sets which tokens agree) or objects".into())
+            Some("the feature-affinity loss needs the cues moving and moving_chromaticity, or raised and raised_chromaticity (the colour of what stands out sets which tokens agree), or objects".into())
         } else if !(self.grad_clip > 0.0) || !(0.0..1.0).contains(&self.warmup_fraction) || !(self.lr > 0.0) {
             Some(format!("learning rate {} and gradient clip {} must be positive and warm-up fraction {} in [0, 1)", self.lr, self.grad_clip, self.warmup_fraction))
         } else {
@@ -275,14 +284,14 @@ impl CueFrames {
                     let (chroma, fg) = (chroma(), foreground()?);
                     (0..3).for_each(|c| out.extend(chroma.iter().zip(&fg).map(|(v, f)| v[c] * f)));
                 }
-                Cue::Flow | Cue::Travel | Cue::Depth | Cue::Moving | Cue::Objects => {
+                Cue::Flow | Cue::Travel | Cue::Depth | Cue::Moving | Cue::Raised | Cue::Objects => {
                     let n = cue.channels() * h * w;
                     out.extend_from_slice(&maps[at..at + n]);
                     at += n;
                 }
-                Cue::MovingChromaticity => {
-                    let (chroma, moving) = (chroma(), &maps[at..at + h * w]);
-                    (0..3).for_each(|c| out.extend(chroma.iter().zip(moving).map(|(v, m)| v[c] * m)));
+                Cue::MovingChromaticity | Cue::RaisedChromaticity => {
+                    let (chroma, mask) = (chroma(), &maps[at..at + h * w]);
+                    (0..3).for_each(|c| out.extend(chroma.iter().zip(mask).map(|(v, m)| v[c] * m)));
                     at += h * w;
                 }
             }
@@ -570,7 +579,8 @@ fn save_backbone(dir: &Path, built: &CueBuilt, progress: &BackboneProgress) -> R
     let supervision = Supervision {
         method: match (config.affinity_weight > 0.0).then(|| Grouping::of(&config.cues)).flatten() {
             Some(Grouping::Objects) => "dense cue regression and feature affinity by the ray-cast object ids, on simulator videos",
-            Some(Grouping::MovingColour) => "dense cue regression and feature affinity by the colour of what moves, on simulator videos",
+            Some(Grouping::Colour(Standout::Moving)) => "dense cue regression and feature affinity by the colour of what moves, on simulator videos",
+            Some(Grouping::Colour(Standout::Raised)) => "dense cue regression and feature affinity by the colour of what stands above the table, on simulator videos",
             None => "dense cue regression on simulator videos",
         }
         .into(),
@@ -637,18 +647,46 @@ pub fn moving_colour(moving: Tensor<3>, moving_chromaticity: Tensor<3>) -> Tenso
     moving_chromaticity / moving.clamp_min(MOVING_MAJORITY) * majority
 }
 
-/// Whether `cues` has both moving cues, which [`moving_colour`] is made from.
-fn has_moving_cues(cues: &[Cue]) -> bool {
-    cues.contains(&Cue::Moving) && cues.contains(&Cue::MovingChromaticity)
+/// The mask that sets the objects apart from the stage, with the cue of its colour: what moves
+/// ([`Cue::Moving`]) or what stands above the table ([`Cue::Raised`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Standout {
+    Moving,
+    Raised,
+}
+
+impl Standout {
+    /// (the mask's cue, its colour's cue)
+    fn cues(self) -> (Cue, Cue) {
+        match self {
+            Standout::Moving => (Cue::Moving, Cue::MovingChromaticity),
+            Standout::Raised => (Cue::Raised, Cue::RaisedChromaticity),
+        }
+    }
+
+    /// The mask `cues` predict: the raised one where they have it (it keeps the robot's fixed
+    /// base), else the moving one.
+    fn mask_in(cues: &[Cue]) -> Option<Standout> {
+        [Standout::Raised, Standout::Moving].into_iter().find(|s| cues.contains(&s.cues().0))
+    }
+
+    /// Where `cues` have both the mask and its colour, as [`Self::mask_in`] prefers them.
+    fn colour_in(cues: &[Cue]) -> Option<Standout> {
+        [Standout::Raised, Standout::Moving].into_iter().find(|s| {
+            let (mask, colour) = s.cues();
+            cues.contains(&mask) && cues.contains(&colour)
+        })
+    }
 }
 
 /// What tokens are grouped by (the feature affinity, the slot model's clustering), as the cues
-/// allow: the object ids where [`Cue::Objects`] is among them, else the colour of what moves
-/// where both moving cues are. Decided here alone.
+/// allow: the object ids where [`Cue::Objects`] is among them, else the colour of what stands
+/// out ([`Standout::colour_in`]: what stands above the table, else what moves). Decided here
+/// alone.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Grouping {
     Objects,
-    MovingColour,
+    Colour(Standout),
 }
 
 impl Grouping {
@@ -656,7 +694,7 @@ impl Grouping {
         if cues.contains(&Cue::Objects) {
             Some(Grouping::Objects)
         } else {
-            has_moving_cues(cues).then_some(Grouping::MovingColour)
+            Standout::colour_in(cues).map(Grouping::Colour)
         }
     }
 
@@ -664,7 +702,7 @@ impl Grouping {
     fn channels(self) -> usize {
         match self {
             Grouping::Objects => OBJECT_CHANNELS,
-            Grouping::MovingColour => 3,
+            Grouping::Colour(_) => 3,
         }
     }
 }
@@ -682,7 +720,10 @@ fn grouping_values(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3
     };
     Some(match Grouping::of(cues)? {
         Grouping::Objects => raw(offset(Cue::Objects)?, OBJECT_CHANNELS),
-        Grouping::MovingColour => moving_colour(raw(offset(Cue::Moving)?, 1), raw(offset(Cue::MovingChromaticity)?, 3)),
+        Grouping::Colour(standout) => {
+            let (mask, colour) = standout.cues();
+            moving_colour(raw(offset(mask)?, 1), raw(offset(colour)?, 3))
+        }
     })
 }
 
@@ -733,33 +774,36 @@ impl CueHead {
         self.mean.len()
     }
 
-    /// Whether its clustering values are colours (it predicts both moving cues, not the
+    /// Whether its clustering values are colours (it predicts a mask and its colour, not the
     /// object ids).
     pub fn gives_colours(&self) -> bool {
-        Grouping::of(&self.cues) == Some(Grouping::MovingColour)
+        matches!(Grouping::of(&self.cues), Some(Grouping::Colour(_)))
     }
 
     /// What the slot model's clustering groups tokens by (`ClusterValues::BackboneCues`),
     /// (B, N, V) for tokens (B, N, D): its predicted object fractions (4 values) where the head
-    /// predicts [`Cue::Objects`], else the colour of what moves in each ([`moving_colour`],
-    /// 3 values) where it predicts [`Cue::Moving`] and [`Cue::MovingChromaticity`]; otherwise
-    /// each token's standardised cues ([`Self::token_cues`]).
+    /// predicts [`Cue::Objects`], else the colour of what stands out in each ([`moving_colour`],
+    /// 3 values) where it predicts a mask and its colour ([`Cue::Raised`] and
+    /// [`Cue::RaisedChromaticity`], or [`Cue::Moving`] and [`Cue::MovingChromaticity`]);
+    /// otherwise each token's standardised cues ([`Self::token_cues`]).
     pub fn clustering_values(&self, tokens: Tensor<3>) -> Tensor<3> {
         let cues = self.token_cues(tokens);
         grouping_values(&self.cues, &self.mean, &self.std, cues.clone()).unwrap_or(cues)
     }
 
-    /// Whether it predicts [`Cue::Moving`] ([`Self::moving_pixels`]).
-    pub fn predicts_moving(&self) -> bool {
-        self.cues.contains(&Cue::Moving)
+    /// Whether it predicts a mask of what stands out, [`Cue::Raised`] or [`Cue::Moving`]
+    /// ([`Self::mask_pixels`]).
+    pub fn predicts_mask(&self) -> bool {
+        Standout::mask_in(&self.cues).is_some()
     }
 
-    /// Tokens (B, N, D) of a (rows, cols) grid, pre-norm -> the head's moving mask at pixel
-    /// resolution, (B, rows p, cols p), clamped to [0, 1] (its training values are 0 or 1 but
-    /// at the cue maps' resized edges), no gradient; None where it does not predict
-    /// [`Cue::Moving`].
-    pub fn moving_pixels(&self, tokens: Tensor<3>, (rows, cols): (usize, usize)) -> Option<Tensor<3>> {
-        let at = self.cues.iter().position(|&c| c == Cue::Moving)?;
+    /// Tokens (B, N, D) of a (rows, cols) grid, pre-norm -> the head's mask of what stands out
+    /// ([`Cue::Raised`] where it predicts it, else [`Cue::Moving`]) at pixel resolution,
+    /// (B, rows p, cols p), clamped to [0, 1] (its training values are 0 or 1 but at the cue
+    /// maps' resized edges), no gradient; None where it predicts neither.
+    pub fn mask_pixels(&self, tokens: Tensor<3>, (rows, cols): (usize, usize)) -> Option<Tensor<3>> {
+        let mask = Standout::mask_in(&self.cues)?.cues().0;
+        let at = self.cues.iter().position(|&c| c == mask)?;
         let m: usize = self.cues[..at].iter().map(|c| c.channels()).sum();
         let [b, n, _] = tokens.dims();
         let (p, c) = (self.patch, self.channels());

@@ -48,9 +48,10 @@ pub struct TrainBackboneArgs {
     #[arg(long, default_value = "asolv")]
     pub scene: String,
     /// The cues to predict, comma-separated: chromaticity, flow, travel, depth, foreground,
-    /// foreground_chromaticity, moving, moving_chromaticity, and objects (the ray-cast object
-    /// ids, one-hot: labels, recorded so in the weights' supervision; the feature affinity then
-    /// follows them).
+    /// foreground_chromaticity, moving, moving_chromaticity, raised, raised_chromaticity (what
+    /// stands above the table top, from the surface points' heights, and its colour), and
+    /// objects (the ray-cast object ids, one-hot: labels, recorded so in the weights'
+    /// supervision; the feature affinity then follows them).
     #[arg(long, value_delimiter = ',', default_value = "moving,moving_chromaticity")]
     pub cues: Vec<String>,
     /// Transformer blocks (default 2).
@@ -65,10 +66,10 @@ pub struct TrainBackboneArgs {
     pub batch_size: Option<usize>,
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity, or
-    /// objects): tokens' features correlate as the colour of what moves in them agrees, or
-    /// with objects as their objects do (0: none; the default is 1, and 0 with
-    /// --frozen-backbone).
+    /// Weight of the feature-affinity loss (needs the cues moving and moving_chromaticity,
+    /// raised and raised_chromaticity, or objects): tokens' features correlate as the colour
+    /// of what moves (or stands above the table) in them agrees, or with objects as their
+    /// objects do (0: none; the default is 1, and 0 with --frozen-backbone).
     #[arg(long)]
     pub affinity_weight: Option<f64>,
     /// Train only a cue head on this frozen backbone (an `asolv train-backbone` file, e.g. the
@@ -114,7 +115,7 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     config.cues = args
         .cues
         .iter()
-        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground, foreground_chromaticity, moving, moving_chromaticity or objects")))
+        .map(|c| serde_json::from_value(serde_json::json!(c.trim())).map_err(|_| anyhow::anyhow!("unknown cue {c:?}: chromaticity, flow, travel, depth, foreground, foreground_chromaticity, moving, moving_chromaticity, raised, raised_chromaticity or objects")))
         .collect::<Result<_>>()?;
     config.backbone.depth = args.depth.unwrap_or(config.backbone.depth);
     config.positions = !args.no_positions;
@@ -211,7 +212,7 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
     let needs_moving = config.cues.iter().any(|c| matches!(c, Cue::Moving | Cue::MovingChromaticity));
     let needs_objects = config.cues.contains(&Cue::Objects);
     // One ray cast per frame gives both the motion cues' surface points and the objects they lie on.
-    let needs_surface = needs_moving || needs_objects || config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel));
+    let needs_surface = needs_moving || needs_objects || config.cues.iter().any(|c| matches!(c, Cue::Flow | Cue::Travel | Cue::Raised | Cue::RaisedChromaticity));
     let (mut tracks, mut pending) = (Vec::<BodyPoses>::new(), Vec::<PendingMask>::new());
     let needs_depth = config.cues.contains(&Cue::Depth);
     let mut out = CueFrames { images: vec![], maps: vec![], background: None, label: String::new() };
@@ -253,6 +254,10 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                     }
                     Cue::Depth => maps.extend(standardised(&depths[t])),
                     Cue::Objects => maps.extend(object_planes(&env, &surfaces[t], cue_size, (h, w))),
+                    Cue::Raised | Cue::RaisedChromaticity => {
+                        let plane: Vec<f32> = surfaces[t].raised().into_iter().map(|r| f32::from(u8::from(r))).collect();
+                        maps.extend(resize_plane(&plane, cue_size, (h, w)));
+                    }
                     Cue::Flow => {
                         let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
                         let flow = surfaces[t].flow_to(later);
