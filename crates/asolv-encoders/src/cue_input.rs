@@ -1,5 +1,5 @@
 //! The cue input (asolv's; not in SOLV): the values a pretrained backbone's cue head predicts for
-//! each token ([`CueHead::clustering_values`], the colour of what moves), appended to the
+//! each token ([`CueHead::clustering_values`], the colour of what stands out), appended to the
 //! backbone's features as the slot model's input. The clustering loss pulls the binder towards
 //! those values only through its loss; with them in its input, slot attention can group tokens
 //! by them directly. The frozen head travels inside the slot file, so an encoder built from it

@@ -9,17 +9,15 @@
 //!
 //! ```text
 //! asolv train-backbone --out bb
-//! asolv train-backbone --frozen-backbone bb/backbone.safetensors --sim-episodes 20 --steps 600 --out head
-//! asolv train-slots --backbone-weights head/backbone.safetensors --sim-episodes 40 --checkpoint-every 10 --select-frames 20 --pixels moving_colour --out crates/asolv-encoders/default
+//! asolv train-slots --backbone-weights bb/backbone.safetensors --sim-episodes 40 --checkpoint-every 10 --select-frames 20 --pixels moving_colour --out crates/asolv-encoders/default
 //! ```
 //!
-//! The second command trains the cue head alone on the frozen backbone (the shipped backbone's
-//! first head was not kept); the slot model's clustering loss groups tokens by that head's
-//! values, and its pixels are read with the head's moving mask ([`CUE_HEAD`]).
-//! (`default/backbone.json`, `default/cue_head.json` and `default/train.json` record the three
-//! runs that made the shipped files.) The slot model's loss uses no labels; its checkpoint (step
-//! 110 of 200) was kept for its score on labelled validation frames, which
-//! [`checkpoint_selection`] reports.
+//! The backbone learns what stands above the table in the videos and its colour (geometry, no
+//! labels); the slot model's clustering loss groups tokens by the colour its cue head predicts,
+//! and its pixels are read with the head's raised mask ([`CUE_HEAD`]).
+//! (`default/backbone.json` and `default/train.json` record the two runs that made the shipped
+//! files.) The slot model's loss uses no labels; its checkpoint (step 80 of 200) was kept for its
+//! score on labelled validation frames, which [`checkpoint_selection`] reports.
 
 use crate::EncoderError;
 use crate::training::backbone::Supervision;
@@ -29,9 +27,8 @@ use crate::training::selection::CheckpointSelection;
 pub const BACKBONE: &[u8] = include_bytes!("../default/backbone.safetensors");
 /// SOLV-format slot model (`slot_config` metadata).
 pub const SLOTS: &[u8] = include_bytes!("../default/slots.safetensors");
-/// The backbone's cue head ([`crate::training::backbone::CUE_HEAD_FILE`]), trained alone on the
-/// frozen backbone (`asolv train-backbone --frozen-backbone`, `default/cue_head.json`): the
-/// slot model clusters by its values, and its per-pixel moving mask is what the slot file's
+/// The backbone's cue head ([`crate::training::backbone::CUE_HEAD_FILE`]), trained with it: the
+/// slot model clusters by its values, and its per-pixel raised mask is what the slot file's
 /// readout (`moving_colour`) reads.
 pub const CUE_HEAD: &[u8] = include_bytes!("../default/cue_head.safetensors");
 

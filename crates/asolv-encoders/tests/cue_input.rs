@@ -10,14 +10,14 @@ use asolv_encoders::training::backbone::{BackboneTrainConfig, Cue, CueBuilt, Cue
 use asolv_formats::{HostTensor, StateDict, safetensors_io, tensor_digest};
 
 fn backbone(seed: u64) -> StateDict {
-    // The default's cues (the moving ones) on a tiny backbone.
+    // The default's cues (the raised ones) on a tiny backbone.
     let backbone = DinoV2Config { embed_dim: 16, depth: 1, num_heads: 2, mlp_ratio: 2, patch_size: 2, pos_grid: 4, ..DinoV2Config::vit_s14() };
     let config = BackboneTrainConfig { backbone, input: (4, 6), seed, ..BackboneTrainConfig::sim_default() };
-    assert_eq!(config.cues, vec![Cue::Moving, Cue::MovingChromaticity]);
+    assert_eq!(config.cues, vec![Cue::Raised, Cue::RaisedChromaticity]);
     CueBuilt::new(&config, None, &Device::flex()).unwrap().backbone_dict()
 }
 
-/// A head of the moving cues whose weight is 0: every token wholly moving, of colour `colour`
+/// A head of the raised cues whose weight is 0: every token wholly raised, of colour `colour`
 /// (raw units; the head predicts them standardised).
 fn head_file(backbone: &StateDict, colour: [f32; 3]) -> StateDict {
     let (mean, std) = ([0.1f32, 0.2, 0.2, 0.1], [0.3f32, 0.5, 0.5, 0.4]);
@@ -26,7 +26,7 @@ fn head_file(backbone: &StateDict, colour: [f32; 3]) -> StateDict {
     let mut head = StateDict::default();
     head.insert("cue_head.weight", HostTensor::f32(vec![16, 16], vec![0.0; 256]));
     head.insert("cue_head.bias", HostTensor::f32(vec![16], bias));
-    head.info.insert("cues".into(), serde_json::json!(["moving", "moving_chromaticity"]));
+    head.info.insert("cues".into(), serde_json::json!(["raised", "raised_chromaticity"]));
     head.info.insert("cue_mean".into(), serde_json::json!(mean));
     head.info.insert("cue_std".into(), serde_json::json!(std));
     head.info.insert("backbone_digest".into(), serde_json::json!(tensor_digest(backbone)));

@@ -93,7 +93,7 @@ fn encode_without_weights_uses_the_embedded_default_and_says_so() {
     // What taught its backbone, label-free, from the weight file's metadata.
     let supervision = &sidecar["weights"]["embedded_default"]["supervision"];
     assert_eq!(supervision["labels"], false, "{sidecar}");
-    assert!(supervision["method"].as_str().unwrap().contains("colour of what moves"), "{supervision}");
+    assert!(supervision["method"].as_str().unwrap().contains("colour of what stands above the table"), "{supervision}");
     // Its slot model's checkpoint was chosen on labelled validation frames, and the sidecar says so.
     let selection = &sidecar["weights"]["embedded_default"]["checkpoint_selection"];
     assert_eq!((selection["labels"].as_bool(), selection["metric"].as_str()), (Some(true), Some("miou")), "{sidecar}");
@@ -738,20 +738,20 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
 
 #[test]
 fn the_embedded_default_finds_the_robot_and_the_container_in_held_out_frames() {
-    // The bars for the robot (0.7) and the container (0.5), on the first 3 of eval-seg's
-    // held-out frames: a regression check of the shipped weights and their readout, not a
-    // benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3) is reached on
-    // the 20 frames but not on these 3 (0.23), so it is not asserted.
+    // The bars for the robot (0.7), the container (0.5) and FG-ARI (0.8), on the first 3
+    // of eval-seg's held-out frames: a regression check of the shipped weights and their
+    // readout, not a benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3)
+    // is not reached (0.18 on the 20 frames, 0.02 on these 3), so it is not asserted.
     let dir = tempfile::tempdir().unwrap();
     let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["weights"]["embedded_default"].is_object(), "{}", v["weights"]);
-    assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("moving_colour")), "the default reads pixels by the colour of what moves");
+    assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("moving_colour")), "the default reads pixels by the colour of what stands out");
     let iou = |name: &str| v["per_object"][name]["iou"].as_f64().unwrap();
     assert!(iou("robot") >= 0.7 && iou("container") >= 0.5, "{}", v["per_object"]);
     let fg_ari = v["fg_ari"].as_f64().unwrap();
-    assert!(fg_ari >= 0.5, "FG-ARI {fg_ari}");
+    assert!(fg_ari >= 0.8, "FG-ARI {fg_ari}");
 }
 
 /// Narrow random-weight baseline files in the official formats (scripts/make_baseline_fixtures.py).

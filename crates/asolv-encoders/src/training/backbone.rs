@@ -185,14 +185,15 @@ pub struct BackboneTrainConfig {
 impl BackboneTrainConfig {
     /// asolv's stand-in for DINOv2: a 2-block, 128-wide ViT/8 at 192 x 256 (a 24 x 32 token
     /// grid, on which the container covers about 5 tokens and the cup 2), with positions,
-    /// trained to predict what moves and its colour, its features' affinities following that
-    /// colour (the embedded default's backbone; docs/experiments.md has the others tried).
+    /// trained to predict what stands above the table and its colour, its features' affinities
+    /// following that colour (the embedded default's backbone; docs/experiments.md has the
+    /// others tried).
     pub fn sim_default() -> Self {
         BackboneTrainConfig {
             backbone: DinoV2Config { embed_dim: 128, depth: 2, num_heads: 2, patch_size: 8, pos_grid: 16, ..DinoV2Config::vit_s14() },
             input: (192, 256),
             positions: true,
-            cues: vec![Cue::Moving, Cue::MovingChromaticity],
+            cues: vec![Cue::Raised, Cue::RaisedChromaticity],
             batch_size: 8,
             steps: 1200,
             lr: 1e-3,

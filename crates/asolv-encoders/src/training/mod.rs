@@ -161,8 +161,8 @@ pub struct TrainConfig {
     pub cluster_on: ClusterValues,
     /// Whether the clustering loss weighs each token by the inverse of how many of its frame's
     /// tokens share its values ([`balancing_weights`]), so that every thing in a frame counts
-    /// alike. It needs clustering on the colour of what moves ([`ClusterValues::BackboneCues`]
-    /// from a cue head with the moving cues), on whose scale [`backbone::AFFINITY_SCALE`] is
+    /// alike. It needs clustering on the colour of what stands out ([`ClusterValues::BackboneCues`]
+    /// from a cue head with the moving or the raised cues), on whose scale [`backbone::AFFINITY_SCALE`] is
     /// set (a patch of 64 pixels' chromaticities is not: within one object it differs by
     /// more than that).
     #[serde(default)]
@@ -274,11 +274,12 @@ impl TrainConfig {
     /// train-backbone` ([`backbone::BackboneTrainConfig::sim_default`]: a 2-block, 128-wide
     /// ViT/8 at 192x256, a 24x32 token grid), which it reconstructs (SOLV's target). On top of
     /// SOLV's objective, which alone gives one segment or position stripes here: the clustering
-    /// loss on the colour of what moves that the backbone's cue head predicts, the slot-value
+    /// loss on the colour of what stands above the table that the backbone's cue head predicts
+    /// (of what moves, with a backbone trained on the moving cues), the slot-value
     /// loss (each slot carries that colour at scale 1, so the merger tells objects apart by it;
     /// 10 gave the container 0.02 against 0.38 at 100 steps, docs/experiments.md) and slots
     /// seeded at each frame's most distinct tokens ([`SlotConfig::seeded_starts`]). 200 steps,
-    /// no merging in training (the embedded default keeps the run's step-100 checkpoint, the
+    /// no merging in training (the embedded default keeps the run's step-80 checkpoint, the
     /// best on validation frames: `train-slots --select-frames`). The file's metadata fills in the backbone
     /// (`use_pretrained_backbone` in the CLI), including what supervised it.
     pub fn sim_default() -> Self {
@@ -424,7 +425,7 @@ impl Built {
             return Err(EncoderError::Config(format!("slot model expects {}-d inputs, the backbone gives {} features and the cue input {} values", config.slots.input_dim, config.backbone.embed_dim, expected_input - config.backbone.embed_dim)));
         }
         if config.cluster_balanced && cue_head.as_ref().is_some_and(|h| !h.gives_colours()) {
-            return Err(EncoderError::Config("a balanced clustering loss needs colours: this cue head does not predict the cues moving and moving_chromaticity".into()));
+            return Err(EncoderError::Config("a balanced clustering loss needs colours: this cue head does not predict the cues moving and moving_chromaticity, or raised and raised_chromaticity".into()));
         }
         let slots = init.slots.as_ref().map(|d| d.clone().strip_prefix("module."));
         let mut l = match &slots {

@@ -52,7 +52,7 @@ pub struct TrainBackboneArgs {
     /// stands above the table top, from the surface points' heights, and its colour), and
     /// objects (the ray-cast object ids, one-hot: labels, recorded so in the weights'
     /// supervision; the feature affinity then follows them).
-    #[arg(long, value_delimiter = ',', default_value = "moving,moving_chromaticity")]
+    #[arg(long, value_delimiter = ',', default_value = "raised,raised_chromaticity")]
     pub cues: Vec<String>,
     /// Transformer blocks (default 2).
     #[arg(long)]

@@ -109,7 +109,7 @@ pub struct TrainSlotsArgs {
     /// cue_head.safetensors beside --backbone-weights].
     #[arg(long)]
     pub cue_head: Option<PathBuf>,
-    /// The spatial binder reads the cue head's values (the colour of what moves) beside the
+    /// The spatial binder reads the cue head's values (the colour of what stands out) beside the
     /// backbone's features, this many times them (0: the features alone, as SOLV; see
     /// docs/training.md). The slot file then carries the head.
     #[arg(long)]
