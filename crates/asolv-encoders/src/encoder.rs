@@ -235,7 +235,7 @@ impl AsolvEncoder {
     /// Itself, where it has what its pixel readout needs.
     fn checked_readout(self) -> Result<Self, EncoderError> {
         match (&self.config.slots.pixels, &self.pixel_cues) {
-            (PixelReadout::MovingColour, Err(why)) => Err(EncoderError::Config(format!("the moving_colour pixel readout needs the backbone's cue head, the per-pixel moving mask it predicts ({why})"))),
+            (PixelReadout::MovingColour, Err(why)) => Err(EncoderError::Config(format!("the moving_colour pixel readout needs the backbone's cue head, the per-pixel mask (moving or raised) it predicts ({why})"))),
             (PixelReadout::MovingColour, Ok(head)) if !head.predicts_mask() => Err(EncoderError::Config("the moving_colour pixel readout needs a cue head that predicts the cue \"moving\" or \"raised\"; this one predicts neither".into())),
             _ => Ok(self),
         }
@@ -273,7 +273,7 @@ impl AsolvEncoder {
     fn segment_first(&self, frames: &[RgbImage], labelled: usize) -> Result<Segmented, EncoderError> {
         let features = self.features_of(self.preprocess(frames)?)?;
         let labelled = labelled.min(frames.len());
-        // The readout's moving mask, for the frames to label only.
+        // The readout's mask (raised or moving), for the frames to label only.
         let moving = match (self.config.slots.pixels, &self.pixel_cues) {
             (PixelReadout::MovingColour, Ok(head)) => head.mask_pixels(features.clone().narrow(0, 0, labelled), self.config.slots.grid).map(read_floats).transpose()?,
             _ => None,

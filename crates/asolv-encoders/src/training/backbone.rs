@@ -657,6 +657,10 @@ enum Standout {
 }
 
 impl Standout {
+    /// The masks in the order they are preferred where a head predicts both: the raised one
+    /// keeps the robot's fixed base, which never moves.
+    const PREFERRED: [Standout; 2] = [Standout::Raised, Standout::Moving];
+
     /// (the mask's cue, its colour's cue)
     fn cues(self) -> (Cue, Cue) {
         match self {
@@ -665,15 +669,14 @@ impl Standout {
         }
     }
 
-    /// The mask `cues` predict: the raised one where they have it (it keeps the robot's fixed
-    /// base), else the moving one.
+    /// The mask `cues` predict, the first of [`Self::PREFERRED`] they have.
     fn mask_in(cues: &[Cue]) -> Option<Standout> {
-        [Standout::Raised, Standout::Moving].into_iter().find(|s| cues.contains(&s.cues().0))
+        Self::PREFERRED.into_iter().find(|s| cues.contains(&s.cues().0))
     }
 
-    /// Where `cues` have both the mask and its colour, as [`Self::mask_in`] prefers them.
+    /// The first of [`Self::PREFERRED`] whose mask and colour `cues` both have.
     fn colour_in(cues: &[Cue]) -> Option<Standout> {
-        [Standout::Raised, Standout::Moving].into_iter().find(|s| {
+        Self::PREFERRED.into_iter().find(|s| {
             let (mask, colour) = s.cues();
             cues.contains(&mask) && cues.contains(&colour)
         })
@@ -710,8 +713,9 @@ impl Grouping {
 
 /// The values tokens are grouped by, from per-token cues (B, N, C) standardised by `mean` and
 /// `std` in the channel order of `cues`: each token's object fractions ([`Cue::Objects`], raw:
-/// one object's tokens at its one-hot, the stage at 0), or the colour of what moves in it
-/// ([`moving_colour`]), as [`Grouping::of`] decides; None where the cues allow neither.
+/// one object's tokens at its one-hot, the stage at 0), or the colour of what stands out in it
+/// ([`moving_colour`] of the chosen mask), as [`Grouping::of`] decides; None where the cues
+/// allow neither.
 fn grouping_values(cues: &[Cue], mean: &[f32], std: &[f32], token_cues: Tensor<3>) -> Option<Tensor<3>> {
     let offset = |cue: Cue| cues.iter().position(|&c| c == cue).map(|at| cues[..at].iter().map(|c| c.channels()).sum::<usize>());
     let device = token_cues.device();

@@ -245,6 +245,8 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
         for t in 0..frames_here {
             let mut maps = Vec::new();
             let mut offsets = Vec::new();
+            // Both raised cues store the same mask: made once per frame.
+            let mut raised: Option<Vec<f32>> = None;
             for &cue in &config.cues {
                 match cue {
                     Cue::Chromaticity | Cue::Foreground | Cue::ForegroundChromaticity => {}
@@ -254,10 +256,10 @@ fn render(args: &TrainBackboneArgs, config: &BackboneTrainConfig) -> Result<CueF
                     }
                     Cue::Depth => maps.extend(standardised(&depths[t])),
                     Cue::Objects => maps.extend(object_planes(&env, &surfaces[t], cue_size, (h, w))),
-                    Cue::Raised | Cue::RaisedChromaticity => {
+                    Cue::Raised | Cue::RaisedChromaticity => maps.extend_from_slice(raised.get_or_insert_with(|| {
                         let plane: Vec<f32> = surfaces[t].raised().into_iter().map(|r| f32::from(u8::from(r))).collect();
-                        maps.extend(resize_plane(&plane, cue_size, (h, w)));
-                    }
+                        resize_plane(&plane, cue_size, (h, w))
+                    })),
                     Cue::Flow => {
                         let later = &surfaces[(t + args.flow_frames).min(frames_here - 1)].poses;
                         let flow = surfaces[t].flow_to(later);
