@@ -1,6 +1,7 @@
 //! The A-SOLV encoder and its parts: a DINOv2 backbone, SOLV's slot model (spatial binder,
 //! temporal binder, merger, decoder) and the paper's what/where head.
 
+pub mod any;
 mod attention;
 pub mod baselines;
 pub mod cue_input;
@@ -19,6 +20,7 @@ pub mod weights;
 
 use std::path::PathBuf;
 
+pub use any::AnyEncoder;
 pub use burn;
 pub use baselines::{Baseline, BaselineEncoder};
 pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, WeightSource, WeightsInfo};

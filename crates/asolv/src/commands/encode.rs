@@ -5,7 +5,7 @@ use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::masks::overlay;
 use asolv_encoders::preprocess::{collect_image_paths, load_image};
 use asolv_encoders::global;
-use asolv_encoders::{AsolvConfig, AsolvEncoder, BackboneGlobal, Baseline, BaselineEncoder, Encoder, WeightSource};
+use asolv_encoders::{AnyEncoder, AsolvConfig, BackboneGlobal, Baseline, WeightSource};
 use image::RgbImage;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -70,15 +70,15 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         bail!("no PNG or JPEG images in {:?}", args.inputs);
     }
     let encoder = match args.baseline.as_deref() {
-        None => Chosen::Asolv(args.encoder.build(&device)?),
+        None => AnyEncoder::Asolv(args.encoder.build(&device)?),
         Some(global::NAME) if args.save_masks.is_some() => bail!("--save-masks needs slot masks: {} gives one global embedding per frame", global::NAME),
-        Some(global::NAME) => Chosen::Global(BackboneGlobal::new(args.encoder.build(&device)?)),
+        Some(global::NAME) => AnyEncoder::Global(BackboneGlobal::new(args.encoder.build(&device)?)),
         Some(name) => {
             let kind = Baseline::parse(name).with_context(|| format!("--baseline {name:?}: not {}, {}", global::NAME, baseline_names()))?;
             if args.save_masks.is_some() {
                 bail!("--save-masks needs slot masks: {name} gives one global embedding per frame");
             }
-            Chosen::Baseline(args.baselines.spec(kind)?.build(&device)?)
+            AnyEncoder::Baseline(args.baselines.spec(kind)?.build(&device)?)
         }
     };
     let dim = encoder.get().dim();
@@ -93,10 +93,9 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     let mut all = Vec::with_capacity(paths.len() * dim);
     for chunk in paths.chunks(args.batch) {
         let frames = chunk.iter().map(|p| load_image(p)).collect::<Result<Vec<_>, _>>()?;
-        match &encoder {
-            Chosen::Baseline(e) => all.extend(e.encode(&frames)?),
-            Chosen::Global(e) => all.extend(e.encode(&frames)?),
-            Chosen::Asolv(e) => {
+        match encoder.slots() {
+            None => all.extend(encoder.get().encode(&frames)?),
+            Some(e) => {
                 let representation = match &args.save_masks {
                     Some(dir) => {
                         let segmented = e.segment(&frames)?;
@@ -115,19 +114,14 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
     asolv_formats::npy::write(&args.out, &[paths.len(), dim], &all)?;
-    let (layout, config, weights) = match &encoder {
-        Chosen::Asolv(e) => (asolv_layout(e.config()), serde_json::to_value(e.config())?, e.weights().clone()),
-        Chosen::Baseline(e) => (format!("global embedding ({dim})"), serde_json::to_value(e.config())?, e.weights().clone()),
-        Chosen::Global(e) => (format!("global embedding ({dim}): the mean of the backbone's patch tokens"), e.identity()["config"].clone(), e.weights().clone()),
-    };
     let sidecar = Sidecar {
         asolv_version: env!("CARGO_PKG_VERSION"),
         encoder: encoder.get().name(),
         matmul: asolv_encoders::matmul_description(),
         shape: [paths.len(), dim],
-        layout,
-        config,
-        weights,
+        layout: encoder.layout(),
+        config: encoder.config_json(),
+        weights: encoder.weights().clone(),
         inputs: paths,
         output: args.out.clone(),
         masks_dir: args.save_masks.clone(),
@@ -140,33 +134,6 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         outln!("wrote {} ({} frames x {dim}) and {}", args.out.display(), sidecar.shape[0], sidecar_path(&args.out).display())?;
     }
     Ok(sidecar)
-}
-
-/// The encoder `encode` runs: A-SOLV (with slot masks), its backbone pooled, or a
-/// global-embedding baseline.
-enum Chosen {
-    Asolv(AsolvEncoder),
-    Global(BackboneGlobal),
-    Baseline(BaselineEncoder),
-}
-
-impl Chosen {
-    fn get(&self) -> &dyn Encoder {
-        match self {
-            Chosen::Asolv(e) => e,
-            Chosen::Global(e) => e,
-            Chosen::Baseline(e) => e,
-        }
-    }
-}
-
-fn asolv_layout(config: &AsolvConfig) -> String {
-    if config.head.what_only {
-        format!("{} slots x what({})", config.head.k, config.slots.slot_dim)
-    } else {
-        let g = config.head.where_grid;
-        format!("{} slots x [what({}), where({}x{})]", config.head.k, config.slots.slot_dim, g, g)
-    }
 }
 
 /// One PNG per frame with its merged slots' segments overlaid.
