@@ -26,13 +26,12 @@ fn head(k: usize, what_only: bool, where_scale: Option<f32>) -> HeadConfig {
     HeadConfig { k, what_only, where_scale, ..Default::default() }
 }
 
+/// `batch`, checked before any weights are loaded.
+fn checked_batch(batch: usize) -> PyResult<usize> {
+    if batch == 0 { Err(PyValueError::new_err("batch must be at least 1")) } else { Ok(batch) }
+}
+
 impl PyEncoder {
-    fn new_checked(encoder: AnyEncoder, batch: usize) -> PyResult<Self> {
-        if batch == 0 {
-            return Err(PyValueError::new_err("batch must be at least 1"));
-        }
-        Ok(PyEncoder { encoder, batch })
-    }
 
     /// The A-SOLV encoder, for what only it gives (slot masks).
     fn slots(&self) -> PyResult<&AsolvEncoder> {
@@ -49,8 +48,9 @@ impl PyEncoder {
     #[new]
     #[pyo3(signature = (k = 4, what_only = false, where_scale = None, batch = 8))]
     fn new(k: usize, what_only: bool, where_scale: Option<f32>, batch: usize) -> PyResult<Self> {
+        let batch = checked_batch(batch)?;
         let encoder = AsolvEncoder::embedded_default(head(k, what_only, where_scale), &Device::flex()).map_err(to_py)?;
-        Self::new_checked(AnyEncoder::Asolv(encoder), batch)
+        Ok(PyEncoder { encoder: AnyEncoder::Asolv(encoder), batch })
     }
 
     /// The A-SOLV encoder from a DINOv2 weight file (the official `.pth`, or safetensors) and a
@@ -58,8 +58,9 @@ impl PyEncoder {
     #[staticmethod]
     #[pyo3(signature = (backbone, slots, k = 4, what_only = false, where_scale = None, batch = 8))]
     fn from_files(backbone: PathBuf, slots: PathBuf, k: usize, what_only: bool, where_scale: Option<f32>, batch: usize) -> PyResult<Self> {
+        let batch = checked_batch(batch)?;
         let encoder = AsolvEncoder::from_files(&backbone, &slots, head(k, what_only, where_scale), &Device::flex()).map_err(to_py)?;
-        Self::new_checked(AnyEncoder::Asolv(encoder), batch)
+        Ok(PyEncoder { encoder: AnyEncoder::Asolv(encoder), batch })
     }
 
     /// A baseline of Table I by name (resnet50, moco, byol, clip, dinov2) from its weight file,
@@ -68,6 +69,7 @@ impl PyEncoder {
     #[staticmethod]
     #[pyo3(signature = (name, weights = None, seed = 0, batch = 8))]
     fn baseline(py: Python<'_>, name: &str, weights: Option<PathBuf>, seed: u64, batch: usize) -> PyResult<Self> {
+        let batch = checked_batch(batch)?;
         let device = Device::flex();
         let encoder = if name == global::NAME {
             if weights.is_some() {
@@ -89,7 +91,7 @@ impl PyEncoder {
                 }
             }
         };
-        Self::new_checked(encoder, batch)
+        Ok(PyEncoder { encoder, batch })
     }
 
     /// (N, H, W, 3) uint8 frames -> (N, dim) float32, as `asolv encode` writes them.

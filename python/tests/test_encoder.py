@@ -162,3 +162,8 @@ def test_the_pooled_backbone_gives_one_vector_per_frame():
     pooled = asolv.Encoder.baseline("backbone-global")
     out = pooled.encode(frames(2, h=96, w=128))
     assert out.shape == (2, pooled.dim) == (2, 128)
+
+
+def test_a_batch_of_zero_frames_is_refused():
+    with pytest.raises(ValueError, match="batch must be at least 1"):
+        asolv.Encoder(batch=0)

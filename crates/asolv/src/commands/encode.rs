@@ -93,19 +93,13 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
     let mut all = Vec::with_capacity(paths.len() * dim);
     for chunk in paths.chunks(args.batch) {
         let frames = chunk.iter().map(|p| load_image(p)).collect::<Result<Vec<_>, _>>()?;
-        match encoder.slots() {
-            None => all.extend(encoder.get().encode(&frames)?),
-            Some(e) => {
-                let representation = match &args.save_masks {
-                    Some(dir) => {
-                        let segmented = e.segment(&frames)?;
-                        save_masks(e.config(), &segmented.labels, &frames, chunk, dir)?;
-                        segmented.output.representation
-                    }
-                    None => e.encode_images(&frames)?.representation,
-                };
-                all.extend(representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
+        match (encoder.slots(), &args.save_masks) {
+            (Some(e), Some(dir)) => {
+                let segmented = e.segment(&frames)?;
+                save_masks(e.config(), &segmented.labels, &frames, chunk, dir)?;
+                all.extend(segmented.output.representation.try_into_vec_as::<f32>().map_err(|e| anyhow::anyhow!("{e:?}"))?);
             }
+            _ => all.extend(encoder.get().encode(&frames)?),
         }
         bar.inc(chunk.len() as u64);
     }
