@@ -3,6 +3,7 @@
 
 use std::ffi::CString;
 use std::path::PathBuf;
+use std::time::Instant;
 
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::head::HeadConfig;
@@ -96,19 +97,26 @@ impl PyEncoder {
 
     /// (N, H, W, 3) uint8 frames -> (N, dim) float32, as `asolv encode` writes them.
     fn encode<'py>(&self, py: Python<'py>, frames: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(self._encode_timed(py, frames)?.0)
+    }
+
+    /// `encode`, and the seconds its forward passes took: the rest of the call is what Python
+    /// costs (scripts/bench_python.py measures it).
+    fn _encode_timed<'py>(&self, py: Python<'py>, frames: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, f64)> {
         let images = images_of(frames)?;
         let dim = self.encoder.get().dim();
-        let floats = py
-            .detach(|| -> Result<Vec<f32>, EncoderError> {
+        let (floats, seconds) = py
+            .detach(|| -> Result<(Vec<f32>, f64), EncoderError> {
+                let started = Instant::now();
                 let mut all = Vec::with_capacity(images.len() * dim);
                 for chunk in images.chunks(self.batch) {
                     all.extend(self.encoder.get().encode(chunk)?);
                 }
-                Ok(all)
+                Ok((all, started.elapsed().as_secs_f64()))
             })
             .map_err(to_py)?;
         let bytes: Vec<u8> = floats.iter().flat_map(|v| v.to_ne_bytes()).collect();
-        numpy_array(py, &bytes, "float32", &[images.len(), dim])
+        Ok((numpy_array(py, &bytes, "float32", &[images.len(), dim])?, seconds))
     }
 
     /// (N, H, W, 3) uint8 frames -> (N, H, W) uint8: each pixel's merged slot (0..K), or K

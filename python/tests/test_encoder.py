@@ -1,33 +1,15 @@
 """asolv.Encoder against the CLI's `asolv encode`, and its errors."""
 
-import os
-import shutil
 import struct
 import subprocess
 import threading
 import time
 import zlib
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import asolv
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def asolv_cli():
-    """The CLI binary: $ASOLV_BIN (CI sets it, and then it must exist), else the release
-    build of this checkout, else `asolv` on PATH."""
-    named = os.environ.get("ASOLV_BIN")
-    if named:
-        assert Path(named).is_file(), f"ASOLV_BIN={named} does not exist"
-        return named
-    built = REPO / "target" / "release" / "asolv"
-    if built.is_file():
-        return str(built)
-    return shutil.which("asolv")
 
 
 def write_png(path, frame):
@@ -69,10 +51,7 @@ def test_the_default_encoder_gives_k_slots_of_what_and_where(encoder):
     assert asolv.Encoder(what_only=True).dim == 4 * 128
 
 
-def test_encode_equals_the_cli_bit_for_bit(encoder, tmp_path):
-    cli = asolv_cli()
-    if cli is None:
-        pytest.skip("no asolv CLI built (cargo build --release -p asolv) and ASOLV_BIN unset")
+def test_encode_equals_the_cli_bit_for_bit(encoder, cli, tmp_path):
     batch = frames(10, seed=1)
     for i, frame in enumerate(batch):
         write_png(tmp_path / f"frame_{i:02d}.png", frame)
