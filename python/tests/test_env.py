@@ -86,16 +86,21 @@ def test_a_vector_of_8_copies_runs_each_as_its_own_seed():
     assert np.array_equal(obs["joints"][3], last["joints"])
 
 
-def test_steps_equal_asolv_replay_on_the_same_actions(cli, tmp_path):
+TOTO_SIM = os.environ.get("ASOLV_TOTO_SIM")
+SCENES = ["asolv", pytest.param(f"toto:{TOTO_SIM}", marks=pytest.mark.skipif(TOTO_SIM is None, reason="needs TOTO's files (ASOLV_TOTO_SIM)"), id="toto")]
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_steps_equal_asolv_replay_on_the_same_actions(cli, tmp_path, scene):
     episodes = []
     for k in range(2):
         tank_pos, joints, joint_vel = asolv._asolv.initial_state(500 + k)
         episodes.append({"tank_pos": tank_pos, "init_joints": joints, "init_qvel": joint_vel, "actions": wavy_actions(300, k).tolist()})
     path = tmp_path / "replay.json"
     path.write_text(json.dumps({"episodes": episodes}))
-    out = subprocess.run([cli, "replay", "--input", str(path), "--json"], check=True, capture_output=True, text=True)
+    out = subprocess.run([cli, "replay", "--scene", scene, "--input", str(path), "--json"], check=True, capture_output=True, text=True)
     replayed = json.loads(out.stdout)["episodes"]
-    env = asolv.PourEnv(toto_reset=True)
+    env = asolv.PourEnv(scene=scene, toto_reset=True)
     for episode, reference in zip(episodes, replayed):
         env.reset(options={"state": {"tank_pos": episode["tank_pos"], "joints": episode["init_joints"], "joint_vel": episode["init_qvel"]}})
         joints, rewards = [], []
@@ -124,9 +129,9 @@ def test_the_expert_pours_in_the_env_as_it_did_when_collected(cli, tmp_path):
     assert info["spheres_in_container"] == round(reward * 12 / 100)
 
 
-@pytest.mark.skipif("ASOLV_TOTO_SIM" not in os.environ, reason="needs TOTO's init_positions.pickle (ASOLV_TOTO_SIM)")
+@pytest.mark.skipif(TOTO_SIM is None, reason="needs TOTO's init_positions.pickle (ASOLV_TOTO_SIM)")
 def test_totos_fixed_starts_are_read_from_its_pickle():
-    pickle = Path(os.environ["ASOLV_TOTO_SIM"]) / "init_positions.pickle"
+    pickle = Path(TOTO_SIM) / "init_positions.pickle"
     starts = asolv._asolv.load_init_positions(str(pickle))
     env = asolv.PourEnv(privileged=True, init_positions=pickle)
     for i in (0, len(starts) - 1):
