@@ -39,10 +39,7 @@ class Dataset:
     def frames(self, i, steps=None):
         """Episode i's camera frames before ``steps`` (default: every state, 0..T), exactly as
         they were seen: (len(steps), 240, 320, 3) uint8."""
-        i = self._index(i)
-        if steps is None:
-            steps = range(self[i]["length"] + 1)
-        return self._native.render(i, [int(t) for t in steps])
+        return self._native.render(self._index(i), None if steps is None else [int(t) for t in steps])
 
     def to_toto(self, path, images=False):
         """Writes TOTO's dataset pickle (a list of dicts of observations, actions, rewards,

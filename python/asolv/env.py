@@ -133,14 +133,13 @@ class PourEnv(gym.Env):
 
 
 def _vector(value, n, what):
-    """``value`` as a list of ``n`` finite floats, or a ValueError naming what is wrong."""
+    """``value`` as a list of ``n`` floats, or a ValueError naming what is wrong (the simulation
+    refuses non-finite values itself)."""
     if value is None:
         raise ValueError(f"{what} is missing: expected {n} numbers")
     array = np.asarray(value, dtype=np.float64)
     if array.shape != (n,):
         raise ValueError(f"{what} must have shape ({n},), not {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{what} must be finite, got {array.tolist()}")
     return array.tolist()
 
 

@@ -70,18 +70,20 @@ impl PyDataset {
         dict.set_item("joints", numpy_array(py, &f64_bytes(episode.joints.iter().flatten().copied()), "float64", &[t + 1, 7])?)?;
         dict.set_item("rewards", numpy_array(py, &f64_bytes(episode.rewards.iter().copied()), "float64", &[t])?)?;
         let n = episode.record.state_size;
-        let states: Vec<f64> = (0..=t).flat_map(|k| episode.sim_state(k).physics).collect();
-        dict.set_item("states", numpy_array(py, &f64_bytes(states), "float64", &[t + 1, n])?)?;
+        dict.set_item("states", numpy_array(py, &f64_bytes(episode.states().iter().copied()), "float64", &[t + 1, n])?)?;
         if let Some(frames) = &episode.frames {
             dict.set_item("frames", numpy_array(py, &frames.rgb, "uint8", &[frames.len(), frames.height, frames.width, 3])?)?;
         }
         Ok(dict)
     }
 
-    /// Episode `i`'s camera frames before the given steps (0..=T), re-rendered from its stored
-    /// states exactly as they were seen: (len(steps), 240, 320, 3) uint8.
-    fn render<'py>(&mut self, py: Python<'py>, i: usize, steps: Vec<usize>) -> PyResult<Bound<'py, PyAny>> {
+    /// Episode `i`'s camera frames before the given steps (0..=T; None: all of them),
+    /// re-rendered from its stored states exactly as they were seen: (len(steps), 240, 320, 3)
+    /// uint8.
+    #[pyo3(signature = (i, steps = None))]
+    fn render<'py>(&mut self, py: Python<'py>, i: usize, steps: Option<Vec<usize>>) -> PyResult<Bound<'py, PyAny>> {
         let episode = self.episode(i)?;
+        let steps = steps.unwrap_or_else(|| (0..=episode.len()).collect());
         if let Some(&bad) = steps.iter().find(|&&t| t > episode.len()) {
             return Err(PyIndexError::new_err(format!("step {bad} of an episode of {} actions (states 0..={})", episode.len(), episode.len())));
         }

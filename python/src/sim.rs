@@ -30,7 +30,7 @@ impl PySim {
 
     /// Resets to a given state. `like_toto`: TOTO's `_reset_with_states` to the letter (the
     /// spheres' bodies moved to the mug, as `asolv replay` does), else asolv's reset (the same
-    /// places reached through the spheres' joints, so that `state()` describes the episode).
+    /// places reached through the spheres' joints, so that a stored state describes the episode).
     #[pyo3(signature = (tank_pos, joints, joint_vel, like_toto = false))]
     fn reset_state(&mut self, tank_pos: [f64; 3], joints: [f64; 7], joint_vel: [f64; 7], like_toto: bool) -> PyResult<[f64; 7]> {
         let s = InitialState { tank_pos, joints, joint_vel };
@@ -81,23 +81,6 @@ impl PySim {
     #[getter]
     fn steps(&self) -> usize {
         self.env.steps()
-    }
-
-    /// Where the 12 spheres are, (12, 3) as nested lists.
-    #[getter]
-    fn sphere_positions(&self) -> Vec<[f64; 3]> {
-        self.env.sphere_positions()
-    }
-
-    /// MuJoCo's integration state, the container's position and the step count: what
-    /// `set_state` puts back exactly.
-    fn get_state(&self) -> (Vec<f64>, [f64; 3], usize) {
-        let s = self.env.state();
-        (s.physics, s.tank_pos, s.steps)
-    }
-
-    fn set_state(&mut self, physics: Vec<f64>, tank_pos: [f64; 3], steps: usize) -> PyResult<()> {
-        self.env.set_state(&asolv_sim::SimState { physics, tank_pos, steps }).map_err(sim_to_py)
     }
 }
 

@@ -171,3 +171,5 @@ def test_bad_settings_raise_a_clear_error(tmp_path):
         env.reset(options={"tank": 1})
     with pytest.raises(ValueError, match="tank_pos"):
         env.reset(options={"state": {"tank_pos": [9.0, 0.0, 0.5], "joints": np.zeros(7)}})
+    with pytest.raises(ValueError, match="non-finite"):
+        env.reset(options={"state": {"tank_pos": [0.4, 0.0, 0.55], "joints": [np.nan] * 7}})

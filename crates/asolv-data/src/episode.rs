@@ -70,6 +70,11 @@ impl Episode {
         self.actions.is_empty()
     }
 
+    /// (T + 1, state_size) MuJoCo integration states, row-major.
+    pub fn states(&self) -> &[f64] {
+        &self.states
+    }
+
     /// The simulation state before action `t` (`t == len()`: after the last).
     pub fn sim_state(&self, t: usize) -> SimState {
         let n = self.record.state_size;
