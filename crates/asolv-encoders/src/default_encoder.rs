@@ -16,7 +16,7 @@
 //! labels); the slot model's clustering loss groups tokens by the colour its cue head predicts,
 //! and its pixels are read with the head's raised mask ([`CUE_HEAD`]).
 //! (`default/backbone.json` and `default/train.json` record the two runs that made the shipped
-//! files.) The slot model's loss uses no labels; its checkpoint (step 80 of 200) was kept for its
+//! files.) The slot model's loss uses no labels; its checkpoint (step 490 of 500) was kept for its
 //! score on labelled validation frames, which [`checkpoint_selection`] reports.
 
 use crate::EncoderError;

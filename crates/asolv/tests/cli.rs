@@ -171,7 +171,7 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     let backbone = bb.join("backbone.safetensors");
     let o = asolv(&[
         "train-slots", "--sim-episodes", "1", "--frame-step", "50", "--backbone-weights", backbone.to_str().unwrap(), "--epochs", "1", "--steps-per-epoch", "2",
-        "--batch-size", "2", "--slot-value-weight", "0.5", "--slot-value-scale", "4", "--merge-distance", "0", "--cluster-balanced", "--out", slots.to_str().unwrap(),
+        "--batch-size", "2", "--slot-value-weight", "0.5", "--slot-value-scale", "4", "--merge-distance", "0", "--cluster-balanced", "false", "--out", slots.to_str().unwrap(),
         "--json",
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -185,7 +185,8 @@ fn train_backbone_then_train_slots_on_its_frozen_features_gives_an_encoder_that_
     assert_eq!((config["slot_value_weight"].as_f64(), config["slot_value_scale"].as_f64(), config["merge_distance"].as_f64()), (Some(0.5), Some(4.0), Some(0.0)));
     assert_eq!(config["backbone_supervision"]["labels"], false);
     assert!(config["backbone_supervision"]["method"].as_str().unwrap().contains("feature affinity"), "{}", config["backbone_supervision"]);
-    assert_eq!((config["cluster_balanced"].as_bool(), config["slots"]["seeded_starts"].as_bool()), (Some(true), Some(true)), "seeded: the preset's");
+    assert_eq!(config["cluster_balanced"].as_bool(), Some(false), "the preset's balancing turned off by the flag");
+    assert_eq!((config["slots"]["num_slots"].as_u64(), config["slots"]["seeded_starts"].as_bool()), (Some(12), Some(true)), "12 seeded slots: the preset's");
     // The slot file names its backbone: on the one it was trained on it segments, on another
     // it is refused.
     let seg = |backbone: &std::path::Path| {
@@ -737,19 +738,20 @@ fn eval_seg_prints_its_scores_and_writes_overlays() {
 }
 
 #[test]
-fn the_embedded_default_finds_the_robot_and_the_container_in_held_out_frames() {
-    // The bars for the robot (0.7), the container (0.5) and FG-ARI (0.8), on the first 3
-    // of eval-seg's held-out frames: a regression check of the shipped weights and their
-    // readout, not a benchmark (docs/results.md has the 20-frame figures). The cup's bar (0.3)
-    // is not reached (0.18 on the 20 frames, 0.02 on these 3), so it is not asserted.
+fn the_embedded_default_finds_the_robot_the_container_and_the_cup_in_held_out_frames() {
+    // The bars for the robot (0.7), the container (0.5), the cup (0.3), FG-ARI (0.8) and
+    // the container's "where" (within one grid cell), on the first 3 of eval-seg's held-out
+    // frames: a regression check of the shipped weights and their readout, not a benchmark
+    // (docs/results.md has the 20-frame figures).
     let dir = tempfile::tempdir().unwrap();
     let o = asolv(&["eval-seg", "--frames", "3", "--out", dir.path().join("seg").to_str().unwrap(), "--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["weights"]["embedded_default"].is_object(), "{}", v["weights"]);
     assert_eq!((v["segmentation"].as_str(), v["pixels"].as_str()), (Some("binder"), Some("moving_colour")), "the default reads pixels by the colour of what stands out");
-    let iou = |name: &str| v["per_object"][name]["iou"].as_f64().unwrap();
-    assert!(iou("robot") >= 0.7 && iou("container") >= 0.5, "{}", v["per_object"]);
+    let object = |name: &str, field: &str| v["per_object"][name][field].as_f64().unwrap();
+    assert!(object("robot", "iou") >= 0.7 && object("container", "iou") >= 0.5 && object("cup", "iou") >= 0.3, "{}", v["per_object"]);
+    assert!(object("container", "where_error") <= 1.0, "{}", v["per_object"]);
     let fg_ari = v["fg_ari"].as_f64().unwrap();
     assert!(fg_ari >= 0.8, "FG-ARI {fg_ari}");
 }

@@ -195,9 +195,13 @@ pub struct TrainConfig {
     pub backbone_supervision: Option<backbone::Supervision>,
 }
 
-/// Epochs of 100 steps the default's slot model trains: its figures peak within the first 200
-/// steps and then fall (docs/experiments.md).
-const SIM_DEFAULT_EPOCHS: usize = 2;
+/// Epochs of 100 steps the default's slot model trains: with 12 balanced slots its validation
+/// mIoU still rises at step 490 (0.785); over 300 steps one seed of two plateaued at 0.49
+/// (docs/experiments.md).
+const SIM_DEFAULT_EPOCHS: usize = 5;
+/// Slots the default's binder starts from, before the head merges them to K: 12 gave the cup
+/// its own slot (8 left it 0.15 at best, docs/experiments.md).
+const SIM_DEFAULT_SLOTS: usize = 12;
 
 impl TrainConfig {
     /// SOLV's YouTube-VIS recipe on DINOv2 ViT-B/14 features at 336x504.
@@ -278,9 +282,11 @@ impl TrainConfig {
     /// (of what moves, with a backbone trained on the moving cues), the slot-value
     /// loss (each slot carries that colour at scale 1, so the merger tells objects apart by it;
     /// 10 gave the container 0.02 against 0.38 at 100 steps, docs/experiments.md) and slots
-    /// seeded at each frame's most distinct tokens ([`SlotConfig::seeded_starts`]). 200 steps,
-    /// no merging in training (the embedded default keeps the run's step-80 checkpoint, the
-    /// best on validation frames: `train-slots --select-frames`). The file's metadata fills in the backbone
+    /// seeded at each frame's most distinct tokens ([`SlotConfig::seeded_starts`]). 12 slots and
+    /// the balanced clustering loss ([`Self::cluster_balanced`]: the cup, a few dozen tokens,
+    /// counts as much as the robot), 500 steps, no merging in training (the embedded default
+    /// keeps the run's step-490 checkpoint, the best on validation frames: `train-slots
+    /// --select-frames`). The file's metadata fills in the backbone
     /// (`use_pretrained_backbone` in the CLI), including what supervised it.
     pub fn sim_default() -> Self {
         let pretrained = backbone::BackboneTrainConfig::sim_default();
@@ -295,6 +301,8 @@ impl TrainConfig {
         config.backbone_positions = true;
         config.cluster_on = ClusterValues::BackboneCues;
         config.slot_value_weight = 1.0;
+        config.slots.num_slots = SIM_DEFAULT_SLOTS;
+        config.cluster_balanced = true;
         config.epochs = SIM_DEFAULT_EPOCHS;
         // Merging in training (SOLV's, from the second epoch on) took the container from 0.74
         // at 100 steps to 0.01-0.34 after (docs/experiments.md); the head still merges to K.

@@ -94,9 +94,10 @@ pub struct TrainSlotsArgs {
     pub cluster_on: Option<String>,
     /// Weigh each token of the clustering loss by the inverse of how many tokens of its frame
     /// share its colour, so that every thing in a frame counts alike (--cluster-on
-    /// backbone_cues with a cue head of the moving cues).
-    #[arg(long)]
-    pub cluster_balanced: bool,
+    /// backbone_cues with a cue head of the moving or raised cues). On in sim-default;
+    /// `--cluster-balanced false` turns it off.
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub cluster_balanced: Option<bool>,
     /// Weight of the slot-value loss: each slot's first channels carry the mean clustering
     /// value of its tokens (needs --cluster-weight above 0; see docs/training.md).
     #[arg(long)]
@@ -211,7 +212,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
     config.set_cluster_weight(args.cluster_weight.unwrap_or(config.cluster_weight));
     config.slot_value_weight = args.slot_value_weight.unwrap_or(config.slot_value_weight);
     config.slot_value_scale = args.slot_value_scale.unwrap_or(config.slot_value_scale);
-    config.cluster_balanced |= args.cluster_balanced;
+    config.cluster_balanced = args.cluster_balanced.unwrap_or(config.cluster_balanced);
     if let Some(on) = &args.cluster_on {
         config.cluster_on = serde_json::from_value(serde_json::json!(on)).map_err(|_| anyhow::anyhow!("unknown --cluster-on {on:?}: chromaticity, backbone_features or backbone_cues"))?;
     }
