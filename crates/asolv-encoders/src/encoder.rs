@@ -33,12 +33,19 @@ pub trait Encoder {
     fn identity(&self) -> serde_json::Value;
     /// Encodes a batch of RGB frames: B * dim floats, row-major.
     fn encode(&self, frames: &[RgbImage]) -> Result<Vec<f32>, EncoderError>;
-    /// The representation plus, for slot encoders, the first frame with its slot masks
-    /// overlaid (a rollout GIF follows one rollout of a batch; reading every frame's pixels
-    /// into slots was 7% of an evaluation's time).
-    fn encode_with_first_overlay(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<RgbImage>), EncoderError> {
+    /// The representation plus, for slot encoders, the first frame's pixel labels (a rollout
+    /// GIF follows one rollout of a batch; reading every frame's pixels into slots was 7% of
+    /// an evaluation's time).
+    fn encode_with_first_labels(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<PixelLabels>), EncoderError> {
         Ok((self.encode(frames)?, None))
     }
+}
+
+/// One frame's pixels as slot labels, row-major: 0..k a merged slot, k the background.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PixelLabels {
+    pub labels: Vec<u8>,
+    pub k: usize,
 }
 
 /// A weight file an encoder was built from, for sidecars and caches.
@@ -382,10 +389,10 @@ impl Encoder for AsolvEncoder {
         read_floats(out.representation)
     }
 
-    fn encode_with_first_overlay(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<RgbImage>), EncoderError> {
-        let segmented = self.segment_first(frames, 1)?;
-        let overlay = frames.first().zip(segmented.labels.first()).map(|(f, labels)| crate::masks::overlay(f, labels, self.config.head.k));
-        Ok((read_floats(segmented.output.representation)?, overlay))
+    fn encode_with_first_labels(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<PixelLabels>), EncoderError> {
+        let mut segmented = self.segment_first(frames, 1)?;
+        let first = (!segmented.labels.is_empty()).then(|| PixelLabels { labels: segmented.labels.swap_remove(0), k: self.config.head.k });
+        Ok((read_floats(segmented.output.representation)?, first))
     }
 }
 

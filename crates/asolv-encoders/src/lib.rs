@@ -23,7 +23,7 @@ use std::path::PathBuf;
 pub use any::AnyEncoder;
 pub use burn;
 pub use baselines::{Baseline, BaselineEncoder};
-pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, WeightSource, WeightsInfo};
+pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, PixelLabels, WeightSource, WeightsInfo};
 pub use global::BackboneGlobal;
 pub use kernels::amx::available as amx_available;
 pub use kernels::{Matmul, matmul_description, matmul_mode, set_matmul};

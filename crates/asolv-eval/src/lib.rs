@@ -7,6 +7,7 @@ pub mod plot;
 pub mod repr;
 pub mod rollout;
 pub mod seg;
+pub mod slot_colours;
 pub mod table;
 
 pub use repr::Representation;

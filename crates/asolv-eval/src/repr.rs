@@ -45,32 +45,35 @@ impl Representation<'_> {
     }
 
     /// Observations `[joints(7), representation]` of several environments, one row each;
-    /// with `overlay_first`, also the first frame with its slot masks (for rollout videos).
-    pub fn observe(&self, envs: &mut [&mut PourEnv], renderer: Option<&mut Renderer>, overlay_first: bool) -> Result<Observed, EvalError> {
+    /// with `record_first`, also the first frame and, for slot encoders, its pixels' slots (for
+    /// rollout videos).
+    pub fn observe(&self, envs: &mut [&mut PourEnv], renderer: Option<&mut Renderer>, record_first: bool) -> Result<Observed, EvalError> {
         let extra = match self {
             Representation::JointsOnly => vec![vec![]; envs.len()],
             Representation::Privileged => envs.iter().map(|e| e.tank_pos().iter().map(|&x| x as f32).collect()).collect(),
             Representation::Encoded(encoder) => {
                 let renderer = renderer.ok_or_else(|| EvalError::Invalid("an image encoder needs a renderer".into()))?;
                 let frames: Vec<RgbImage> = envs.iter_mut().map(|e| render(renderer, e)).collect::<Result<_, _>>()?;
-                let (rows, overlay) = if overlay_first { encoder.encode_with_first_overlay(&frames)? } else { (encoder.encode(&frames)?, None) };
-                let first = overlay_first.then(|| overlay.unwrap_or_else(|| frames[0].clone()));
+                let (rows, first_labels) = if record_first { encoder.encode_with_first_labels(&frames)? } else { (encoder.encode(&frames)?, None) };
                 let d = encoder.dim();
-                return Ok(Observed { rows: join(envs, rows.chunks_exact(d).map(<[f32]>::to_vec).collect()), first_frame: first });
+                let rows = join(envs, rows.chunks_exact(d).map(<[f32]>::to_vec).collect());
+                let first_frame = record_first.then(|| frames.into_iter().next()).flatten();
+                return Ok(Observed { rows, first_frame, first_labels });
             }
         };
-        let first_frame = match (overlay_first, renderer) {
+        let first_frame = match (record_first, renderer) {
             (true, Some(r)) if !envs.is_empty() => Some(render(r, envs[0])?),
             _ => None,
         };
-        Ok(Observed { rows: join(envs, extra), first_frame })
+        Ok(Observed { rows: join(envs, extra), first_frame, first_labels: None })
     }
 }
 
-/// Observation rows and, when asked for, the first environment's frame.
+/// Observation rows and, when asked for, the first environment's frame and its pixels' slots.
 pub struct Observed {
     pub rows: Vec<Vec<f32>>,
     pub first_frame: Option<RgbImage>,
+    pub first_labels: Option<asolv_encoders::PixelLabels>,
 }
 
 fn join(envs: &[&mut PourEnv], extra: Vec<Vec<f32>>) -> Vec<Vec<f32>> {

@@ -50,7 +50,8 @@ pub struct RolloutResult {
 
 pub struct Evaluation {
     pub rollouts: Vec<RolloutResult>,
-    /// The first rollout's frames at its policy queries (empty unless asked for).
+    /// The first rollout's frames at its policy queries (empty unless asked for), with a slot
+    /// encoder's masks overlaid, each object's colour kept from frame to frame.
     pub first_frames: Vec<RgbImage>,
 }
 
@@ -124,6 +125,7 @@ pub fn evaluate(
     let rounds = asolv_sim::env::HORIZON.div_ceil(horizon);
     let workers = config.workers.max(1);
     let mut first_frames = Vec::new();
+    let mut colours = crate::slot_colours::SlotColours::default();
     for round in 0..rounds {
         // While the first rollout runs it is the first active one.
         let record = config.record_first && !running[0].done;
@@ -133,7 +135,12 @@ pub fn evaluate(
         }
         let mut envs: Vec<&mut PourEnv> = active.iter_mut().map(|r| &mut r.env).collect();
         let observed = repr.observe(&mut envs, renderer.as_mut(), record)?;
-        first_frames.extend(observed.first_frame);
+        if let Some(frame) = observed.first_frame {
+            first_frames.push(match &observed.first_labels {
+                Some(labels) => colours.overlay(&frame, labels),
+                None => frame,
+            });
+        }
         let chunks = policy.predict(&observed.rows.concat())?;
         for (r, chunk) in active.iter_mut().zip(chunks.chunks_exact(7 * horizon)) {
             r.player.set_chunk(chunk);

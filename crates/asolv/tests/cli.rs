@@ -57,9 +57,15 @@ fn encode_writes_representations_sidecar_and_masks_deterministically() {
 
 #[test]
 fn matmul_bf16_is_recorded_in_the_sidecar_and_close_to_f32() {
+    // Scene frames: on synthetic gradients the 12 slots have no objects to find, and bf16's
+    // rounding can flip which of them merge (a 78% difference, against 0.7% here).
     let dir = tempfile::tempdir().unwrap();
     let inputs = dir.path().join("in");
-    frames(&inputs, 2);
+    std::fs::create_dir_all(&inputs).unwrap();
+    for seed in ["2", "3"] {
+        let o = asolv(&["render", "--seed", seed, "--out", inputs.join(format!("f{seed}.png")).to_str().unwrap()]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
     let encode = |matmul: &str| {
         let out = dir.path().join(format!("{matmul}.npy"));
         let o = asolv(&["--matmul", matmul, "encode", inputs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--json"]);
