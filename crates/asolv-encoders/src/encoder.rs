@@ -390,8 +390,8 @@ impl Encoder for AsolvEncoder {
     }
 
     fn encode_with_first_labels(&self, frames: &[RgbImage]) -> Result<(Vec<f32>, Option<PixelLabels>), EncoderError> {
-        let mut segmented = self.segment_first(frames, 1)?;
-        let first = (!segmented.labels.is_empty()).then(|| PixelLabels { labels: segmented.labels.swap_remove(0), k: self.config.head.k });
+        let segmented = self.segment_first(frames, 1)?;
+        let first = segmented.labels.into_iter().next().map(|labels| PixelLabels { labels, k: self.config.head.k });
         Ok((read_floats(segmented.output.representation)?, first))
     }
 }

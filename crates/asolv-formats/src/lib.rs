@@ -17,18 +17,25 @@ pub use error::FormatError;
 pub use host_tensor::{HostData, HostTensor};
 pub use state_dict::{StateDict, sha256_bytes, sha256_file, tensor_digest};
 
-/// Writes `bytes` to `path` via a temporary file in the same folder and a rename, so readers
-/// and resumed jobs never see a partial file.
+/// Writes `bytes` to `path` atomically (see [`persist_atomic`]), synced to disk before the rename.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), FormatError> {
     use std::io::Write;
+    persist_atomic(path, |tmp| {
+        std::fs::File::create(tmp).and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all())).map_err(|e| FormatError::io(path, e))
+    })
+}
+
+/// Lets `write` produce `path`'s content in a temporary file of the same folder, then renames
+/// it into place, so readers and resumed jobs never see a partial file. `write` may be any
+/// writer that only takes a path (an optimizer's `save`, say); the temporary file is removed
+/// when it or the rename fails.
+pub fn persist_atomic<E: From<FormatError>>(path: &std::path::Path, write: impl FnOnce(&std::path::Path) -> Result<(), E>) -> Result<(), E> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let result = std::fs::File::create(&tmp)
-        .and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all()))
-        .and_then(|_| std::fs::rename(&tmp, path));
+    let result = write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(|e| FormatError::io(path, e).into()));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
-    result.map_err(|e| FormatError::io(path, e))
+    result
 }

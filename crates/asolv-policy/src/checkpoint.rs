@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use asolv_encoders::weights::{Init, ParamLoader};
-use asolv_formats::{HostTensor, StateDict};
+use asolv_formats::{HostTensor, StateDict, persist_atomic};
 use burn::optim::ModuleOptimizer;
 
 use crate::PolicyError;
@@ -31,12 +31,9 @@ pub(crate) fn check_stats(path: &Path, stats: &[&Stats]) -> Result<(), PolicyErr
     Ok(())
 }
 
-/// Optimizer state to `path` via a temporary file and a rename.
+/// Optimizer state to `path`, atomically.
 pub(crate) fn save_optimizer(optim: &ModuleOptimizer, path: &Path) -> Result<(), PolicyError> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp"));
-    optim.save(&tmp).map_err(|e| checkpoint_err(&tmp, format!("{e:?}")))?;
-    std::fs::rename(&tmp, path).map_err(|e| checkpoint_err(path, e))
+    persist_atomic(path, |tmp| optim.save(tmp).map_err(|e| checkpoint_err(tmp, format!("{e:?}"))))
 }
 
 /// Rows `idx` of a row-major (rows, dim) matrix: a training batch.

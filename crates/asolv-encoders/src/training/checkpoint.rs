@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use asolv_formats::{StateDict, safetensors_io, write_atomic};
+use asolv_formats::{StateDict, persist_atomic, safetensors_io, write_atomic};
 use burn::optim::ModuleOptimizer;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -33,10 +33,7 @@ pub(crate) fn read_progress<P: DeserializeOwned>(ckpt: &Path) -> Result<Option<P
 /// Writes step `step`'s model, optimizer and progress, then removes older steps.
 pub(crate) fn save_checkpoint(ckpt: &Path, step: usize, model: &StateDict, optim: &ModuleOptimizer, progress: &impl Serialize) -> Result<(), EncoderError> {
     safetensors_io::write(&step_file(ckpt, step, "safetensors"), model, HashMap::new())?;
-    let opt = step_file(ckpt, step, "optim");
-    let tmp = ckpt.join(".optim.tmp");
-    optim.save(&tmp).map_err(|e| checkpoint_err(&tmp, format!("{e:?}")))?;
-    std::fs::rename(&tmp, &opt).map_err(|e| checkpoint_err(&opt, e))?;
+    persist_atomic(&step_file(ckpt, step, "optim"), |tmp| optim.save(tmp).map_err(|e| checkpoint_err(tmp, format!("{e:?}"))))?;
     let text = serde_json::to_string(progress).map_err(|e| checkpoint_err(ckpt, e))?;
     write_atomic(&ckpt.join("progress.json"), text.as_bytes())?;
     // Older checkpoints are no longer needed once progress.json points past them.

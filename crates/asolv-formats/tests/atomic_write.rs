@@ -1,0 +1,48 @@
+//! Atomic writes: a failed write or rename leaves the previous file as it was and no temporary
+//! file behind, which is what lets a killed training job resume from its last checkpoint.
+
+use std::path::Path;
+
+use asolv_formats::{FormatError, persist_atomic, write_atomic};
+
+fn entries(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    names
+}
+
+#[test]
+fn write_atomic_replaces_the_file_and_leaves_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("progress.json");
+    write_atomic(&path, b"first").unwrap();
+    write_atomic(&path, b"second").unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), b"second");
+    assert_eq!(entries(dir.path()), ["progress.json"]);
+}
+
+#[test]
+fn a_failing_writer_keeps_the_old_file_and_removes_its_partial_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("step.optim");
+    std::fs::write(&path, b"complete state").unwrap();
+    let result: Result<(), FormatError> = persist_atomic(&path, |tmp| {
+        std::fs::write(tmp, b"half").unwrap();
+        Err(FormatError::Npy("writer gave up".into()))
+    });
+    assert!(matches!(result, Err(FormatError::Npy(ref m)) if m == "writer gave up"), "{result:?}");
+    assert_eq!(std::fs::read(&path).unwrap(), b"complete state");
+    assert_eq!(entries(dir.path()), ["step.optim"]);
+}
+
+#[test]
+fn a_failed_rename_is_an_error_naming_the_target_and_cleans_up() {
+    let dir = tempfile::tempdir().unwrap();
+    // A non-empty folder where the file should go: the rename must fail.
+    let path = dir.path().join("occupied");
+    std::fs::create_dir(&path).unwrap();
+    std::fs::write(path.join("inside"), b"x").unwrap();
+    let err = write_atomic(&path, b"data").unwrap_err();
+    assert!(matches!(&err, FormatError::Io { path: p, .. } if p == &path), "{err:?}");
+    assert_eq!(entries(dir.path()), ["occupied"]);
+}
