@@ -37,7 +37,7 @@ pub fn data_to_py(error: DataError) -> PyErr {
 fn format_error(format: &FormatError, whole: &dyn std::error::Error) -> PyErr {
     let message = with_causes(whole);
     match format {
-        FormatError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(message),
+        FormatError::Io { reason, .. } if reason.kind() == std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(message),
         FormatError::Io { .. } => PyOSError::new_err(message),
         _ => PyValueError::new_err(message),
     }

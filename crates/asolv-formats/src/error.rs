@@ -4,12 +4,10 @@ use std::path::PathBuf;
 /// what was found, so a user can tell a truncated download from a wrong file.
 #[derive(Debug, thiserror::Error)]
 pub enum FormatError {
-    #[error("cannot read {path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// The reason is in the message and not also a `source`, so that a chain printed with
+    /// `{:#}` does not say it twice.
+    #[error("cannot {action} {path}: {reason}")]
+    Io { path: PathBuf, action: &'static str, reason: std::io::Error },
     #[error("{path}: not a PyTorch archive or safetensors file (first bytes {magic:02x?})")]
     UnknownFormat { path: PathBuf, magic: Vec<u8> },
     #[error("malformed pickle at byte {offset}: {reason}")]
@@ -29,7 +27,11 @@ pub enum FormatError {
 }
 
 impl FormatError {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        FormatError::Io { path: path.into(), source }
+    pub(crate) fn io(path: impl Into<PathBuf>, reason: std::io::Error) -> Self {
+        FormatError::Io { path: path.into(), action: "read", reason }
+    }
+
+    pub(crate) fn io_write(path: impl Into<PathBuf>, reason: std::io::Error) -> Self {
+        FormatError::Io { path: path.into(), action: "write", reason }
     }
 }

@@ -21,7 +21,7 @@ pub use state_dict::{StateDict, sha256_bytes, sha256_file, tensor_digest};
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), FormatError> {
     use std::io::Write;
     persist_atomic(path, |tmp| {
-        std::fs::File::create(tmp).and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all())).map_err(|e| FormatError::io(path, e))
+        std::fs::File::create(tmp).and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all())).map_err(|e| FormatError::io_write(path, e))
     })
 }
 
@@ -30,12 +30,18 @@ pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), FormatEr
 /// writer that only takes a path (an optimizer's `save`, say); the temporary file is removed
 /// when it or the rename fails.
 pub fn persist_atomic<E: From<FormatError>>(path: &std::path::Path, write: impl FnOnce(&std::path::Path) -> Result<(), E>) -> Result<(), E> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    let result = write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(|e| FormatError::io(path, e).into()));
+    let tmp = temporary_beside(path);
+    let result = write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(|e| FormatError::io_write(path, e).into()));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// `DIR/.NAME.tmpPID` for `DIR/NAME`: hidden, in the same folder (a rename within one file
+/// system is atomic) and per process (two jobs writing the same file do not share it).
+pub(crate) fn temporary_beside(path: &std::path::Path) -> std::path::PathBuf {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    dir.join(format!(".{name}.tmp{}", std::process::id()))
 }

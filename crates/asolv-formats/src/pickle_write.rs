@@ -74,16 +74,15 @@ pub struct ListFile {
 
 impl ListFile {
     pub fn create(path: &Path) -> Result<Self, FormatError> {
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
-        let file = std::fs::File::create(&tmp).map_err(|e| FormatError::io(&tmp, e))?;
+        let tmp = crate::temporary_beside(path);
+        let file = std::fs::File::create(&tmp).map_err(|e| FormatError::io_write(&tmp, e))?;
         let mut list = ListFile { out: std::io::BufWriter::new(file), tmp, path: path.to_owned(), in_batch: 0 };
         list.write(&[PROTO, 4, EMPTY_LIST, MARK])?;
         Ok(list)
     }
 
     fn write(&mut self, bytes: &[u8]) -> Result<(), FormatError> {
-        self.out.write_all(bytes).map_err(|e| FormatError::io(&self.tmp, e))
+        self.out.write_all(bytes).map_err(|e| FormatError::io_write(&self.tmp, e))
     }
 
     pub fn push(&mut self, item: &Pickled) -> Result<(), FormatError> {
@@ -99,9 +98,9 @@ impl ListFile {
 
     pub fn finish(mut self) -> Result<(), FormatError> {
         self.write(&[APPENDS, STOP])?;
-        let file = self.out.into_inner().map_err(|e| FormatError::io(&self.tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| FormatError::io(&self.tmp, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| FormatError::io(&self.path, e))
+        let file = self.out.into_inner().map_err(|e| FormatError::io_write(&self.tmp, e.into_error()))?;
+        file.sync_all().map_err(|e| FormatError::io_write(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| FormatError::io_write(&self.path, e))
     }
 }
 

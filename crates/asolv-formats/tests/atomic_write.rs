@@ -46,3 +46,30 @@ fn a_failed_rename_is_an_error_naming_the_target_and_cleans_up() {
     assert!(matches!(&err, FormatError::Io { path: p, .. } if p == &path), "{err:?}");
     assert_eq!(entries(dir.path()), ["occupied"]);
 }
+
+/// The message says which way the file was being used, and the reason once, as `{:#}` (what
+/// the CLI prints) walks the source chain too.
+#[test]
+fn io_errors_say_read_or_write_and_give_the_reason_once() {
+    fn with_chain(e: &dyn std::error::Error) -> String {
+        let mut text = e.to_string();
+        let mut source = e.source();
+        while let Some(cause) = source {
+            text = format!("{text}: {cause}");
+            source = cause.source();
+        }
+        text
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("absent.npy");
+    let read = with_chain(&asolv_formats::npy::read_f32(&missing).unwrap_err());
+    assert!(read.starts_with(&format!("cannot read {}: ", missing.display())), "{read}");
+    let reason = std::fs::read(&missing).unwrap_err().to_string();
+    assert_eq!(read.matches(&reason).count(), 1, "{read}");
+
+    let occupied = dir.path().join("occupied");
+    std::fs::create_dir(&occupied).unwrap();
+    std::fs::write(occupied.join("inside"), b"x").unwrap();
+    let written = with_chain(&write_atomic(&occupied, b"data").unwrap_err());
+    assert!(written.starts_with(&format!("cannot write {}: ", occupied.display())), "{written}");
+}
