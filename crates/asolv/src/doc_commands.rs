@@ -1,5 +1,5 @@
 //! Docs that cannot rot: every `asolv ...` command line in the code blocks of README.md and
-//! docs/*.md must parse with this CLI (no run), so a renamed or removed flag fails the tests
+//! the Markdown files under docs/ must parse with this CLI (no run), so a renamed or removed flag fails the tests
 //! until the docs follow. `cargo run ... -p asolv -- ARGS` lines count as `asolv ARGS`.
 
 use std::path::{Path, PathBuf};
@@ -70,13 +70,22 @@ fn commands(markdown: &str) -> Vec<(usize, Vec<String>)> {
     out
 }
 
+/// README.md, then every `.md` under docs/ (the result folders' READMEs hold the commands
+/// that made each table, so they are checked too).
 fn documentation() -> Vec<PathBuf> {
+    fn markdown_under(dir: &Path, files: &mut Vec<PathBuf>) {
+        for entry in std::fs::read_dir(dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                markdown_under(&path, files);
+            } else if path.extension().is_some_and(|x| x == "md") {
+                files.push(path);
+            }
+        }
+    }
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let mut files: Vec<PathBuf> = std::fs::read_dir(root.join("docs"))
-        .expect("docs/ is readable")
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "md"))
-        .collect();
+    let mut files = Vec::new();
+    markdown_under(&root.join("docs"), &mut files);
     files.sort();
     files.insert(0, root.join("README.md"));
     files
