@@ -44,13 +44,14 @@ fn a_failed_rename_is_an_error_naming_the_target_and_cleans_up() {
     std::fs::write(path.join("inside"), b"x").unwrap();
     let err = write_atomic(&path, b"data").unwrap_err();
     assert!(matches!(&err, FormatError::Io { path: p, .. } if p == &path), "{err:?}");
+    assert!(err.to_string().starts_with(&format!("cannot write {}: ", path.display())), "{err}");
     assert_eq!(entries(dir.path()), ["occupied"]);
 }
 
-/// The message says which way the file was being used, and the reason once, as `{:#}` (what
-/// the CLI prints) walks the source chain too.
+/// A read error says "read" (a write's says "write", above), and the reason once, as `{:#}`
+/// (what the CLI prints) walks the source chain too.
 #[test]
-fn io_errors_say_read_or_write_and_give_the_reason_once() {
+fn a_read_error_says_read_and_gives_the_reason_once() {
     fn with_chain(e: &dyn std::error::Error) -> String {
         let mut text = e.to_string();
         let mut source = e.source();
@@ -66,10 +67,4 @@ fn io_errors_say_read_or_write_and_give_the_reason_once() {
     assert!(read.starts_with(&format!("cannot read {}: ", missing.display())), "{read}");
     let reason = std::fs::read(&missing).unwrap_err().to_string();
     assert_eq!(read.matches(&reason).count(), 1, "{read}");
-
-    let occupied = dir.path().join("occupied");
-    std::fs::create_dir(&occupied).unwrap();
-    std::fs::write(occupied.join("inside"), b"x").unwrap();
-    let written = with_chain(&write_atomic(&occupied, b"data").unwrap_err());
-    assert!(written.starts_with(&format!("cannot write {}: ", occupied.display())), "{written}");
 }
