@@ -124,3 +124,19 @@ fn an_asolv_dataset_exports_to_totos_format_with_re_rendered_frames() {
     assert_eq!((again.actions.clone(), again.rewards.clone()), (episode.actions.clone(), episode.rewards.clone()));
     assert_eq!(again.sim_state(again.len()), episode.sim_state(episode.len()));
 }
+
+#[test]
+fn an_export_that_fails_part_way_names_the_file_and_leaves_no_pickle() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let config = CollectConfig { successes: 2, failures: 0, max_noise: 0.0, frame_every: 0, ..Default::default() };
+    let index = collect(&data, &config, |_, _, _| {}).unwrap().index;
+    let broken = data.join(&index.episodes[1].dir).join("actions.npy");
+    std::fs::remove_file(&broken).unwrap();
+    let exported = dir.path().join("exported");
+    std::fs::create_dir(&exported).unwrap();
+    let err = export_dataset(&data, &exported.join("toto.pickle"), false, |_, _| {}).unwrap_err();
+    assert!(err.to_string().contains(&broken.display().to_string()), "{err}");
+    let left: Vec<_> = std::fs::read_dir(&exported).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

@@ -6,10 +6,9 @@
 //! `(1, shape, dtype, False, raw bytes)`. `numpy.core` (not `numpy._core`) so that both NumPy 1
 //! and NumPy 2 load the file.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use crate::FormatError;
+use crate::{AtomicFile, FormatError};
 use crate::numpy_pickle::{NdArray, NdData};
 
 /// A value to pickle.
@@ -63,26 +62,18 @@ pub fn to_bytes(value: &Pickled) -> Vec<u8> {
     out
 }
 
-/// A pickled list written item by item (one trajectory in memory at a time), to a temporary
-/// file renamed into place by [`ListFile::finish`]: readers never see a partial file.
+/// A pickled list written item by item (one trajectory in memory at a time), atomically: the
+/// file appears only on [`ListFile::finish`], and an export that fails part-way leaves nothing.
 pub struct ListFile {
-    out: std::io::BufWriter<std::fs::File>,
-    tmp: PathBuf,
-    path: PathBuf,
+    out: AtomicFile,
     in_batch: usize,
 }
 
 impl ListFile {
     pub fn create(path: &Path) -> Result<Self, FormatError> {
-        let tmp = crate::temporary_beside(path);
-        let file = std::fs::File::create(&tmp).map_err(|e| FormatError::io_write(&tmp, e))?;
-        let mut list = ListFile { out: std::io::BufWriter::new(file), tmp, path: path.to_owned(), in_batch: 0 };
-        list.write(&[PROTO, 4, EMPTY_LIST, MARK])?;
-        Ok(list)
-    }
-
-    fn write(&mut self, bytes: &[u8]) -> Result<(), FormatError> {
-        self.out.write_all(bytes).map_err(|e| FormatError::io_write(&self.tmp, e))
+        let mut out = AtomicFile::create(path)?;
+        out.write_all(&[PROTO, 4, EMPTY_LIST, MARK])?;
+        Ok(ListFile { out, in_batch: 0 })
     }
 
     pub fn push(&mut self, item: &Pickled) -> Result<(), FormatError> {
@@ -93,14 +84,12 @@ impl ListFile {
             bytes.extend_from_slice(&[APPENDS, MARK]);
             self.in_batch = 0;
         }
-        self.write(&bytes)
+        self.out.write_all(&bytes)
     }
 
     pub fn finish(mut self) -> Result<(), FormatError> {
-        self.write(&[APPENDS, STOP])?;
-        let file = self.out.into_inner().map_err(|e| FormatError::io_write(&self.tmp, e.into_error()))?;
-        file.sync_all().map_err(|e| FormatError::io_write(&self.tmp, e))?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| FormatError::io_write(&self.path, e))
+        self.out.write_all(&[APPENDS, STOP])?;
+        self.out.commit()
     }
 }
 

@@ -1,9 +1,10 @@
-//! Atomic writes: a failed write or rename leaves the previous file as it was and no temporary
+//! Atomic writes: a failed or abandoned write leaves the previous file as it was and no temporary
 //! file behind, which is what lets a killed training job resume from its last checkpoint.
 
 use std::path::Path;
 
-use asolv_formats::{FormatError, persist_atomic, write_atomic};
+use asolv_formats::pickle_write::{ListFile, Pickled};
+use asolv_formats::{AtomicFile, FormatError, persist_atomic, write_atomic};
 
 fn entries(dir: &Path) -> Vec<String> {
     let mut names: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
@@ -67,4 +68,36 @@ fn a_read_error_says_read_and_gives_the_reason_once() {
     assert!(read.starts_with(&format!("cannot read {}: ", missing.display())), "{read}");
     let reason = std::fs::read(&missing).unwrap_err().to_string();
     assert_eq!(read.matches(&reason).count(), 1, "{read}");
+}
+
+#[test]
+fn an_atomic_file_appears_only_on_commit_and_an_abandoned_one_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("dataset.pickle");
+    std::fs::write(&path, b"previous").unwrap();
+    let mut file = AtomicFile::create(&path).unwrap();
+    file.write_all(b"part").unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), b"previous", "nothing visible before commit");
+    drop(file);
+    assert_eq!(entries(dir.path()), ["dataset.pickle"]);
+    assert_eq!(std::fs::read(&path).unwrap(), b"previous");
+
+    let mut file = AtomicFile::create(&path).unwrap();
+    file.write_all(b"new ").unwrap();
+    file.write_all(b"content").unwrap();
+    file.commit().unwrap();
+    assert_eq!(std::fs::read(&path).unwrap(), b"new content");
+    assert_eq!(entries(dir.path()), ["dataset.pickle"]);
+}
+
+/// A streamed pickle export that stops part-way (an episode fails to load, say) drops its
+/// `ListFile`: no target, no temporary.
+#[test]
+fn a_streamed_list_abandoned_part_way_leaves_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("toto.pickle");
+    let mut list = ListFile::create(&path).unwrap();
+    list.push(&Pickled::Int(1)).unwrap();
+    drop(list);
+    assert_eq!(entries(dir.path()), Vec::<String>::new());
 }
