@@ -15,7 +15,7 @@ pub mod amx;
 pub(crate) mod binder;
 pub mod conv;
 
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 
 use amx::{Bias, Strided};
 use burn::nn::Linear;
@@ -284,6 +284,16 @@ pub fn matmul_description() -> &'static str {
     }
 }
 
+static MATMUL_FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// Floating-point operations (2 m n k per product) of every matrix product [`matmul`] has
+/// computed in this process, for `asolv bench`'s GFLOP/s. It is the whole work of a ViT or
+/// ResNet forward (linear layers, attention, convolutions); burn's own products (autodiff, the
+/// slot model's small ones, a few tiny ones like CLIP's final projection) are not counted.
+pub fn matmul_flops() -> u64 {
+    MATMUL_FLOPS.load(Ordering::Relaxed)
+}
+
 /// dst (m, n) = lhs (m, k) rhs (k, n) + bias, as [`matmul_mode`] says;
 /// dst's rows are `dst_stride` apart and its columns contiguous. `parallel` shares the rows
 /// among the rayon threads (a single product); jobs that are already parallel pass false.
@@ -292,6 +302,7 @@ pub fn matmul_description() -> &'static str {
 /// not overlapping them; a bias must have n (columns) or m (rows) values.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, rhs: Strided, parallel: bool) {
+    MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     if matmul_mode() == Matmul::Bf16 && amx::available() {
         // SAFETY: the caller's contract.
         return unsafe { amx::matmul(m, n, k, dst, dst_stride, bias, lhs, rhs, parallel) };

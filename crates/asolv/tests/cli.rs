@@ -518,7 +518,7 @@ done
     std::fs::write(&python, serve).unwrap();
     std::fs::set_permissions(&python, std::fs::Permissions::from_mode(0o755)).unwrap();
     let o = asolv(&[
-        "bench", "--only", "baseline byol", "--runs", "3", "--warmup", "1", "--json",
+        "bench", "--only", "baseline byol", "--runs", "3", "--warmup", "1", "--json", "--peak-gflops", "100",
         "--python", python.to_str().unwrap(), "--pytorch-script", script.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -530,12 +530,20 @@ done
     let seconds = row[0]["asolv_seconds"].as_f64().unwrap();
     assert!(seconds > 0.0);
     assert!((row[0]["speed_ratio"].as_f64().unwrap() - 0.25 / seconds).abs() < 1e-9);
+    // ResNet-18's 3.63 GFLOP a frame (tests/flop_count.rs), over the run's time and the peak.
+    let flops = row[0]["flops"].as_u64().expect("a baseline row counts its FLOPs");
+    assert!((flops as f64 / 8.0 / 3.628e9 - 1.0).abs() < 1e-3, "{flops}");
+    let gflops = row[0]["asolv_gflops_per_second"].as_f64().unwrap();
+    assert!((gflops - flops as f64 / seconds / 1e9).abs() < 1e-6 * gflops);
+    assert!((row[0]["fraction_of_peak"].as_f64().unwrap() - gflops / 100.0).abs() < 1e-9);
     // One warm-up and three timed runs on the PyTorch side too.
     assert_eq!(std::fs::read_to_string(dir.path().join("python.runs")).unwrap().lines().count(), 4);
     // Without the script: a clear error, not a broken pipe.
     let o = asolv(&["bench", "--only", "baseline byol", "--python", python.to_str().unwrap(), "--pytorch-script", "/nonexistent/bench.py"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("no PyTorch script at /nonexistent/bench.py"));
+    let o = asolv(&["bench", "--only", "baseline byol", "--no-pytorch", "--peak-gflops", "0"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--peak-gflops must be a positive"));
 }
 
 #[test]

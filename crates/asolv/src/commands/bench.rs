@@ -44,6 +44,11 @@ pub struct BenchArgs {
     /// Skip the PyTorch side.
     #[arg(long)]
     pub no_pytorch: bool,
+    /// The machine's peak GFLOP/s for the products' precision (cores x GHz x FLOPs per cycle per
+    /// core: 64 in f32 with two AVX-512 FMA units, 32 with two AVX2 ones), for a fraction-of-peak
+    /// column. asolv does not guess it: a VM's CPU rarely says its clock or its FMA units.
+    #[arg(long)]
+    pub peak_gflops: Option<f64>,
     /// Print the results as JSON.
     #[arg(long)]
     pub json: bool,
@@ -75,6 +80,13 @@ pub struct BenchRow {
     pub pytorch_seconds: Option<f64>,
     /// PyTorch time / asolv time: above 1 means asolv is faster.
     pub speed_ratio: Option<f64>,
+    /// Floating-point operations of one run's matrix products (2 m n k each), on the backbone and
+    /// baseline rows, whose products all run in asolv's kernels (`matmul_flops`); the slot
+    /// model's small products and the training step run in burn and are not counted.
+    pub flops: Option<u64>,
+    pub asolv_gflops_per_second: Option<f64>,
+    /// GFLOP/s over `--peak-gflops`.
+    pub fraction_of_peak: Option<f64>,
     /// How asolv computed its matrix products (`--matmul`).
     pub matmul: &'static str,
     /// With `--matmul bf16`: |output - f32 output| / |f32 output| (Frobenius norms).
@@ -114,6 +126,12 @@ impl BenchConfig {
     /// Frames one run processes: a training step's windows hold 5 frames each.
     fn frames(&self) -> usize {
         if self.model == "train-step" { self.batch * SlotConfig::solv().window() } else { self.batch }
+    }
+
+    /// Whether `matmul_flops` counts all of a run's products (tests/flop_count.rs checks a ViT's
+    /// and a ResNet's against their hand counts).
+    fn flops_counted(&self) -> bool {
+        matches!(self.model, "backbone" | "baseline")
     }
 }
 
@@ -296,6 +314,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if args.runs == 0 {
         bail!("--runs must be at least 1");
     }
+    if args.peak_gflops.is_some_and(|p| !(p.is_finite() && p > 0.0)) {
+        bail!("--peak-gflops must be a positive number of GFLOP/s");
+    }
     let device = Device::flex();
     let configs: Vec<BenchConfig> = configs()
         .into_iter()
@@ -317,29 +338,35 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             run()?;
             side.as_mut().map(|p| p.run()).transpose()?;
         }
-        let (mut mine, mut theirs, mut out) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut mine, mut theirs, mut out, mut flops) = (Vec::new(), Vec::new(), Vec::new(), 0);
         for _ in 0..args.runs {
+            let before = asolv_encoders::matmul_flops();
             let (seconds, o) = timed(&mut run)?;
+            flops = asolv_encoders::matmul_flops() - before;
             mine.push(seconds);
             out = o;
             if let Some(p) = side.as_mut() {
                 theirs.push(p.run()?);
             }
         }
-        asolv.push((median(mine), error_vs_f32(&mut run, &out)?));
+        asolv.push((median(mine), error_vs_f32(&mut run, &out)?, c.flops_counted().then_some(flops)));
         torch.push((!theirs.is_empty()).then(|| median(theirs)));
     }
     let rows: Vec<BenchRow> = configs
         .iter()
         .enumerate()
         .map(|(i, c)| {
-            let (pt, (seconds, error)) = (torch[i], asolv[i]);
+            let (pt, (seconds, error, flops)) = (torch[i], asolv[i]);
+            let gflops = flops.map(|f| f as f64 / seconds / 1e9);
             BenchRow {
                 name: c.name.clone(),
                 asolv_seconds: seconds,
                 asolv_frames_per_second: c.frames() as f64 / seconds,
                 pytorch_seconds: pt,
                 speed_ratio: pt.map(|p| p / seconds),
+                flops,
+                asolv_gflops_per_second: gflops,
+                fraction_of_peak: gflops.zip(args.peak_gflops).map(|(g, peak)| g / peak),
                 matmul: if c.precision == "bf16" { asolv_encoders::matmul_description() } else { "f32 (FMA)" },
                 relative_error_vs_f32: error,
             }
@@ -352,16 +379,19 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if asolv_encoders::matmul_mode() == Matmul::Bf16 {
         outln!("asolv's matrix products in {} (the training step's slot model stays f32); PyTorch under bf16 autocast beside them", asolv_encoders::matmul_description())?;
     }
-    outln!("| configuration | precision | asolv s | frames/s | PyTorch s | PyTorch / asolv | error vs f32 |")?;
-    outln!("|---|---|---|---|---|---|---|")?;
+    let peak = args.peak_gflops.is_some();
+    outln!("| configuration | precision | asolv s | frames/s | GFLOP/s |{} PyTorch s | PyTorch / asolv | error vs f32 |", if peak { " of peak |" } else { "" })?;
+    outln!("|---|---|---|---|---|{}---|---|---|", if peak { "---|" } else { "" })?;
     let opt = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$}"));
     for (r, c) in rows.iter().zip(&configs) {
         outln!(
-            "| {} | {} | {:.3} | {:.2} | {} | {} | {} |",
+            "| {} | {} | {:.3} | {:.2} | {} |{} {} | {} | {} |",
             r.name,
             c.precision,
             r.asolv_seconds,
             r.asolv_frames_per_second,
+            opt(r.asolv_gflops_per_second, 0),
+            if peak { format!(" {} |", opt(r.fraction_of_peak, 2)) } else { String::new() },
             opt(r.pytorch_seconds, 3),
             opt(r.speed_ratio, 2),
             r.relative_error_vs_f32.map_or("-".to_string(), |e| format!("{e:.1e}"))
