@@ -33,6 +33,14 @@ impl BlockKind {
     }
 }
 
+/// One residual block's place in the network (see [`ResNetConfig::blocks`]).
+pub(crate) struct BlockLayout {
+    pub name: String,
+    pub c_in: usize,
+    pub planes: usize,
+    pub stride: usize,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ResNetConfig {
     pub block: BlockKind,
@@ -49,6 +57,23 @@ impl ResNetConfig {
 
     pub fn resnet50() -> Self {
         ResNetConfig { block: BlockKind::Bottleneck, layers: [3, 4, 6, 3], width: 64 }
+    }
+
+    /// torchvision's residual blocks in order, each with its `layerS.B` name, input channels,
+    /// planes and stride. Each stage doubles the planes; its first block strides by 2 (but in
+    /// `layer1`).
+    pub(crate) fn blocks(&self) -> Vec<BlockLayout> {
+        let mut blocks = Vec::new();
+        let mut c_in = self.width;
+        for (s, &n) in self.layers.iter().enumerate() {
+            let planes = self.width << s;
+            for b in 0..n {
+                let stride = if s > 0 && b == 0 { 2 } else { 1 };
+                blocks.push(BlockLayout { name: format!("layer{}.{b}", s + 1), c_in, planes, stride });
+                c_in = planes * self.block.expansion();
+            }
+        }
+        blocks
     }
 
     /// Channels of the pooled output: 2048 for ResNet-50, 512 for ResNet-18.
@@ -170,16 +195,7 @@ impl ResNet {
     /// (every baseline drops its head).
     pub fn load(l: &mut ParamLoader, c: &ResNetConfig) -> Self {
         let stem = ConvBn::load(l, "conv1", "bn1", 3, c.width, 7, 2);
-        let mut blocks = Vec::new();
-        let mut c_in = c.width;
-        for (s, &n) in c.layers.iter().enumerate() {
-            let planes = c.width << s;
-            for b in 0..n {
-                let stride = if s > 0 && b == 0 { 2 } else { 1 };
-                blocks.push(l.scope(format!("layer{}.{b}", s + 1), |l| Block::load(l, c.block, c_in, planes, stride)));
-                c_in = planes * c.block.expansion();
-            }
-        }
+        let blocks = c.blocks().into_iter().map(|b| l.scope(b.name, |l| Block::load(l, c.block, b.c_in, b.planes, b.stride))).collect();
         ResNet { stem, blocks, config: *c }
     }
 

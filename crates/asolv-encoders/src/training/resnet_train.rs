@@ -147,16 +147,7 @@ impl TrainResNet {
     pub fn load(l: &mut ParamLoader, c: &ResNetConfig) -> ResNetParts {
         let mut running = Vec::new();
         let stem = ConvBn::load(l, &mut running, "conv1", "bn1", (3, c.width), 7, 2);
-        let mut blocks = Vec::new();
-        let mut c_in = c.width;
-        for (s, &n) in c.layers.iter().enumerate() {
-            let planes = c.width << s;
-            for b in 0..n {
-                let stride = if s > 0 && b == 0 { 2 } else { 1 };
-                blocks.push(l.scope(format!("layer{}.{b}", s + 1), |l| Block::load(l, &mut running, c.block, c_in, planes, stride)));
-                c_in = planes * c.block.expansion();
-            }
-        }
+        let blocks = c.blocks().into_iter().map(|b| l.scope(b.name, |l| Block::load(l, &mut running, c.block, b.c_in, b.planes, b.stride))).collect();
         ResNetParts { model: TrainResNet { stem, blocks }, records: l.records().to_vec(), running: RunningStats(running) }
     }
 
