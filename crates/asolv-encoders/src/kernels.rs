@@ -9,15 +9,17 @@
 //! untouched. The loops are plain Rust that LLVM vectorises; each is compiled a second time for
 //! AVX-512 and for AVX2 + FMA and picked at run time. Matmuls go through [`matmul`]: to the
 //! gemm crate (burn-flex's own, called directly) in f32, or, with [`set_matmul`]`(Bf16)`, in
-//! bf16 on AMX ([`amx`]).
+//! bf16 on AMX ([`amx`]) or on AVX-512 BF16 ([`dpbf16`]).
 
-pub mod amx;
+pub(crate) mod amx;
+pub(crate) mod bf16;
 pub(crate) mod binder;
 pub mod conv;
+pub(crate) mod dpbf16;
 
 use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 
-use amx::{Bias, Strided};
+use bf16::{Bias, LeftOperand, PackedA, Strided};
 use burn::nn::Linear;
 use burn::tensor::activation;
 use burn::tensor::{DType, Tensor, TensorData};
@@ -259,8 +261,8 @@ pub enum Matmul {
     /// f32 FMAs on the vector units (the gemm crate). The default.
     F32,
     /// Inputs rounded to bf16, products summed in f32, as PyTorch's bf16 autocast does: on AMX's
-    /// tiles, or with FMAs on rounded copies where the CPU has no AMX. About 3 significant
-    /// digits per input.
+    /// tiles, else on AVX-512 BF16's dot products, else (neither) with FMAs on rounded copies.
+    /// About 3 significant digits per input.
     Bf16,
 }
 
@@ -275,12 +277,56 @@ pub fn matmul_mode() -> Matmul {
     if MATMUL.load(Ordering::Relaxed) == 0 { Matmul::F32 } else { Matmul::Bf16 }
 }
 
+/// Whether this CPU multiplies bf16 in hardware (AMX or AVX-512 BF16), so that
+/// [`Matmul::Bf16`] is faster than f32.
+pub fn bf16_hardware() -> bool {
+    amx::available() || dpbf16::available()
+}
+
+/// The bf16 kernels, AMX's tiles first.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Bf16Kernel {
+    Amx,
+    DotProducts,
+}
+
+impl Bf16Kernel {
+    /// The kernel [`matmul`] runs now: none in f32 or without bf16 hardware.
+    fn current() -> Option<Self> {
+        match matmul_mode() {
+            Matmul::F32 => None,
+            Matmul::Bf16 if amx::available() => Some(Bf16Kernel::Amx),
+            Matmul::Bf16 if dpbf16::available() => Some(Bf16Kernel::DotProducts),
+            Matmul::Bf16 => None,
+        }
+    }
+
+    fn layout(self) -> bf16::Layout {
+        match self {
+            Bf16Kernel::Amx => amx::LAYOUT,
+            Bf16Kernel::DotProducts => dpbf16::LAYOUT,
+        }
+    }
+
+    /// SAFETY: as [`bf16::product`] says.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn product(self, dims: (usize, usize, usize), dst: *mut f32, dst_stride: usize, bias: Bias, lhs: LeftOperand, rhs: Strided, parallel: bool) {
+        let job: bf16::RowsJob = match self {
+            Bf16Kernel::Amx => amx::rows_job,
+            Bf16Kernel::DotProducts => dpbf16::rows_job,
+        };
+        // SAFETY: the caller's contract; `current` checked that the kernel runs on this CPU.
+        unsafe { bf16::product(self.layout(), job, dims, dst, dst_stride, bias, lhs, rhs, parallel) }
+    }
+}
+
 /// What [`matmul_mode`] runs on this CPU, for reports.
 pub fn matmul_description() -> &'static str {
-    match (matmul_mode(), amx::available()) {
+    match (matmul_mode(), Bf16Kernel::current()) {
         (Matmul::F32, _) => "f32 (FMA)",
-        (Matmul::Bf16, true) => "bf16 (AMX)",
-        (Matmul::Bf16, false) => "bf16 (FMA on rounded inputs)",
+        (Matmul::Bf16, Some(Bf16Kernel::Amx)) => "bf16 (AMX)",
+        (Matmul::Bf16, Some(Bf16Kernel::DotProducts)) => "bf16 (AVX-512 BF16)",
+        (Matmul::Bf16, None) => "bf16 (FMA on rounded inputs)",
     }
 }
 
@@ -303,9 +349,9 @@ pub fn matmul_flops() -> u64 {
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, rhs: Strided, parallel: bool) {
     MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
-    if matmul_mode() == Matmul::Bf16 && amx::available() {
+    if let Some(kernel) = Bf16Kernel::current() {
         // SAFETY: the caller's contract.
-        return unsafe { amx::matmul(m, n, k, dst, dst_stride, bias, lhs, rhs, parallel) };
+        return unsafe { kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Values(lhs), rhs, parallel) };
     }
     // gemm writes the product, or adds it to dst's values where they start as the bias.
     let accumulate = !matches!(bias, Bias::None);
@@ -324,13 +370,52 @@ pub(crate) unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_str
     match matmul_mode() {
         Matmul::F32 => unsafe { fma_matmul(m, n, k, dst, dst_stride, accumulate, lhs, rhs, parallel) },
         Matmul::Bf16 => {
-            // No AMX: the same rounding, with FMAs.
-            let rounded = |v: Strided, rows: usize, cols: usize| -> Vec<f32> { (0..rows * cols).map(|i| amx::round_to_bf16(unsafe { v.at(i / cols, i % cols) })).collect() };
+            // No bf16 hardware: the same rounding, with FMAs.
+            let rounded = |v: Strided, rows: usize, cols: usize| -> Vec<f32> { (0..rows * cols).map(|i| bf16::round_to_bf16(unsafe { v.at(i / cols, i % cols) })).collect() };
             let (l, r) = (rounded(lhs, m, k), rounded(rhs, k, n));
             let contiguous = |v: &[f32], cols: usize| Strided { ptr: v.as_ptr(), row_stride: cols as isize, col_stride: 1 };
             unsafe { fma_matmul(m, n, k, dst, dst_stride, accumulate, contiguous(&l, k), contiguous(&r, n), parallel) }
         }
     }
+}
+
+/// A left operand that many products share (a convolution's weights, which every block of
+/// every image multiplies), rounded and packed once for the bf16 kernel that runs now.
+pub(crate) struct PackedLhs {
+    kernel: Bf16Kernel,
+    a: PackedA,
+    dims: (usize, usize),
+}
+
+impl PackedLhs {
+    /// The (m, k) operand packed, or None where products run in f32 (nothing to pack: the
+    /// gemm crate packs as it goes) or without bf16 hardware.
+    /// SAFETY: `a` must be a valid (m, k) view.
+    pub(crate) unsafe fn new(a: Strided, m: usize, k: usize) -> Option<Self> {
+        let kernel = Bf16Kernel::current()?;
+        // SAFETY: the caller's contract.
+        Some(PackedLhs { kernel, a: unsafe { PackedA::new(a, m, k, kernel.layout()) }, dims: (m, k) })
+    }
+
+    /// Whether it was packed for the kernel that runs now.
+    pub(crate) fn is_current(&self) -> bool {
+        Bf16Kernel::current() == Some(self.kernel)
+    }
+
+    /// (m, k).
+    pub(crate) fn dims(&self) -> (usize, usize) {
+        self.dims
+    }
+}
+
+/// [`matmul`] with the left operand packed beforehand: dst (m, n) = lhs (m, k) rhs (k, n) +
+/// bias, rows shared among the rayon threads when `parallel`.
+/// SAFETY: `lhs` must be (m, k); the rest as [`matmul`] says.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn matmul_packed(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: &PackedLhs, rhs: Strided, parallel: bool) {
+    MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+    // SAFETY: the caller's contract.
+    unsafe { lhs.kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Packed(&lhs.a), rhs, parallel) }
 }
 
 /// A fresh buffer of `len` values, written by `fill` through its pointer: [`matmul`] writes

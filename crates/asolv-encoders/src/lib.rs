@@ -25,8 +25,7 @@ pub use burn;
 pub use baselines::{Baseline, BaselineEncoder};
 pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, PixelLabels, WeightSource, WeightsInfo};
 pub use global::BackboneGlobal;
-pub use kernels::amx::available as amx_available;
-pub use kernels::{Matmul, matmul_description, matmul_flops, matmul_mode, set_matmul};
+pub use kernels::{Matmul, bf16_hardware, matmul_description, matmul_flops, matmul_mode, set_matmul};
 
 /// Errors of building and running encoders, each saying what was expected and what was found.
 #[derive(Debug, thiserror::Error)]

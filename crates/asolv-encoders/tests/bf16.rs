@@ -1,4 +1,5 @@
-//! `--matmul bf16`: the ViT's and the convolutions' products with bf16 inputs. The setting is
+//! `--matmul bf16`: the ViT's and the convolutions' products with bf16 inputs, on whichever
+//! kernel this CPU runs (AMX, AVX-512 BF16, or FMAs on rounded inputs). The setting is
 //! process-wide, so it is tested in a binary of its own.
 
 use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
@@ -42,8 +43,11 @@ fn bf16_products_keep_the_vit_and_the_resnet_within_bf16_error_of_f32() {
     assert!(e > 1e-4 && e < 2e-2, "ViT: relative error {e:e}");
 
     let resnet = BaselineEncoder::random(Baseline::parse("byol").unwrap(), 0, &device);
-    let x = images([1, 3, 64, 64]);
-    let (exact, reduced) = both(|| resnet.forward(x.clone()).unwrap().into_data().try_into_vec::<f32>().unwrap());
-    let e = relative_error(&reduced, &exact);
-    assert!(e > 1e-4 && e < 2e-2, "ResNet-18: relative error {e:e}");
+    // One image (its channels shared between the cores) and two (one image per core).
+    for batch in [1, 2] {
+        let x = images([batch, 3, 64, 64]);
+        let (exact, reduced) = both(|| resnet.forward(x.clone()).unwrap().into_data().try_into_vec::<f32>().unwrap());
+        let e = relative_error(&reduced, &exact);
+        assert!(e > 1e-4 && e < 2e-2, "ResNet-18, batch {batch}: relative error {e:e}");
+    }
 }

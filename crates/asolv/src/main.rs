@@ -28,7 +28,8 @@ struct Cli {
     #[command(subcommand)]
     command: Command,
     /// How the encoders' matrix products are computed: f32, or bf16 (inputs rounded to bf16,
-    /// f32 sums, about 3 significant digits: faster on AMX; slower than f32 on CPUs without it).
+    /// f32 sums, about 3 significant digits: faster on AMX and on AVX-512 BF16; slower than f32
+    /// on CPUs with neither).
     #[arg(long, global = true, default_value = "f32", value_parser = parse_matmul)]
     matmul: asolv_encoders::Matmul,
 }
@@ -125,9 +126,9 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     asolv_encoders::set_matmul(cli.matmul);
-    if cli.matmul == asolv_encoders::Matmul::Bf16 && !asolv_encoders::amx_available() {
+    if cli.matmul == asolv_encoders::Matmul::Bf16 && !asolv_encoders::bf16_hardware() {
         // Measured on an Ice Lake Xeon: the ViTs 2.2-2.4x slower than in f32.
-        tracing::warn!("this CPU has no AMX: --matmul bf16 rounds the inputs and multiplies on FMAs, slower than f32");
+        tracing::warn!("this CPU has neither AMX nor AVX-512 BF16: --matmul bf16 rounds the inputs and multiplies on FMAs, slower than f32");
     }
     let result = match cli.command {
         Command::Encode(args) => commands::encode::run(&args).map(|_| ()),

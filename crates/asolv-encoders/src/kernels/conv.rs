@@ -5,13 +5,15 @@
 //! cores in parallel, or a single image's output channels in halves. burn-flex's conv2d converts to NHWC, im2cols in tiles, allocates each tile's
 //! product and copies it out: under perf half of a ResNet-50 forward was outside its matmul.
 
+use std::sync::{Arc, Mutex, PoisonError};
+
 use burn::tensor::module::conv2d as burn_conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
-use super::amx::{Bias, Strided};
-use super::{contiguous_f32, map_in_place, matmul, to_tensor, untracked_flex};
+use super::bf16::{Bias, Strided};
+use super::{PackedLhs, contiguous_f32, map_in_place, matmul, matmul_packed, to_tensor, untracked_flex};
 
 /// A square convolution's geometry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -27,9 +29,38 @@ impl ConvGeometry {
     }
 }
 
-/// (B, C_in, H, W) -> (B, C_out, H', W'): `conv(x, weight) + bias`, then ReLU if asked.
-/// Tracked tensors and other dtypes go through burn's conv2d.
-pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometry, relu: bool) -> Tensor<4> {
+/// One convolution's weights as the bf16 kernel packs them, kept between forwards: an inference
+/// model's weights never change, and packing them in every forward was 9% of a bf16 ResNet-50
+/// batch-1 forward. Packed again when the kernel or the weight's shape changes; one per weight
+/// tensor, which must not change while it is kept.
+#[derive(Default)]
+pub struct PackedWeights(Mutex<Option<Arc<PackedLhs>>>);
+
+impl std::fmt::Debug for PackedWeights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("PackedWeights")
+    }
+}
+
+impl PackedWeights {
+    /// The (c_out, k) weights `ws` packed for the bf16 kernel that runs now; None in f32 or
+    /// without bf16 hardware.
+    fn get(&self, ws: &[f32], c_out: usize, k: usize) -> Option<Arc<PackedLhs>> {
+        let mut kept = self.0.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(p) = kept.as_ref().filter(|p| p.is_current() && p.dims() == (c_out, k)) {
+            return Some(p.clone());
+        }
+        // SAFETY: ws is (c_out, k), row-major.
+        let packed = Arc::new(unsafe { PackedLhs::new(Strided { ptr: ws.as_ptr(), row_stride: k as isize, col_stride: 1 }, c_out, k) }?);
+        *kept = Some(packed.clone());
+        Some(packed)
+    }
+}
+
+/// (B, C_in, H, W) -> (B, C_out, H', W'): `conv(x, weight) + bias`, then ReLU if asked, the
+/// weights packed for bf16 kept in `packed`. Tracked tensors and other dtypes go through
+/// burn's conv2d.
+pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometry, relu: bool, packed: &PackedWeights) -> Tensor<4> {
     let burn = |x: Tensor<4>| {
         let options = ConvOptions::new([g.stride; 2], [g.padding; 2], [1, 1], 1);
         let y = burn_conv2d(x, weight.clone(), Some(bias.clone()), options);
@@ -55,6 +86,8 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     let (ho, wo) = (g.out(h), g.out(w));
     let plane = ho * wo;
     let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
+    // In bf16, the weights rounded and packed once for every block of every image.
+    let packed_weights = packed.get(ws, c_out, k);
     let mut out: Vec<f32> = Vec::with_capacity(b * c_out * plane);
     // One image per job; a single image's output channels are split between the cores instead.
     // Each job's matmuls write all of its image's values (the bias first), so nothing is zeroed.
@@ -76,7 +109,11 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
                 let w_view = Strided { ptr: unsafe { ws.as_ptr().add(c0 * k) }, row_stride: k as isize, col_stride: 1 };
                 unsafe { matmul(c1 - c0, n, k, out.add(c0 * plane + first), plane, Bias::Rows(&bs[c0..c1]), w_view, cols_view, false) };
             };
-            if b == 1 {
+            if let Some(weights) = &packed_weights {
+                // SAFETY: as in `channels`. A single image's channels are shared between the
+                // cores by the bf16 product itself, which packs rhs once for both.
+                unsafe { matmul_packed(c_out, n, k, out.add(first), plane, Bias::Rows(bs), weights, cols_view, b == 1) };
+            } else if b == 1 {
                 // Halves on a multiple of 16 rows, the microkernel's height.
                 let half = (c_out.div_ceil(32) * 16).min(c_out);
                 rayon::join(|| channels(0, half), || channels(half, c_out));
@@ -255,7 +292,7 @@ mod tests {
             let w = random([c_out, c_in, kernel, kernel], 10 + i as u64);
             let bias = random([c_out], 20 + i as u64);
             for relu in [false, true] {
-                let ours = conv2d(x.clone(), &w, &bias, g, relu);
+                let ours = conv2d(x.clone(), &w, &bias, g, relu, &PackedWeights::default());
                 let options = ConvOptions::new([stride; 2], [g.padding; 2], [1, 1], 1);
                 let mut theirs = burn_conv2d(x.clone(), w.clone(), Some(bias.clone()), options);
                 if relu {
@@ -298,7 +335,7 @@ mod tests {
         let device = Device::flex().autodiff();
         let x = random([1, 2, 5, 5], 1).autodiff().require_grad();
         let (w, b) = (random([3, 2, 3, 3], 2).autodiff(), random([3], 3).autodiff());
-        let y = conv2d(x, &w, &b, ConvGeometry { kernel: 3, stride: 1, padding: 1 }, true);
+        let y = conv2d(x, &w, &b, ConvGeometry { kernel: 3, stride: 1, padding: 1 }, true, &PackedWeights::default());
         assert!(y.is_tracked());
         assert_eq!(y.device(), device);
     }
