@@ -82,6 +82,11 @@ pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
         }
     };
     let dim = encoder.get().dim();
+    if asolv_encoders::matmul_mode() == asolv_encoders::Matmul::Bf16 && encoder.slots().is_some() {
+        // Measured on the embedded default (docs/benchmarks.md): 10 of 12 rendered frames
+        // moved by 1e-5 to 1e-2, two by 0.5-0.7.
+        tracing::warn!("--matmul bf16 with a slot encoder: the merger's and the slot order's decisions can flip under bf16 rounding, changing whole slots on some frames; compare with an f32 encoding before training on it");
+    }
     tracing::info!(frames = paths.len(), dim, encoder = %encoder.get().name(), "encoding");
     if let Some(dir) = &args.save_masks {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
