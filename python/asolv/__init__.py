@@ -32,10 +32,10 @@ def _load_mujoco():
 
 _load_mujoco()
 
-from ._asolv import MUJOCO_VERSION, Encoder, __version__  # noqa: E402
+from ._asolv import MUJOCO_VERSION, Encoder, __version__, matmul, set_matmul  # noqa: E402
 from .dataset import Dataset  # noqa: E402
 from .env import PourEnv, register  # noqa: E402
 
 register()
 
-__all__ = ["Dataset", "Encoder", "MUJOCO_VERSION", "PourEnv", "__version__"]
+__all__ = ["Dataset", "Encoder", "MUJOCO_VERSION", "PourEnv", "__version__", "matmul", "set_matmul"]

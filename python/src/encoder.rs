@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::head::HeadConfig;
-use asolv_encoders::{AnyEncoder, AsolvEncoder, BackboneGlobal, Baseline, BaselineEncoder, EncoderError, global};
+use asolv_encoders::{AnyEncoder, AsolvEncoder, BackboneGlobal, Baseline, BaselineEncoder, EncoderError, Matmul, global};
 use pyo3::exceptions::{PyUserWarning, PyValueError};
 use pyo3::prelude::*;
 
@@ -176,4 +176,31 @@ impl PyEncoder {
 /// A JSON value as Python's `json.loads` makes it (dicts, lists, str, int, float, bool, None).
 fn json_to_python<'py>(py: Python<'py>, value: &serde_json::Value) -> PyResult<Bound<'py, PyAny>> {
     py.import("json")?.call_method1("loads", (value.to_string(),))
+}
+
+/// set_matmul(mode) -> str
+///
+/// How every encoder's matrix products are computed in this process, as the CLI's `--matmul`:
+/// "f32" (the default) or "bf16" (inputs rounded to bf16, sums in f32, as PyTorch's bf16
+/// autocast: faster on AMX or AVX-512 BF16, slower than f32 on CPUs with neither). Returns what
+/// this CPU runs, as `matmul()` does. Slot encoders' discrete decisions (merges, slot order) can
+/// flip under bf16 on some frames: compare with f32 before training on bf16 representations.
+#[pyfunction]
+pub fn set_matmul(mode: &str) -> PyResult<&'static str> {
+    let mode = match mode {
+        "f32" => Matmul::F32,
+        "bf16" => Matmul::Bf16,
+        other => return Err(PyValueError::new_err(format!("matmul {other:?}: \"f32\" or \"bf16\""))),
+    };
+    asolv_encoders::set_matmul(mode);
+    Ok(asolv_encoders::matmul_description())
+}
+
+/// matmul() -> str
+///
+/// What the encoders' matrix products run on now: "f32 (FMA)", "bf16 (AMX)", "bf16 (AVX-512
+/// BF16)" or "bf16 (FMA on rounded inputs)", as the CLI's sidecar records it.
+#[pyfunction]
+pub fn matmul() -> &'static str {
+    asolv_encoders::matmul_description()
 }

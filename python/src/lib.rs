@@ -17,6 +17,8 @@ fn _asolv(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<encoder::PyEncoder>()?;
     m.add_class::<sim::PySim>()?;
     m.add_class::<dataset::PyDataset>()?;
+    m.add_function(wrap_pyfunction!(encoder::set_matmul, m)?)?;
+    m.add_function(wrap_pyfunction!(encoder::matmul, m)?)?;
     m.add_function(wrap_pyfunction!(sim::load_init_positions, m)?)?;
     m.add_function(wrap_pyfunction!(sim::initial_state, m)?)?;
     Ok(())

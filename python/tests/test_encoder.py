@@ -61,6 +61,29 @@ def test_encode_equals_the_cli_bit_for_bit(encoder, cli, tmp_path):
     assert np.array_equal(np.load(out), encoder.encode(batch))
 
 
+def test_bf16_products_equal_the_cli_s_bit_for_bit_and_stay_near_f32(cli, tmp_path):
+    batch = frames(3, seed=4)
+    for i, frame in enumerate(batch):
+        write_png(tmp_path / f"frame_{i:02d}.png", frame)
+    out = tmp_path / "cli.npy"
+    subprocess.run([cli, "--matmul", "bf16", "encode", str(tmp_path), "--out", str(out), "--baseline", "byol"], check=True, capture_output=True)
+    with pytest.warns(UserWarning):
+        encoder = asolv.Encoder.baseline("byol")
+    assert asolv.matmul() == "f32 (FMA)"
+    exact = encoder.encode(batch)
+    try:
+        assert asolv.set_matmul("bf16").startswith("bf16 (")
+        reduced = encoder.encode(batch)
+    finally:
+        assert asolv.set_matmul("f32") == "f32 (FMA)"
+    assert np.array_equal(np.load(out), reduced)
+    # bf16 keeps 8 significant bits: errors of a few parts in a thousand, never none.
+    error = np.linalg.norm(reduced - exact) / np.linalg.norm(exact)
+    assert 1e-4 < error < 2e-2, error
+    with pytest.raises(ValueError, match="f32"):
+        asolv.set_matmul("fp16")
+
+
 def test_a_batch_is_encoded_as_its_frames_are_one_by_one(encoder):
     batch = frames(3, seed=2)
     together = encoder.encode(batch)
