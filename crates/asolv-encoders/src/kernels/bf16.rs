@@ -118,7 +118,7 @@ pub(super) unsafe fn pack_b(b: Strided, k: usize, n: usize, k_multiple: usize, n
     if b.row_stride == 1 && b.col_stride != 1 {
         // Columns are contiguous (a transposed matrix, attention's keys): one job per panel,
         // reading its 16 columns whole.
-        data.par_chunks_mut(panel).enumerate().for_each_init(
+        data.par_chunks_mut(panel.max(1)).enumerate().for_each_init(
             || vec![0u16; 2 * pairs],
             |rounded, (p, out)| {
                 // SAFETY: columns p * 16.. < n of the view, k contiguous values each.
@@ -131,7 +131,7 @@ pub(super) unsafe fn pack_b(b: Strided, k: usize, n: usize, k_multiple: usize, n
         let out = SyncPtr(data.as_mut_ptr());
         (0..pairs).into_par_iter().for_each_init(
             || (vec![0u16; n], vec![0u16; n], vec![0u32; n], Vec::new()),
-            |(row0, row1, pairs, scratch), r| {
+            |(row0, row1, both, scratch), r| {
                 for (row, kk) in [(&mut *row0, 2 * r), (&mut *row1, 2 * r + 1)] {
                     if kk < k {
                         // SAFETY: kk < k, the view's row count.
@@ -141,8 +141,8 @@ pub(super) unsafe fn pack_b(b: Strided, k: usize, n: usize, k_multiple: usize, n
                         row.fill(0);
                     }
                 }
-                dispatch_simd!(interleave(pairs, row0, row1));
-                for (p, run) in pairs.chunks(16).enumerate() {
+                dispatch_simd!(interleave(both, row0, row1));
+                for (p, run) in both.chunks(16).enumerate() {
                     // SAFETY: pair row r < kp / 2 of panel p < np / 16: inside data, this job's.
                     // A whole run as one 64-byte value (a call to memmove per run cost 3% of a
                     // ViT-B forward).
@@ -394,7 +394,7 @@ mod tests {
                 eprintln!("no {name} on this machine: its kernel is not tested here");
                 continue;
             }
-            for (m, n, k, bt) in [(1, 1, 1, false), (3, 5, 0, false), (17, 33, 5, false), (7, 80, 3, true), (64, 64, 64, true), (100, 70, 300, false), (33, 257, 64, true), (257, 64, 257, false), (40, 600, 1100, false)] {
+            for (m, n, k, bt) in [(1, 1, 1, false), (3, 5, 0, false), (2, 17, 0, true), (17, 33, 5, false), (7, 80, 3, true), (64, 64, 64, true), (100, 70, 300, false), (33, 257, 64, true), (257, 64, 257, false), (40, 600, 1100, false)] {
                 let (a, b) = (random(m * k, m as u64), random(k * n, n as u64 + 7));
                 let exact = reference(&a, &b, m, n, k, bt, round_to_bf16);
                 let (columns, rows) = (random(n, 1), random(m, 2));
