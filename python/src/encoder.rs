@@ -187,11 +187,7 @@ fn json_to_python<'py>(py: Python<'py>, value: &serde_json::Value) -> PyResult<B
 /// flip under bf16 on some frames: compare with f32 before training on bf16 representations.
 #[pyfunction]
 pub fn set_matmul(mode: &str) -> PyResult<&'static str> {
-    let mode = match mode {
-        "f32" => Matmul::F32,
-        "bf16" => Matmul::Bf16,
-        other => return Err(PyValueError::new_err(format!("matmul {other:?}: \"f32\" or \"bf16\""))),
-    };
+    let mode: Matmul = mode.parse().map_err(|e| PyValueError::new_err(format!("matmul {e}")))?;
     asolv_encoders::set_matmul(mode);
     Ok(asolv_encoders::matmul_description())
 }

@@ -266,6 +266,19 @@ pub enum Matmul {
     Bf16,
 }
 
+/// "f32" or "bf16", as `--matmul` and the Python bindings take it.
+impl std::str::FromStr for Matmul {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Matmul::F32),
+            "bf16" => Ok(Matmul::Bf16),
+            other => Err(format!("{other:?}: f32 or bf16")),
+        }
+    }
+}
+
 static MATMUL: AtomicU8 = AtomicU8::new(0);
 
 /// Sets how every later matrix product in the process is computed.

@@ -30,12 +30,8 @@ struct Cli {
     /// How the encoders' matrix products are computed: f32, or bf16 (inputs rounded to bf16,
     /// f32 sums, about 3 significant digits: faster on AMX and on AVX-512 BF16; slower than f32
     /// on CPUs with neither).
-    #[arg(long, global = true, default_value = "f32", value_parser = parse_matmul)]
+    #[arg(long, global = true, default_value = "f32", value_parser = str::parse::<asolv_encoders::Matmul>)]
     matmul: asolv_encoders::Matmul,
-}
-
-fn parse_matmul(s: &str) -> Result<asolv_encoders::Matmul, String> {
-    serde_json::from_value(serde_json::json!(s)).map_err(|_| format!("{s:?}: f32 or bf16"))
 }
 
 #[derive(Subcommand)]
