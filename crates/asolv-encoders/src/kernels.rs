@@ -457,7 +457,7 @@ const SPLIT_MIN_WORK: usize = 1 << 20;
 unsafe fn fma_matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, accumulate: bool, lhs: Strided, rhs: Strided, parallel: bool) {
     let threads = if parallel && m * n * k >= SPLIT_MIN_WORK { rayon::current_num_threads() } else { 1 };
     let width = n.div_ceil(threads).div_ceil(16) * 16;
-    let dst = OutPtr(dst);
+    let dst = SyncPtr(dst);
     let part = |c0: usize| {
         // Whole views, not their raw fields, are what the threads share.
         let (lhs, rhs) = (lhs, rhs);
@@ -596,18 +596,23 @@ fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Res
     shape[D - 1] = d_out;
     Ok(Product { values, shape: shape.to_vec(), cols: d_out, autodiff, bias: if with_bias { None } else { bias } })
 }
-/// A raw pointer shared by parallel jobs, each writing its own rows and columns.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: jobs write disjoint regions of the output: (query block, head) in attention, column
-// ranges in a split product.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
+/// An output buffer shared by parallel jobs, each writing its own part: (query block, head) in
+/// attention, column ranges in a split product, rows or pair rows in the bf16 kernels.
+pub(crate) struct SyncPtr<T>(pub *mut T);
+// SAFETY: the jobs write disjoint parts of the buffer.
+unsafe impl<T> Send for SyncPtr<T> {}
+unsafe impl<T> Sync for SyncPtr<T> {}
+impl<T> Clone for SyncPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SyncPtr<T> {}
 
-impl OutPtr {
+impl<T> SyncPtr<T> {
     /// Through a method, so closures capture the wrapper and not its raw field.
-    fn at(self, offset: usize) -> *mut f32 {
-        // SAFETY: callers pass offsets inside the output buffer.
+    pub fn at(self, offset: usize) -> *mut T {
+        // SAFETY: callers pass offsets inside the buffer.
         unsafe { self.0.add(offset) }
     }
 }
@@ -651,7 +656,7 @@ pub fn qkv_attention(qkv: &Linear, x: Tensor<3>, heads: usize) -> Tensor<3> {
 fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: Option<&[f32]>) -> Vec<f32> {
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
     let mut out = vec![0.0f32; b * t * d];
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = SyncPtr(out.as_mut_ptr());
     let scale = 1.0 / (hd as f32).sqrt();
     let block_rows = query_block(t);
     let blocks = t.div_ceil(block_rows);

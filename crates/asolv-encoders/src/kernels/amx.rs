@@ -16,7 +16,8 @@
 use std::arch::asm;
 use std::sync::OnceLock;
 
-use super::bf16::{Bias, Layout, PackedB, SyncPtr, write_block};
+use super::SyncPtr;
+use super::bf16::{Bias, Layout, PackedB, write_block};
 
 /// Rows and columns of C one kernel call computes, and the bf16 depth of one tile step.
 const BLOCK: usize = 32;

@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use super::dispatch_simd;
+use super::{SyncPtr, dispatch_simd};
 
 /// A bias added to the product: one value per column of C (a linear layer's) or per row (a
 /// convolution's, one per output channel).
@@ -292,24 +292,6 @@ fn split_rows(m: usize, block: usize, parallel: bool, job: impl Fn(std::ops::Ran
     if jobs > 1 { (0..jobs).into_par_iter().for_each(run) } else { run(0) }
 }
 
-/// An output buffer shared by jobs that write disjoint parts of it.
-pub(super) struct SyncPtr<T>(pub *mut T);
-// SAFETY: jobs write disjoint rows (or pair rows).
-unsafe impl<T> Send for SyncPtr<T> {}
-unsafe impl<T> Sync for SyncPtr<T> {}
-impl<T> Clone for SyncPtr<T> {
-    fn clone(&self) -> Self {
-        *self
-    }
-}
-impl<T> Copy for SyncPtr<T> {}
-
-impl<T> SyncPtr<T> {
-    pub fn at(self, offset: usize) -> *mut T {
-        // SAFETY: callers pass offsets inside the buffer.
-        unsafe { self.0.add(offset) }
-    }
-}
 
 /// Writes a kernel's scratch block c (rows `c_stride` apart) to dst at rows row0.., columns
 /// j.., with the bias, clipped to (m, n).

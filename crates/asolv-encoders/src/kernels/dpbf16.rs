@@ -12,7 +12,8 @@
 
 use std::arch::x86_64::*;
 
-use super::bf16::{Bias, Layout, PackedB, SyncPtr, write_block};
+use super::SyncPtr;
+use super::bf16::{Bias, Layout, PackedB, write_block};
 
 /// Rows of C one kernel call computes.
 const ROWS: usize = 6;
