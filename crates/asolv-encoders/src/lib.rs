@@ -4,6 +4,7 @@
 pub mod any;
 mod attention;
 pub mod baselines;
+pub mod conformance;
 pub mod cue_input;
 pub mod default_encoder;
 pub mod dinov2;
