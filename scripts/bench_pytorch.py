@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """PyTorch side of `asolv bench`: the same models, sizes and batch as asolv's configurations,
-random weights, f32 on CPU, timed the same way (warm-up, median of runs).
+random weights, f32 on CPU (or on CUDA with `asolv --device cuda bench`), timed the same way
+(warm-up, median of runs).
 
 `asolv bench` runs it as a server, one JSON request per line on stdin and one JSON reply per
 line on stdout, so that its runs alternate with asolv's:
@@ -306,6 +307,25 @@ def input_for(c):
     return torch.randn(c["batch"], 3, c["height"], c["width"])
 
 
+def use_device(c):
+    """The configuration's device as PyTorch's default (models and inputs are made there); False
+    where PyTorch has no such device here."""
+    device = c.get("device", "cpu")
+    if device == "cuda" and torch.cuda.is_available():
+        # asolv's f32 is f32: no TF32 on tensor cores for PyTorch either.
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
+    elif device != "cpu":
+        return False
+    torch.set_default_device(device)
+    return True
+
+
+def sync(c):
+    if c.get("device") == "cuda":
+        torch.cuda.synchronize()
+
+
 def main():
     torch.manual_seed(0)
     f = x = c = None
@@ -313,16 +333,18 @@ def main():
         request = json.loads(line)
         if "config" in request:
             c = request["config"]
-            f = model_for(c)
-            x = input_for(c)
+            f = model_for(c) if use_device(c) else None
+            x = input_for(c) if f is not None else None
             reply = {"ready": f is not None}
         else:
             # asolv's bf16 matmuls are compared with PyTorch's bf16 autocast (oneDNN, AMX where
             # the CPU has it); everything else runs in f32.
             bf16 = c.get("precision") == "bf16"
-            with torch.inference_mode(c["model"] != "train-step"), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            with torch.inference_mode(c["model"] != "train-step"), torch.autocast(c.get("device", "cpu"), dtype=torch.bfloat16, enabled=bf16):
+                sync(c)
                 t = time.perf_counter()
                 f(x)
+                sync(c)
                 reply = {"seconds": time.perf_counter() - t}
         print(json.dumps(reply), flush=True)
 

@@ -29,6 +29,17 @@ pub struct DinoV2Config {
 }
 
 impl DinoV2Config {
+    /// Floating-point operations of the matrix products of a forward over `batch` images of
+    /// `height` x `width` (multiples of the patch): per block 24 N D^2 (qkv 6, projection 2,
+    /// MLP 16 at ratio 4) + 4 N^2 D (scores and values), N tokens with the class token, and the
+    /// patch embedding 2 P (3 p^2) D. 175 GFLOP a frame for ViT-B/14 at 336x504.
+    pub fn forward_flops(&self, batch: usize, height: usize, width: usize) -> u64 {
+        let patches = ((height / self.patch_size) * (width / self.patch_size)) as u64;
+        let (n, d, p) = (patches + 1, self.embed_dim as u64, self.patch_size as u64);
+        let block = 2 * n * d * (3 * d + d + 2 * self.mlp_ratio as u64 * d) + 4 * n * n * d;
+        batch as u64 * (self.depth as u64 * block + 2 * patches * 3 * p * p * d)
+    }
+
     /// ViT-B/14 (`dinov2_vitb14`): SOLV's backbone.
     pub fn vit_b14() -> Self {
         Self { embed_dim: 768, depth: 12, num_heads: 12, ..Self::vit_s14() }

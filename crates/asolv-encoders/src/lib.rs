@@ -7,6 +7,7 @@ pub mod baselines;
 pub mod conformance;
 pub mod cue_input;
 pub mod default_encoder;
+pub mod device;
 pub mod dinov2;
 pub mod encoder;
 pub mod global;
@@ -25,6 +26,7 @@ pub use any::AnyEncoder;
 pub use burn;
 pub use baselines::{Baseline, BaselineEncoder};
 pub use encoder::{AsolvConfig, AsolvEncoder, Encoder, PixelLabels, WeightSource, WeightsInfo};
+pub use device::{Compute, DeviceError};
 pub use global::BackboneGlobal;
 pub use kernels::{Matmul, bf16_hardware, matmul_description, matmul_flops, matmul_mode, set_matmul};
 

@@ -1,6 +1,7 @@
 //! `matmul_flops` counts every product of a ViT and a ResNet forward: the counts equal the
-//! architectures' FLOPs worked out by hand. The counter is process-wide, so the checks share
-//! one test in a binary of their own.
+//! architectures' FLOPs worked out by hand (the ViT's by `DinoV2Config::forward_flops`, which
+//! `asolv bench` uses where the kernels' counter does not run). The counter is process-wide, so
+//! the checks share one test in a binary of their own.
 
 use asolv_encoders::burn::tensor::{Device, Tensor};
 use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
@@ -11,14 +12,6 @@ fn flops_of(f: impl FnOnce()) -> u64 {
     let before = matmul_flops();
     f();
     matmul_flops() - before
-}
-
-/// A ViT forward: per block 24 N D^2 (qkv 6, projection 2, MLP 16) + 4 N^2 D (scores and
-/// values), N tokens with the class token; the patch embedding 2 P (3 p^2) D. Times the batch.
-fn vit_flops(c: &DinoV2Config, batch: usize, patches: usize) -> u64 {
-    let (n, d, p) = ((patches + 1) as u64, c.embed_dim as u64, c.patch_size as u64);
-    let block = 2 * n * d * (3 * d + d + 2 * c.mlp_ratio as u64 * d) + 4 * n * n * d;
-    batch as u64 * (c.depth as u64 * block + 2 * patches as u64 * 3 * p * p * d)
 }
 
 /// torchvision's ResNet-18 without its classifier: 2 C_out H' W' C_in k^2 per convolution.
@@ -43,7 +36,9 @@ fn the_count_is_every_product_of_a_vit_and_a_resnet() {
     let config = DinoV2Config::vit_s14();
     let vit = DinoV2::load(&mut ParamLoader::random(0, &device), &config);
     let images = Tensor::<4>::zeros([2, 3, 28, 42], &device); // 2 x 3 patches
-    assert_eq!(flops_of(|| drop(vit.forward(images))), vit_flops(&config, 2, 6));
+    assert_eq!(flops_of(|| drop(vit.forward(images))), config.forward_flops(2, 28, 42));
+    // The figure asolv bench reports for the rows it cannot count (on a GPU).
+    assert_eq!(DinoV2Config::vit_b14().forward_flops(1, 336, 504) / 1_000_000_000, 175);
 
     let byol = BaselineEncoder::random(Baseline::parse("byol").unwrap(), 0, &device);
     let expected = resnet18_flops(224);

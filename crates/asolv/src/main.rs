@@ -32,6 +32,10 @@ struct Cli {
     /// on CPUs with neither).
     #[arg(long, global = true, default_value = "f32", value_parser = str::parse::<asolv_encoders::Matmul>)]
     matmul: asolv_encoders::Matmul,
+    /// Where the tensors are computed: cpu (asolv's kernels), or cuda / vulkan in a build with
+    /// that feature (docs/gpu.md). Checked by a small computation before the command starts.
+    #[arg(long, global = true, default_value = "cpu", value_parser = str::parse::<asolv_encoders::Compute>)]
+    device: asolv_encoders::Compute,
 }
 
 #[derive(Subcommand)]
@@ -74,6 +78,8 @@ enum Command {
     Bench(commands::bench::BenchArgs),
     /// Benchmark the simulator (env steps/s, ms per frame), beside MuJoCo's Python bindings.
     BenchSim(commands::bench_sim::BenchSimArgs),
+    /// Check this build on --device against the original implementations' outputs (fixtures).
+    Conformance(commands::conformance::ConformanceArgs),
 }
 
 /// Every layer allocates and frees tensors of megabytes, a training step's decoder activations
@@ -112,6 +118,31 @@ impl std::error::Error for StdoutError {
     }
 }
 
+fn run(command: Command, device: &asolv_encoders::burn::tensor::Device) -> anyhow::Result<()> {
+    match command {
+        Command::Encode(args) => commands::encode::run(&args, device).map(|_| ()),
+        Command::Encoders(args) => commands::encoders::run(&args),
+        Command::Demo(args) => commands::demo::run(&args, device),
+        Command::Bench(args) => commands::bench::run(&args, device),
+        Command::BenchSim(args) => commands::bench_sim::run(&args),
+        Command::Conformance(args) => commands::conformance::run(&args, device),
+        Command::Replay(args) => commands::replay::run(&args),
+        Command::Render(args) => commands::render::run(&args),
+        Command::SimCheck(args) => commands::render::run_sim_check(&args),
+        Command::Collect(args) => commands::collect::run(&args),
+        Command::ExportToto(args) => commands::collect::run_export(&args),
+        Command::TrainBc(args) => commands::policy::run_train_bc(&args, device),
+        Command::TrainIql(args) => commands::policy::run_train_iql(&args, device),
+        Command::Eval(args) => commands::policy::run_eval(&args, device).map(|_| ()),
+        Command::BenchTable(args) => commands::table::run(&args, device),
+        Command::EvalSeg(args) => commands::seg::run(&args, device),
+        Command::TrainBackbone(args) => commands::train_backbone::run(&args, device),
+        Command::TrainBaseline(args) => commands::train_baseline::run(&args, device),
+        Command::TrainSlots(args) => commands::train_slots::run(&args, device),
+        Command::Expert(args) => commands::collect::run_expert(&args),
+    }
+}
+
 fn main() -> std::process::ExitCode {
     keep_freed_memory();
     tracing_subscriber::fmt()
@@ -126,27 +157,10 @@ fn main() -> std::process::ExitCode {
         // Measured on an Ice Lake Xeon: the ViTs 2.2-2.4x slower than in f32.
         tracing::warn!("this CPU has neither AMX nor AVX-512 BF16: --matmul bf16 rounds the inputs and multiplies on FMAs, slower than f32");
     }
-    let result = match cli.command {
-        Command::Encode(args) => commands::encode::run(&args).map(|_| ()),
-        Command::Encoders(args) => commands::encoders::run(&args),
-        Command::Demo(args) => commands::demo::run(&args),
-        Command::Bench(args) => commands::bench::run(&args),
-        Command::BenchSim(args) => commands::bench_sim::run(&args),
-        Command::Replay(args) => commands::replay::run(&args),
-        Command::Render(args) => commands::render::run(&args),
-        Command::SimCheck(args) => commands::render::run_sim_check(&args),
-        Command::Collect(args) => commands::collect::run(&args),
-        Command::ExportToto(args) => commands::collect::run_export(&args),
-        Command::TrainBc(args) => commands::policy::run_train_bc(&args),
-        Command::TrainIql(args) => commands::policy::run_train_iql(&args),
-        Command::Eval(args) => commands::policy::run_eval(&args).map(|_| ()),
-        Command::BenchTable(args) => commands::table::run(&args),
-        Command::EvalSeg(args) => commands::seg::run(&args),
-        Command::TrainBackbone(args) => commands::train_backbone::run(&args),
-        Command::TrainBaseline(args) => commands::train_baseline::run(&args),
-        Command::TrainSlots(args) => commands::train_slots::run(&args),
-        Command::Expert(args) => commands::collect::run_expert(&args),
-    };
+    if cli.matmul == asolv_encoders::Matmul::Bf16 && cli.device != asolv_encoders::Compute::Cpu {
+        tracing::warn!("--matmul bf16 chooses the CPU kernels' products; on --device {} burn's own f32 kernels run", cli.device);
+    }
+    let result = asolv_encoders::device::open(cli.device).map_err(anyhow::Error::from).and_then(|device| run(cli.command, &device));
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         // The reader stopped reading (`| head`): the work is done and nobody wants the rest.

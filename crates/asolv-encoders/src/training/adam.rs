@@ -128,7 +128,7 @@ mod tests {
     /// Weights and biases after `steps` steps of `optim` on a fixed linear regression, with
     /// more weights than one parallel chunk so that the chunked loop is exercised.
     fn train(mut optim: ModuleOptimizer, steps: usize) -> (Vec<f32>, Vec<f32>) {
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         let (d_in, d_out) = (37, 1100);
         let weight = Tensor::<2>::from_data(TensorData::new(pattern(d_in * d_out, 1), [d_in, d_out]), &device).require_grad();
         let bias = Tensor::<1>::from_data(TensorData::new(pattern(d_out, 2), [d_out]), &device).require_grad();
@@ -145,7 +145,7 @@ mod tests {
 
     #[test]
     fn takes_plain_f32_parameters_and_leaves_the_rest_to_burn() {
-        let plain = Tensor::<2>::from_data(TensorData::new(pattern(6, 0), [2, 3]), &Device::default());
+        let plain = Tensor::<2>::from_data(TensorData::new(pattern(6, 0), [2, 3]), &Device::flex());
         assert!(flex_buffer(plain.clone(), 6).is_ok());
         assert!(flex_buffer(plain.clone().transpose(), 6).is_err(), "a strided view is burn's");
         assert!(flex_buffer(plain.autodiff(), 6).is_err());
@@ -163,7 +163,7 @@ mod tests {
     fn resumes_from_a_saved_state_as_if_never_stopped() {
         let dir = std::env::temp_dir().join(format!("asolv-adam-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         let w = || Tensor::<2>::from_data(TensorData::new(pattern(12, 4), [3, 4]), &device).require_grad();
         let run = |optim: &mut ModuleOptimizer, mut layer: Linear, from: usize, to: usize| {
             for step in from..to {

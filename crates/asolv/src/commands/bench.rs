@@ -18,7 +18,7 @@ use asolv_encoders::slots::SlotConfig;
 use asolv_encoders::slots::solv::{MergeMode, Solv, reconstruction_loss};
 use asolv_encoders::training::schedule::clip_global_norm;
 use asolv_encoders::weights::ParamLoader;
-use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Matmul};
+use asolv_encoders::{AsolvConfig, AsolvEncoder, Baseline, BaselineEncoder, Compute, Matmul};
 use clap::Args;
 use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
@@ -46,7 +46,8 @@ pub struct BenchArgs {
     pub no_pytorch: bool,
     /// The machine's peak GFLOP/s for the products' precision (cores x GHz x FLOPs per cycle per
     /// core: 64 in f32 with two AVX-512 FMA units, 32 with two AVX2 ones), for a fraction-of-peak
-    /// column. asolv does not guess it: a VM's CPU rarely says its clock or its FMA units.
+    /// column. asolv does not guess it: a VM's CPU rarely says its clock or its FMA units. On a
+    /// GPU, its f32 peak (an H100 SXM: 67 000 on its FP32 units, 495 000 as TF32 on tensor cores).
     #[arg(long)]
     pub peak_gflops: Option<f64>,
     /// Print the results as JSON.
@@ -67,9 +68,12 @@ pub struct BenchConfig {
     pub height: usize,
     pub width: usize,
     pub batch: usize,
-    /// "f32", or "bf16" when asolv runs with `--matmul bf16` (not for the training step):
-    /// PyTorch then runs under bf16 autocast.
+    /// "f32", or "bf16" when asolv runs with `--matmul bf16` on the CPU (not for the training
+    /// step): PyTorch then runs under bf16 autocast.
     pub precision: &'static str,
+    /// `--device`: "cpu", "cuda" or "vulkan". PyTorch runs on the same device ("vulkan": not
+    /// at all).
+    pub device: &'static str,
 }
 
 #[derive(Debug, Serialize)]
@@ -82,18 +86,20 @@ pub struct BenchRow {
     pub speed_ratio: Option<f64>,
     /// Floating-point operations of one run's matrix products (2 m n k each), on the backbone and
     /// baseline rows, whose products all run in asolv's kernels (`matmul_flops`); the slot
-    /// model's small products and the training step run in burn and are not counted.
+    /// model's small products and the training step run in burn and are not counted. On a GPU,
+    /// where asolv's kernels do not run, the backbone rows' count worked out from the
+    /// architecture (`DinoV2Config::forward_flops`), the others none.
     pub flops: Option<u64>,
     pub asolv_gflops_per_second: Option<f64>,
     /// GFLOP/s over `--peak-gflops`.
     pub fraction_of_peak: Option<f64>,
-    /// How asolv computed its matrix products (`--matmul`).
+    /// How asolv computed its matrix products (`--matmul`, or the GPU backend).
     pub matmul: &'static str,
     /// With `--matmul bf16`: |output - f32 output| / |f32 output| (Frobenius norms).
     pub relative_error_vs_f32: Option<f64>,
 }
 
-fn configs() -> Vec<BenchConfig> {
+fn configs(compute: Compute) -> Vec<BenchConfig> {
     let c = |model, backbone, height, width, batch| BenchConfig {
         name: format!("{model} {backbone} {height}x{width} batch {batch}"),
         model,
@@ -101,9 +107,17 @@ fn configs() -> Vec<BenchConfig> {
         height,
         width,
         batch,
-        // A training step runs burn's autodiff ops, in f32 whatever `--matmul` says.
-        precision: if asolv_encoders::matmul_mode() == Matmul::Bf16 && model != "train-step" { "bf16" } else { "f32" },
+        // A training step runs burn's autodiff ops, in f32 whatever `--matmul` says, and so
+        // does everything on a GPU.
+        precision: if asolv_encoders::matmul_mode() == Matmul::Bf16 && model != "train-step" && compute == Compute::Cpu { "bf16" } else { "f32" },
+        device: compute.name(),
     };
+    if compute != Compute::Cpu {
+        // The paper's sizes: the ViT-B/14 encoder at 336x504 from one frame to a dataset's
+        // batch, SOLV's training step at its batch of 48 windows, and the encoder evaluation runs.
+        let vitb = [1, 16, 64].into_iter().flat_map(|b| ["backbone", "encoder"].map(|model| c(model, "vitb14", 336, 504, b)));
+        return vitb.chain([c("encoder", "default", 192, 256, 32), c("train-step", "vitb14", 336, 504, 48)]).collect();
+    }
     // The backbone alone, the slot model alone (on random backbone features) and the whole
     // encoder, for each of the three backbone inputs.
     let vits = [("vits14", 224, 224, 8), ("vitb14", 336, 504, 1), ("vitb14", 336, 504, 8)];
@@ -133,6 +147,12 @@ impl BenchConfig {
     fn flops_counted(&self) -> bool {
         matches!(self.model, "backbone" | "baseline")
     }
+
+    /// One run's matrix-product FLOPs where asolv's kernels do not count them: the backbone's.
+    fn flops_worked_out(&self) -> Option<u64> {
+        let backbone = DinoV2Config::named(self.backbone).filter(|_| self.model == "backbone")?;
+        Some(backbone.forward_flops(self.batch, self.height, self.width))
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -158,26 +178,29 @@ fn asolv_runner(c: &BenchConfig, device: &Device) -> Result<Runner> {
     let images = random_tensor([c.batch, 3, c.height, c.width], device);
     Ok(if c.model == "baseline" {
         let encoder = BaselineEncoder::random(Baseline::parse(c.backbone).context("unknown baseline")?, 0, device);
-        Box::new(move || floats(encoder.forward(images.clone())?))
+        let device = device.clone();
+        Box::new(move || output(encoder.forward(images.clone())?, &device))
     } else if c.backbone == "default" {
         let encoder = AsolvEncoder::embedded_default(HeadConfig::default(), device)?;
-        Box::new(move || floats(encoder.forward(images.clone())?.representation))
+        let device = device.clone();
+        Box::new(move || output(encoder.forward(images.clone())?.representation, &device))
     } else {
         let backbone = DinoV2Config::named(c.backbone).context("unknown backbone")?;
+        let device = device.clone();
         match c.model {
             "backbone" => {
-                let model = DinoV2::load(&mut ParamLoader::random(0, device), &backbone);
-                Box::new(move || floats(model.forward(images.clone()).patch_prenorm))
+                let model = DinoV2::load(&mut ParamLoader::random(0, &device), &backbone);
+                Box::new(move || output(model.forward(images.clone()).patch_prenorm, &device))
             }
             model => {
                 let grid = (c.height / backbone.patch_size, c.width / backbone.patch_size);
                 let slots = SlotConfig::for_backbone(backbone.embed_dim, grid);
-                let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig::default() }, 0, device)?;
+                let enc = AsolvEncoder::random(AsolvConfig { backbone, slots, head: HeadConfig::default() }, 0, &device)?;
                 if model == "slots" {
-                    let features = random_tensor([c.batch, grid.0 * grid.1, backbone.embed_dim], device);
-                    Box::new(move || floats(enc.forward_features(features.clone())?.representation))
+                    let features = random_tensor([c.batch, grid.0 * grid.1, backbone.embed_dim], &device);
+                    Box::new(move || output(enc.forward_features(features.clone())?.representation, &device))
                 } else {
-                    Box::new(move || floats(enc.forward(images.clone())?.representation))
+                    Box::new(move || output(enc.forward(images.clone())?.representation, &device))
                 }
             }
         }
@@ -200,7 +223,13 @@ fn error_vs_f32(run: &mut Runner, out: &[f32]) -> Result<Option<f64>> {
     Ok(Some(diff / norm(&mut exact.iter().map(|&x| x as f64)).max(f64::MIN_POSITIVE)))
 }
 
-fn floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+/// A run's output, read back on the CPU (to compare precisions). On a GPU only waited for:
+/// reading it back would time the copy to the host as well.
+fn output<const D: usize>(t: Tensor<D>, device: &Device) -> Result<Vec<f32>> {
+    if Compute::of(device) != Compute::Cpu {
+        drop(t);
+        return device.sync().map(|()| Vec::new()).map_err(|e| anyhow::anyhow!("waiting for the {device:?}: {e:?}"));
+    }
     t.into_data().try_into_vec::<f32>().map_err(|e| anyhow::anyhow!("reading an output: {e:?}"))
 }
 
@@ -236,6 +265,7 @@ fn train_step(c: &BenchConfig, device: &Device) -> Result<Runner> {
         let mut grads = GradientsParams::from_grads(loss.backward(), &solv);
         clip_global_norm(&solv, &mut grads, 1.0);
         model = Some(optim.step(4e-4, solv, grads));
+        ad.sync().map_err(|e| anyhow::anyhow!("waiting for the step: {e:?}"))?;
         Ok(Vec::new())
     }))
 }
@@ -310,15 +340,15 @@ fn timed<T>(f: impl FnOnce() -> Result<T>) -> Result<(f64, T)> {
     Ok((t.elapsed().as_secs_f64(), out))
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
+pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
     if args.runs == 0 {
         bail!("--runs must be at least 1");
     }
     if args.peak_gflops.is_some_and(|p| !(p.is_finite() && p > 0.0)) {
         bail!("--peak-gflops must be a positive number of GFLOP/s");
     }
-    let device = Device::flex();
-    let configs: Vec<BenchConfig> = configs()
+    let compute = Compute::of(device);
+    let configs: Vec<BenchConfig> = configs(compute)
         .into_iter()
         .filter(|c| args.only.as_ref().is_none_or(|o| c.name.contains(o.as_str())))
         .collect();
@@ -329,7 +359,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let mut torch = Vec::new();
     for c in &configs {
         tracing::info!(config = %c.name, "timing asolv and PyTorch, alternating");
-        let mut run = asolv_runner(c, &device)?;
+        let mut run = asolv_runner(c, device)?;
         let mut side = match pytorch.as_mut() {
             Some(p) => p.load(c)?.then_some(p),
             None => None,
@@ -349,7 +379,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 theirs.push(p.run()?);
             }
         }
-        asolv.push((median(mine), error_vs_f32(&mut run, &out)?, c.flops_counted().then_some(flops)));
+        let flops = if compute == Compute::Cpu { c.flops_counted().then_some(flops) } else { c.flops_worked_out() };
+        asolv.push((median(mine), error_vs_f32(&mut run, &out)?, flops));
         torch.push((!theirs.is_empty()).then(|| median(theirs)));
     }
     let rows: Vec<BenchRow> = configs
@@ -367,7 +398,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 flops,
                 asolv_gflops_per_second: gflops,
                 fraction_of_peak: gflops.zip(args.peak_gflops).map(|(g, peak)| g / peak),
-                matmul: if c.precision == "bf16" { asolv_encoders::matmul_description() } else { "f32 (FMA)" },
+                matmul: match (compute, c.precision) {
+                    (Compute::Cpu, "bf16") => asolv_encoders::matmul_description(),
+                    (Compute::Cpu, _) => "f32 (FMA)",
+                    (Compute::Cuda, _) => "burn's CUDA kernels (f32)",
+                    (Compute::Vulkan, _) => "burn's wgpu kernels (f32)",
+                },
                 relative_error_vs_f32: error,
             }
         })
@@ -397,6 +433,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             r.relative_error_vs_f32.map_or("-".to_string(), |e| format!("{e:.1e}"))
         )?;
     }
-    outln!("median of {} runs after {} warm-up; {} threads", args.runs, args.warmup, std::thread::available_parallelism().map_or(1, |n| n.get()))?;
+    match compute {
+        Compute::Cpu => outln!("median of {} runs after {} warm-up; {} threads", args.runs, args.warmup, std::thread::available_parallelism().map_or(1, |n| n.get()))?,
+        gpu => outln!("median of {} runs after {} warm-up; on --device {gpu}", args.runs, args.warmup)?,
+    }
     Ok(())
 }

@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use asolv_data::{CollectConfig, collect};
+use asolv_encoders::burn::tensor::Device;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -43,7 +44,7 @@ pub struct DemoArgs {
     pub json: bool,
 }
 
-pub fn run(args: &DemoArgs) -> Result<()> {
+pub fn run(args: &DemoArgs, device: &Device) -> Result<()> {
     let started = Instant::now();
     let dataset = args.out.join("dataset");
     let config = CollectConfig { successes: args.successes, failures: args.failures, ..Default::default() };
@@ -80,7 +81,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         out: args.out.clone(),
         json: false,
     };
-    let mut report = table::run_quiet(&table_args)?;
+    let mut report = table::run_quiet(&table_args, device)?;
     report.wall_seconds = started.elapsed().as_secs_f64();
     report.settings["demo"] = serde_json::json!({
         "successes": args.successes, "failures": args.failures,

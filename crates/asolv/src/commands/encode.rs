@@ -60,25 +60,24 @@ pub fn sidecar_path(out: &Path) -> PathBuf {
     out.with_extension("json")
 }
 
-pub fn run(args: &EncodeArgs) -> Result<Sidecar> {
+pub fn run(args: &EncodeArgs, device: &Device) -> Result<Sidecar> {
     if args.batch == 0 {
         bail!("--batch must be at least 1");
     }
-    let device = Device::flex();
     let paths = collect_image_paths(&args.inputs)?;
     if paths.is_empty() {
         bail!("no PNG or JPEG images in {:?}", args.inputs);
     }
     let encoder = match args.baseline.as_deref() {
-        None => AnyEncoder::Asolv(args.encoder.build(&device)?),
+        None => AnyEncoder::Asolv(args.encoder.build(device)?),
         Some(global::NAME) if args.save_masks.is_some() => bail!("--save-masks needs slot masks: {} gives one global embedding per frame", global::NAME),
-        Some(global::NAME) => AnyEncoder::Global(BackboneGlobal::new(args.encoder.build(&device)?)),
+        Some(global::NAME) => AnyEncoder::Global(BackboneGlobal::new(args.encoder.build(device)?)),
         Some(name) => {
             let kind = Baseline::parse(name).with_context(|| format!("--baseline {name:?}: not {}, {}", global::NAME, baseline_names()))?;
             if args.save_masks.is_some() {
                 bail!("--save-masks needs slot masks: {name} gives one global embedding per frame");
             }
-            AnyEncoder::Baseline(args.baselines.spec(kind)?.build(&device)?)
+            AnyEncoder::Baseline(args.baselines.spec(kind)?.build(device)?)
         }
     };
     let dim = encoder.get().dim();

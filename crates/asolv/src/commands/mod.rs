@@ -1,6 +1,7 @@
 pub mod bench;
 pub mod bench_sim;
 pub mod collect;
+pub mod conformance;
 pub mod demo;
 pub mod encode;
 pub mod encoders;

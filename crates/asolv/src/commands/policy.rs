@@ -233,9 +233,8 @@ fn bar(len: u64, what: &str) -> ProgressBar {
 
 /// Trains one policy on the dataset seen through `built` (the representation `spec`
 /// describes) into `out`, resuming an interrupted run there.
-pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usize, algo: &Algo, out: &Path, cache: &Path) -> Result<TrainReport> {
+pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usize, algo: &Algo, out: &Path, cache: &Path, device: &Device) -> Result<TrainReport> {
     let started = Instant::now();
-    let device = Device::flex();
     let repr = built.representation();
     let progress = bar(0, "representations");
     let episodes = match algo {
@@ -257,7 +256,7 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
             let samples = bc_samples(&trajectories, config.horizon, config.windows)?;
             let epochs = bar(config.epochs as u64, "train-bc");
             epochs.set_message(format!("epochs ({} samples)", samples.len()));
-            let (policy, done) = train_bc(&samples, config, meta, Some(&checkpoint), &device, |r| {
+            let (policy, done) = train_bc(&samples, config, meta, Some(&checkpoint), device, |r| {
                 epochs.set_position(r.epoch as u64);
                 let held = r.holdout_loss.map_or(String::new(), |l| format!(", held out {l:.5}"));
                 epochs.set_message(format!("epochs ({} samples), loss {:.5}{held}", samples.len(), r.loss));
@@ -274,7 +273,7 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
             let data = iql_transitions(&trajectories, config.horizon)?;
             let steps = bar(config.steps as u64, "train-iql");
             steps.set_message(format!("steps ({} transitions)", data.len()));
-            let (policy, done) = train_iql(&data, config, meta, Some(&checkpoint), &device, |p| {
+            let (policy, done) = train_iql(&data, config, meta, Some(&checkpoint), device, |p| {
                 steps.set_position(p.steps_done as u64);
                 if let Some([v, q, a]) = p.losses.last() {
                     steps.set_message(format!("steps ({} transitions), losses V {v:.4} Q {q:.4} actor {a:.2}", data.len()));
@@ -300,10 +299,10 @@ pub fn train_policy(dataset: &Path, spec: &ReprSpec, built: &Built, stride: usiz
     })
 }
 
-fn train(common: &TrainCommon, algo: &Algo) -> Result<TrainReport> {
+fn train(common: &TrainCommon, algo: &Algo, device: &Device) -> Result<TrainReport> {
     let spec = ReprSpec::new(&common.repr, &common.encoder, &common.baselines)?;
-    let built = spec.build(&Device::flex())?;
-    let report = train_policy(&common.dataset, &spec, &built, common.chunk.stride, algo, &common.out, &common.cache)?;
+    let built = spec.build(device)?;
+    let report = train_policy(&common.dataset, &spec, &built, common.chunk.stride, algo, &common.out, &common.cache, device)?;
     if common.json {
         outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
@@ -323,12 +322,12 @@ fn train(common: &TrainCommon, algo: &Algo) -> Result<TrainReport> {
     Ok(report)
 }
 
-pub fn run_train_bc(args: &TrainBcArgs) -> Result<()> {
-    train(&args.common, &Algo::Bc(args.bc.config(args.common.chunk.horizon, args.common.seed))).map(|_| ())
+pub fn run_train_bc(args: &TrainBcArgs, device: &Device) -> Result<()> {
+    train(&args.common, &Algo::Bc(args.bc.config(args.common.chunk.horizon, args.common.seed)), device).map(|_| ())
 }
 
-pub fn run_train_iql(args: &TrainIqlArgs) -> Result<()> {
-    train(&args.common, &Algo::Iql(args.iql.config(args.common.chunk.horizon, args.common.seed))).map(|_| ())
+pub fn run_train_iql(args: &TrainIqlArgs, device: &Device) -> Result<()> {
+    train(&args.common, &Algo::Iql(args.iql.config(args.common.chunk.horizon, args.common.seed)), device).map(|_| ())
 }
 
 #[derive(Args, Debug, Clone)]
@@ -428,9 +427,9 @@ pub fn evaluate_policy(policy: &dyn Policy, built: &Built, rollout: &RolloutArgs
     Ok(evaluation)
 }
 
-pub fn run_eval(args: &EvalArgs) -> Result<EvalReport> {
+pub fn run_eval(args: &EvalArgs, device: &Device) -> Result<EvalReport> {
     let started = Instant::now();
-    let (policy, _, built) = load_policy(&args.policy, &Device::flex())?;
+    let (policy, _, built) = load_policy(&args.policy, device)?;
     let evaluation = evaluate_policy(policy.as_ref(), &built, &args.rollout, &args.rollout.starts()?, args.gif.is_some())?;
     if let Some(path) = &args.gif {
         write_gif(path, &evaluation)?;

@@ -125,16 +125,16 @@ enum Segmenter {
 }
 
 impl Segmenter {
-    fn of(args: &EvalSegArgs) -> Result<Self> {
+    fn of(args: &EvalSegArgs, device: &Device) -> Result<Self> {
         Ok(match args.kmeans {
             Some(k) if !(1..=255).contains(&k) => anyhow::bail!("--kmeans {k}: 1 to 255 clusters"),
             Some(k) if args.kmeans_features => {
-                let encoder = Box::new(args.encoder.build(&Device::flex())?);
-                let cue_head = args.kmeans_cues.then(|| cue_head_of(args, &encoder).map(Box::new)).transpose()?;
+                let encoder = Box::new(args.encoder.build(device)?);
+                let cue_head = args.kmeans_cues.then(|| cue_head_of(args, &encoder, device).map(Box::new)).transpose()?;
                 Segmenter::FeatureKMeans { k, encoder, cue_head }
             }
             Some(k) => Segmenter::KMeans { k, grid: parse_size("--kmeans-grid", &args.kmeans_grid, 1)? },
-            None => Segmenter::Slots(Box::new(args.encoder.build(&Device::flex())?.with_readout(args.segmentation, args.pixels)?)),
+            None => Segmenter::Slots(Box::new(args.encoder.build(device)?.with_readout(args.segmentation, args.pixels)?)),
         })
     }
 
@@ -205,12 +205,12 @@ fn object_centroid(truth: &[u32], object: u32, (h, w): (usize, usize), g: usize)
 }
 
 /// The cue head beside --backbone-weights, checked against that backbone.
-fn cue_head_of(args: &EvalSegArgs, encoder: &AsolvEncoder) -> Result<CueHead> {
+fn cue_head_of(args: &EvalSegArgs, encoder: &AsolvEncoder, device: &Device) -> Result<CueHead> {
     let backbone = args.encoder.backbone_weights.as_ref().context("--kmeans-cues reads the cue head of a backbone from `asolv train-backbone`: pass --backbone-weights")?;
     let path = backbone.with_file_name(CUE_HEAD_FILE);
     let head = StateDict::load(&path).with_context(|| format!("--kmeans-cues reads the backbone's cue head {}", path.display()))?;
     let config = &encoder.config().backbone;
-    Ok(CueHead::from_dict(&head, &StateDict::load(backbone)?, config.embed_dim, config.patch_size, &Device::flex())?)
+    Ok(CueHead::from_dict(&head, &StateDict::load(backbone)?, config.embed_dim, config.patch_size, device)?)
 }
 
 /// The objects named, in [`SceneObject::ALL`]'s order; an unknown name is an error that lists
@@ -307,12 +307,11 @@ pub(crate) struct ValidationScores {
 }
 
 /// [`ValidationScores`] on `held_out`, the agreement only with a `cue_head` file.
-pub(crate) fn validation_scores(backbone: &Path, slots: &Path, cue_head: Option<&Path>, k: usize, held_out: &[HeldOut]) -> Result<ValidationScores> {
-    let (head, device) = (HeadConfig { k, ..Default::default() }, Device::flex());
-    let encoder = AsolvEncoder::from_files(backbone, slots, head, &device)?;
+pub(crate) fn validation_scores(backbone: &Path, slots: &Path, cue_head: Option<&Path>, k: usize, held_out: &[HeldOut], device: &Device) -> Result<ValidationScores> {
+    let encoder = AsolvEncoder::from_files(backbone, slots, HeadConfig { k, ..Default::default() }, device)?;
     let b = encoder.config().backbone;
     let cues = cue_head
-        .map(|path| CueHead::from_dict(&StateDict::load(path)?, &StateDict::load(backbone)?, b.embed_dim, b.patch_size, &device).with_context(|| format!("cue head {}", path.display())))
+        .map(|path| CueHead::from_dict(&StateDict::load(path)?, &StateDict::load(backbone)?, b.embed_dim, b.patch_size, device).with_context(|| format!("cue head {}", path.display())))
         .transpose()?;
     let (mut miou, mut agreement) = (Vec::with_capacity(held_out.len()), Vec::new());
     for HeldOut { seed, frame, objects, .. } in held_out {
@@ -333,9 +332,9 @@ fn truth_ids(objects: &[SceneObject], scored: &[SceneObject]) -> Vec<u32> {
     objects.iter().map(|&o| if scored.contains(&o) { o as u32 } else { 0 }).collect()
 }
 
-pub fn run(args: &EvalSegArgs) -> Result<()> {
+pub fn run(args: &EvalSegArgs, device: &Device) -> Result<()> {
     let scored = scored_objects(&args.objects)?;
-    let segmenter = Segmenter::of(args)?;
+    let segmenter = Segmenter::of(args, device)?;
     let scores = score_frames(&segmenter, &held_out_frames(&args.scene, args.frames, args.first_seed)?, &scored, Some(&args.out))?;
     let per_object = scored
         .iter()

@@ -9,6 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use asolv_encoders::burn::tensor::Device;
 use asolv_encoders::training::selection::CheckpointSelection;
 use asolv_formats::{StateDict, write_atomic};
 use serde::{Deserialize, Serialize};
@@ -62,12 +63,14 @@ pub struct Selector {
     state: Scores,
     /// The validation frames, rendered at the first checkpoint scored and kept for the rest.
     frames: Option<Vec<HeldOut>>,
+    /// Where the scored checkpoints run.
+    device: Device,
 }
 
 impl Selector {
     /// A selector for the run in `out`; with `resume`, the scores of its earlier sessions
     /// (which must have been taken the same way).
-    pub fn open(out: &Path, criterion: Criterion, frames: usize, first_seed: u64, scene: &str, resume: bool) -> Result<Self> {
+    pub fn open(out: &Path, criterion: Criterion, frames: usize, first_seed: u64, scene: &str, resume: bool, device: &Device) -> Result<Self> {
         let state = Scores { frames, first_seed, scene: scene.to_string(), metric: criterion.metric().into(), scores: vec![], validation_miou: vec![] };
         let path = out.join("selection.json");
         let state = match (resume, path.exists()) {
@@ -87,7 +90,7 @@ impl Selector {
             }
             _ => state,
         };
-        Ok(Selector { out: out.to_path_buf(), criterion, state, frames: None })
+        Ok(Selector { out: out.to_path_buf(), criterion, state, frames: None, device: device.clone() })
     }
 
     /// Scores the slot model now in `OUT/slots.safetensors`, step `step`'s, unless done before.
@@ -112,7 +115,7 @@ impl Selector {
             Criterion::Miou => None,
             Criterion::CueAgreement(cue_head) => Some(cue_head.as_path()),
         };
-        let scores = validation_scores(&backbone, &slots, cue_head, SELECT_K, frames).with_context(context)?;
+        let scores = validation_scores(&backbone, &slots, cue_head, SELECT_K, frames, &self.device).with_context(context)?;
         let miou = scores.miou;
         let score = match scores.cue_agreement {
             None => miou,

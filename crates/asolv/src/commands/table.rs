@@ -121,8 +121,8 @@ pub struct TableReport {
     pub rollout_seeds: Vec<Option<u64>>,
 }
 
-pub fn run(args: &BenchTableArgs) -> Result<()> {
-    let report = run_quiet(args)?;
+pub fn run(args: &BenchTableArgs, device: &Device) -> Result<()> {
+    let report = run_quiet(args, device)?;
     if args.json {
         outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
@@ -133,9 +133,8 @@ pub fn run(args: &BenchTableArgs) -> Result<()> {
 }
 
 /// Runs the protocol and writes the reports, printing nothing.
-pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
+pub fn run_quiet(args: &BenchTableArgs, device: &Device) -> Result<TableReport> {
     let started = Instant::now();
-    let device = Device::flex();
     let rows = parse_rows(&args.rows, &args.encoder, &args.baselines)?;
     if args.agents == 0 {
         bail!("--agents must be at least 1");
@@ -158,7 +157,7 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
             table.push(Row::not_run(b.kind.name().into(), b.kind.dim(), why));
             continue;
         }
-        let built = spec.build(&device)?;
+        let built = spec.build(device)?;
         let repr = built.representation();
         weights.insert(label.clone(), repr.identity());
         let mut agents = Vec::new();
@@ -175,13 +174,13 @@ pub fn run_quiet(args: &BenchTableArgs) -> Result<TableReport> {
                 check_trained_as(&dir, &algo(seed)?)?;
                 None
             } else {
-                Some(train_policy(&args.dataset, spec, &built, args.chunk.stride, &algo(seed)?, &dir, &args.cache)?)
+                Some(train_policy(&args.dataset, spec, &built, args.chunk.stride, &algo(seed)?, &dir, &args.cache, device)?)
             };
             let result = match saved {
                 Some(r) => r,
                 None => {
                     let eval_started = Instant::now();
-                    let policy = asolv_policy::load_policy(&dir, &device)?;
+                    let policy = asolv_policy::load_policy(&dir, device)?;
                     let evaluation = evaluate_policy(policy.as_ref(), &built, &args.rollout, &starts, record)?;
                     if record {
                         write_gif(&args.out.join("rollout.gif"), &evaluation)?;

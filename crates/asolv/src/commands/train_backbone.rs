@@ -109,7 +109,7 @@ struct PendingMask {
     offsets: Vec<usize>,
 }
 
-pub fn run(args: &TrainBackboneArgs) -> Result<()> {
+pub fn run(args: &TrainBackboneArgs, device: &Device) -> Result<()> {
     let started = Instant::now();
     let mut config = BackboneTrainConfig::sim_default();
     config.cues = args
@@ -139,12 +139,12 @@ pub fn run(args: &TrainBackboneArgs) -> Result<()> {
     };
     let progress = match (&frozen, &args.frozen_backbone) {
         (Some(dict), Some(path)) => {
-            let progress = train_cue_head(&frames, &config, dict, &args.out, args.resume, &Device::flex(), on_step)?;
+            let progress = train_cue_head(&frames, &config, dict, &args.out, args.resume, device, on_step)?;
             let copy = args.out.join("backbone.safetensors");
             std::fs::copy(path, &copy).with_context(|| format!("copying {} to {}", path.display(), copy.display()))?;
             progress
         }
-        _ => train_backbone(&frames, &config, &args.out, args.resume, &Device::flex(), on_step)?,
+        _ => train_backbone(&frames, &config, &args.out, args.resume, device, on_step)?,
     };
     bar.finish_and_clear();
     let curve = smoothed(&progress.losses, 25);

@@ -158,7 +158,7 @@ impl Plan {
     }
 }
 
-pub fn run(args: &TrainBaselineArgs) -> Result<()> {
+pub fn run(args: &TrainBaselineArgs, device: &Device) -> Result<()> {
     let started = Instant::now();
     if args.expert.frame_step == 0 || args.sim_episodes == 0 {
         bail!("--frame-step and --sim-episodes must be at least 1");
@@ -181,15 +181,14 @@ pub fn run(args: &TrainBaselineArgs) -> Result<()> {
         BaselineMethod::Moco => ("MoCo v2", MOCO_FILE, "MoCo v2 loss (InfoNCE against the queue)"),
     };
     let metadata = |side: usize| HashMap::from([(INPUT_SIZE_KEY.to_string(), format!("[{side},{side}]")), ("supervision".to_string(), format!("{label} (self-supervised, no labels) on {data}"))]);
-    let device = Device::flex();
     let bar = progress_bar(method, plan.steps());
     let trained = match &plan {
         Plan::Byol(config) => {
-            let p = train_byol(&frames, &data, config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
+            let p = train_byol(&frames, &data, config, &args.out, args.resume, &metadata(config.augment.side), device, |s| show(&bar, s))?;
             Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
         }
         Plan::Moco(config) => {
-            let p = train_moco(&frames, &data, config, &args.out, args.resume, &metadata(config.augment.side), &device, |s| show(&bar, s))?;
+            let p = train_moco(&frames, &data, config, &args.out, args.resume, &metadata(config.augment.side), device, |s| show(&bar, s))?;
             Trained { steps_done: p.steps_done, losses: p.losses, seconds: p.seconds, data: p.data, config: serde_json::to_value(&p.config)? }
         }
     };

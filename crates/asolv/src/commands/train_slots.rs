@@ -172,7 +172,7 @@ pub struct TrainSlotsArgs {
     pub json: bool,
 }
 
-pub fn run(args: &TrainSlotsArgs) -> Result<()> {
+pub fn run(args: &TrainSlotsArgs, device: &Device) -> Result<()> {
     let started = Instant::now();
     let mut config = match args.preset.as_str() {
         "sim-default" => TrainConfig::sim_default(),
@@ -269,7 +269,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         None => {}
     }
     tracing::info!(videos = source.videos(), frames, steps = config.steps(), "training the slot model");
-    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, criterion, args.select_frames, args.select_first_seed, &args.expert.scene, args.resume)).transpose()?;
+    let mut selector = (args.select_frames > 0).then(|| Selector::open(&args.out, criterion, args.select_frames, args.select_first_seed, &args.expert.scene, args.resume, device)).transpose()?;
     let resumed_at = if args.resume { checkpointed_steps(&args.out)? } else { None };
     if let (Some(selector), Some(step)) = (&mut selector, resumed_at) {
         // A kill between a checkpoint and its score would otherwise leave it unscored.
@@ -279,7 +279,7 @@ pub fn run(args: &TrainSlotsArgs) -> Result<()> {
         .with_style(ProgressStyle::with_template("train-slots [{bar:30}] {pos}/{len} steps, {msg}, {elapsed}, eta {eta}").expect("valid template"));
     // The callback cannot stop training: a failed score is kept and reported when it ends.
     let mut scoring: Result<()> = Ok(());
-    let progress = train_slots(source.as_ref(), &config, &init, &args.out, args.resume, &Device::flex(), |s| {
+    let progress = train_slots(source.as_ref(), &config, &init, &args.out, args.resume, device, |s| {
         bar.set_position(s.step as u64);
         bar.set_message(format!("loss {:.4}, lr {:.1e}, {:.1} frames/s", s.loss, s.lr, s.frames_per_second));
         if let (Some(selector), true, true) = (&mut selector, s.checkpointed, scoring.is_ok()) {
