@@ -1025,6 +1025,30 @@ fn replay_prints_totos_steps_and_writes_frames_without_changing_them() {
     assert_ne!(e["joints"], plain["episodes"][0]["joints"]);
 }
 
+/// `replay --frames --frame-every K --frame-format jpg` on a collected dataset: steps 0, K, 2K
+/// ... of each episode as 320x240 JPEGs in YouTube-VIS's layout; K = 0 is refused.
+#[test]
+fn replay_writes_every_kth_frame_in_the_format_asked() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, frames) = (dir.path().join("data"), dir.path().join("frames"));
+    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "1", "--failures", "0", "--max-noise", "8"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let replay = |every: &str| asolv(&["replay", "--input", data.to_str().unwrap(), "--frames", frames.to_str().unwrap(), "--frame-every", every, "--frame-format", "jpg", "--json"]);
+    let o = replay("0");
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--frame-every must be at least 1"));
+    let o = replay("100");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let steps = report["episodes"][0]["rewards"].as_array().unwrap().len();
+    let mut names: Vec<String> = std::fs::read_dir(frames.join("episode_000")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    names.sort();
+    let expected: Vec<String> = (0..steps).step_by(100).map(|t| format!("step_{t:05}.jpg")).collect();
+    assert_eq!(names, expected);
+    let img = image::open(frames.join("episode_000").join(&expected[1])).unwrap();
+    assert_eq!((img.width(), img.height()), (320, 240));
+}
+
 /// `asolv ... | head`: the reader closes the pipe before asolv writes. The command ends quietly
 /// with status 0, even with RUST_BACKTRACE set (as it is on many machines): no panic, no trace.
 #[test]

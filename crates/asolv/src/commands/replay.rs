@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use asolv_data::replay_input::load_replay_input;
 use asolv_sim::replay::{ReplayResult, replay};
 use asolv_sim::{PourEnv, Renderer, Scene, SimError};
@@ -20,9 +20,16 @@ pub struct ReplayArgs {
     /// "actions"}]}), a pickle holding the same, or an `asolv collect` dataset folder.
     #[arg(long)]
     pub input: PathBuf,
-    /// Write the camera image after each step: DIR/episode_NNN/step_NNNNN.png.
+    /// Write the camera image after each step: DIR/episode_NNN/step_NNNNN.png (YouTube-VIS's
+    /// layout, which `train-slots --videos` reads).
     #[arg(long)]
     pub frames: Option<PathBuf>,
+    /// With --frames: only every K-th step's image (steps 0, K, 2K ...).
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    pub frame_every: usize,
+    /// With --frames: png (lossless) or jpg (lossy, about a fifth of the size; YouTube-VIS's).
+    #[arg(long, default_value = "png", value_parser = ["png", "jpg"])]
+    pub frame_format: String,
     /// Print {"mujoco", "episodes": [{"joints", "rewards", "final_particles"}]} as JSON.
     #[arg(long)]
     pub json: bool,
@@ -35,6 +42,9 @@ pub struct ReplayReport {
 }
 
 pub fn run(args: &ReplayArgs) -> Result<()> {
+    if args.frame_every == 0 {
+        bail!("--frame-every must be at least 1");
+    }
     let episodes = load_replay_input(&args.input)?;
     let mut env = PourEnv::new(&Scene::parse(&args.scene)?)?;
     let mut renderer = match &args.frames {
@@ -51,9 +61,11 @@ pub fn run(args: &ReplayArgs) -> Result<()> {
         }
         let result = replay(&mut env, episode, |env, t| {
             bar.inc(1);
-            if let (Some(renderer), Some(dir)) = (renderer.as_mut(), &dir) {
+            if let (Some(renderer), Some(dir)) = (renderer.as_mut(), &dir)
+                && t % args.frame_every == 0
+            {
                 let frame = renderer.render(env)?;
-                let path = dir.join(format!("step_{t:05}.png"));
+                let path = dir.join(format!("step_{t:05}.{}", args.frame_format));
                 image::save_buffer(&path, &frame.rgb, frame.width as u32, frame.height as u32, image::ColorType::Rgb8)
                     .map_err(|e| SimError::Render(format!("writing {}: {e}", path.display())))?;
             }
