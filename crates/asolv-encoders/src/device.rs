@@ -119,6 +119,10 @@ fn probe(device: &Device) -> Result<(), String> {
 }
 
 fn probe_with(sum_one_two_three: impl FnOnce() -> f32 + std::panic::UnwindSafe) -> Result<(), String> {
+    // The panic hook is the process's: one probe at a time swaps it (two at once would each
+    // restore the other's, and lose messages).
+    static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+    let _only = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let said: Arc<Mutex<Vec<String>>> = Arc::default();
     let previous = std::panic::take_hook();
     let sink = Arc::clone(&said);
@@ -129,13 +133,28 @@ fn probe_with(sum_one_two_three: impl FnOnce() -> f32 + std::panic::UnwindSafe) 
     }));
     let sum = std::panic::catch_unwind(sum_one_two_three);
     std::panic::set_hook(previous);
-    let said = said.lock().unwrap_or_else(|e| e.into_inner()).join("; ");
+    // The first message is the backend's own; later ones only say that its reply never came.
+    let first = said.lock().unwrap_or_else(|e| e.into_inner()).first().map(|m| elide_long_lists(m));
     match sum {
         Ok(s) if s == 6.0 => Ok(()),
         Ok(s) => Err(format!("1 + 2 + 3 came back as {s}")),
-        // The first message is the backend's own; the caller's is only that its reply never came.
-        Err(_) => Err(if said.is_empty() { "the first computation panicked".into() } else { said }),
+        Err(_) => Err(first.unwrap_or_else(|| "the first computation panicked".into())),
     }
+}
+
+/// `message` with every bracketed list of over 80 characters cut to `[...]`: cudarc, missing
+/// libcuda, lists the 34 file names it tried (1,100 characters) inside its one-line reason.
+fn elide_long_lists(message: &str) -> String {
+    let mut out = String::with_capacity(message.len());
+    let mut rest = message;
+    while let Some(open) = rest.find('[') {
+        let Some(len) = rest[open..].find(']') else { break };
+        out.push_str(&rest[..open]);
+        out.push_str(if len > 80 { "[...]" } else { &rest[open..=open + len] });
+        rest = &rest[open + len + 1..];
+    }
+    out.push_str(rest);
+    out
 }
 
 #[cfg(test)]
@@ -175,5 +194,13 @@ mod tests {
         let reason = probe_with(|| panic!("no adapter found on the requested graphics API")).unwrap_err();
         assert_eq!(reason, "no adapter found on the requested graphics API");
         assert_eq!(probe_with(|| 5.0).unwrap_err(), "1 + 2 + 3 came back as 5");
+        // The backend's panic, not the caller's that follows it; its long list of names cut.
+        let names = (0..34).map(|i| format!("\"libcuda.so.{i}\"")).collect::<Vec<_>>().join(", ");
+        let reason = probe_with(move || {
+            let backend = std::thread::spawn(move || panic!("Unable to load \"cuda\" - searched for library names: [{names}]. Ensure [x] ..."));
+            backend.join().expect("the reply never came")
+        })
+        .unwrap_err();
+        assert_eq!(reason, "Unable to load \"cuda\" - searched for library names: [...]. Ensure [x] ...");
     }
 }
