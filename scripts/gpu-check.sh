@@ -18,24 +18,29 @@
 #   4. short train-slots runs on the carried videos (4 scripted episodes, 323 frames): the
 #      sim-default recipe on the embedded backbone, and SOLV's recipe (--preset solv) on random
 #      ViT-B/14 weights, on the GPU;
-#   5. on 2 CPU cores: the same sim-default run and SOLV's training step (bench's row).
+#   5. meanwhile, on 2 CPU cores (the GPU side on the others): the same sim-default run and
+#      SOLV's training step (bench's row).
+# Each step is cut at a limit of its own (570 s in all), so one that hangs doesn't cost the rest.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 backend="${1:-cuda}"
 out="${OUT:-target/gpu-check}"
 mkdir -p "$out"
-failed=()
+rm -f "$out/failed.txt"
+# step NAME SECONDS COMMAND...: one step, its output under $out, cut at SECONDS so that a hang
+# leaves time for the steps after it; a failure is noted in $out/failed.txt.
 step() {
-    local name="$1"
-    shift
+    local name="$1" limit="$2"
+    shift 2
     echo "== $name: $*"
     local start=$SECONDS
-    "$@" > "$out/$name.out" 2> "$out/$name.err"
+    # Through bash, so that COMMAND may be one of the functions below (exported).
+    timeout --kill-after=10 "$limit" bash -c '"$@"' "$name" "$@" > "$out/$name.out" 2> "$out/$name.err"
     local rc=$?
     tail -n 25 "$out/$name.out"
     tail -n 8 "$out/$name.err"
     echo "== $name: rc=$rc, $((SECONDS - start)) s"
-    [ $rc -eq 0 ] || failed+=("$name")
+    [ $rc -eq 0 ] || echo "$name (rc $rc)" >> "$out/failed.txt"
 }
 
 probe() {
@@ -45,7 +50,8 @@ probe() {
     command -v nvcc && nvcc --version | tail -n 2
     nproc
 }
-step probe probe
+export -f probe
+step probe 30 probe
 if [ "$backend" = probe ]; then
     ls -l target/gpu-carry
     [ -f target/gpu-carry/asolv-*.xz.part0 ] || { echo "error: target/gpu-carry did not travel: carry it" >&2; exit 1; }
@@ -83,11 +89,12 @@ fi
 echo "CUDA_PATH=${CUDA_PATH:-unset}"
 asolv="$bin/asolv-$backend"
 
-step conformance "$asolv" --device "$backend" conformance --json
-step bench "$asolv" --device "$backend" bench --warmup 2 --runs 5 --peak-gflops 66900 --pytorch-script scripts/bench_pytorch.py --json
-
-# The same short training run on the GPU, then on this machine's CPU (its 2 first cores, as the
-# CPU figures elsewhere), same seed; the steps/s come from each run's report.
+# The GPU side runs on all cores but the 2 first; the CPU side meanwhile on those 2 (as the CPU
+# figures elsewhere).
+cores="$(nproc)"
+gpu_cores="$([ "$cores" -ge 4 ] && echo "2-$((cores - 1))" || echo "0-$((cores - 1))")"
+on_gpu_cores() { taskset -c "$gpu_cores" "$@"; }
+# The same short training run on each side, same seed; the steps/s come from each run's report.
 train() {
     local device="$1"
     shift
@@ -95,23 +102,32 @@ train() {
     "$@" "$asolv" --device "$device" train-slots --preset sim-default --backbone-weights crates/asolv-encoders/default/backbone.safetensors \
         --videos "$bin/videos" --epochs 1 --steps-per-epoch 30 --checkpoint-every 30 --out "/tmp/train-slots-$device" --json
 }
-step train-slots-gpu train "$backend"
-
 # SOLV's own recipe (--preset solv: ViT-B/14 at 336x504, batch 48) through train-slots on the
 # GPU, on random ViT-B/14 weights written here (the official file can't travel); 10 steps.
 solv() {
     rm -rf /tmp/train-slots-solv
     python3 scripts/random_dinov2_weights.py /tmp/vitb14_random.safetensors &&
-        "$asolv" --device "$backend" train-slots --preset solv --backbone-weights /tmp/vitb14_random.safetensors \
+        on_gpu_cores "$asolv" --device "$backend" train-slots --preset solv --backbone-weights /tmp/vitb14_random.safetensors \
             --videos "$bin/videos" --epochs 1 --steps-per-epoch 10 --checkpoint-every 10 --out /tmp/train-slots-solv --json
 }
-step train-slots-solv-gpu solv
+export -f train solv on_gpu_cores
+export asolv bin backend gpu_cores
 
-# The CPU side, on this machine's 2 first cores (as the CPU figures elsewhere): the same
-# sim-default run, and SOLV's training step (bench's row, batch 16 on the CPU) for the ratio
-# per window against the GPU's batch-48 row.
-step train-slots-cpu train cpu taskset -c 0,1
-step train-step-cpu taskset -c 0,1 "$asolv" --device cpu bench --only train-step --warmup 1 --runs 2 --no-pytorch --json
+# The CPU side: the sim-default run, and SOLV's training step (bench's row, batch 16 on the CPU)
+# for the ratio per window against the GPU's batch-48 row.
+(
+    step train-slots-cpu 150 train cpu taskset -c 0,1
+    step train-step-cpu 200 taskset -c 0,1 "$asolv" --device cpu bench --only train-step --warmup 1 --runs 2 --no-pytorch --json
+) > "$out/cpu-side.log" 2>&1 &
+cpu_side=$!
 
-echo "== summary: ${#failed[@]} step(s) failed: ${failed[*]:-none}; outputs in $out"
-[ ${#failed[@]} -eq 0 ]
+step conformance 60 on_gpu_cores "$asolv" --device "$backend" conformance --json
+step bench 270 on_gpu_cores "$asolv" --device "$backend" bench --warmup 2 --runs 5 --peak-gflops 66900 --pytorch-script scripts/bench_pytorch.py --json
+step train-slots-gpu 90 train "$backend" taskset -c "$gpu_cores"
+step train-slots-solv-gpu 150 solv
+
+wait "$cpu_side"
+cat "$out/cpu-side.log"
+failed="$(cat "$out/failed.txt" 2> /dev/null | paste -sd, -)"
+echo "== summary: failed: ${failed:-none}; outputs in $out"
+[ -z "$failed" ]
