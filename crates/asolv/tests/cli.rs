@@ -10,6 +10,12 @@ fn asolv(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_asolv")).args(args).output().expect("run asolv")
 }
 
+/// A small scripted-expert dataset in `data` (noise up to 8, so that failures come quickly).
+fn collect(data: &Path, successes: u32, failures: u32) {
+    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", &successes.to_string(), "--failures", &failures.to_string(), "--max-noise", "8"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 fn frames(dir: &Path, n: u8) {
     std::fs::create_dir_all(dir).unwrap();
     for i in 0..n {
@@ -577,8 +583,7 @@ fn render_writes_a_png_of_the_task_camera() {
 fn bench_table_writes_the_reports_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let (data, out) = (dir.path().join("data"), dir.path().join("table"));
-    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "2", "--failures", "1", "--max-noise", "8"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    collect(&data, 2, 1);
     let table_in = |out: &Path| {
         asolv(&[
             "bench-table", "--dataset", data.to_str().unwrap(), "--rows", "joints,asolv-k4", "--random-init", "0",
@@ -655,8 +660,7 @@ fn bench_table_writes_the_reports_and_resumes() {
 fn iql_trains_evaluates_and_makes_a_table_row() {
     let dir = tempfile::tempdir().unwrap();
     let (data, policy, table, cache) = (dir.path().join("data"), dir.path().join("iql"), dir.path().join("table"), dir.path().join("cache"));
-    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "1", "--failures", "1", "--max-noise", "8"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    collect(&data, 1, 1);
     let iql = ["--stride", "10", "--iql-steps", "20", "--iql-hidden", "32", "--iql-batch-size", "16", "--cache", cache.to_str().unwrap()];
     let mut args = vec!["train-iql", "--dataset", data.to_str().unwrap(), "--repr", "privileged", "--checkpoint-every", "10", "--out", policy.to_str().unwrap(), "--json"];
     args.extend(iql);
@@ -915,8 +919,7 @@ fn tiny_dinov2(dir: &Path) -> String {
 fn bench_table_runs_every_baseline_and_labels_random_ones() {
     let dir = tempfile::tempdir().unwrap();
     let (data, out) = (dir.path().join("data"), dir.path().join("table"));
-    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "1", "--failures", "1", "--max-noise", "8"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    collect(&data, 1, 1);
     let weights = [
         format!("resnet50={}", baseline_fixture("resnet_bottleneck.pth")),
         format!("moco={}", baseline_fixture("moco_bottleneck.pth.tar")),
@@ -1031,8 +1034,7 @@ fn replay_prints_totos_steps_and_writes_frames_without_changing_them() {
 fn replay_writes_every_kth_frame_in_the_format_asked() {
     let dir = tempfile::tempdir().unwrap();
     let (data, frames) = (dir.path().join("data"), dir.path().join("frames"));
-    let o = asolv(&["collect", "--out", data.to_str().unwrap(), "--successes", "1", "--failures", "0", "--max-noise", "8"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    collect(&data, 1, 0);
     let replay = |every: &str| asolv(&["replay", "--input", data.to_str().unwrap(), "--frames", frames.to_str().unwrap(), "--frame-every", every, "--frame-format", "jpg", "--json"]);
     let o = replay("0");
     assert!(!o.status.success());
