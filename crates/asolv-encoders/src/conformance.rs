@@ -40,6 +40,16 @@ pub struct Check {
     pub passed: bool,
 }
 
+/// ||ours - theirs|| / ||theirs|| in Frobenius norms over the pairs of values (the measure of
+/// every comparison with a reference: the fixtures here, the baselines' and bf16's tests,
+/// `asolv bench`'s error against f32). A zero reference gives the difference over the smallest
+/// positive f64, so that any difference fails a bound.
+pub fn relative_error(ours: &[f32], theirs: &[f32]) -> f64 {
+    let diff = ours.iter().zip(theirs).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    let norm = theirs.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
+    diff / norm.max(f64::MIN_POSITIVE)
+}
+
 /// Every check of `component`'s fixtures in `dir`, computed on `device`: empty where the folder
 /// holds none of that component. An unreadable folder or fixture, or one that lacks what its
 /// component needs, is an error.
@@ -123,9 +133,7 @@ impl Fixture<'_> {
         }
         let theirs = theirs.to_f32_vec();
         let ours = crate::encoder::read_floats(out)?;
-        let diff = ours.iter().zip(&theirs).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
-        let norm = theirs.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
-        let rel = diff / norm.max(1e-30);
+        let rel = relative_error(&ours, &theirs);
         // A NaN fails: `rel <= tolerance` is false for it.
         self.checks.push(Check { fixture: self.name(), output, relative_error: Some(rel), tolerance, passed: rel <= tolerance });
         Ok(())

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use asolv_encoders::baselines::{Baseline, BaselineEncoder, ModelConfig};
 use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
+use asolv_encoders::conformance::relative_error;
 use asolv_encoders::{Encoder, EncoderError};
 use asolv_formats::{HostTensor, StateDict, safetensors_io};
 
@@ -27,9 +28,7 @@ fn tensor4(t: &HostTensor, device: &Device) -> Tensor<4> {
 
 fn rel_error(out: &[f32], reference: &[f32]) -> f64 {
     assert_eq!(out.len(), reference.len(), "output length");
-    let diff: f64 = out.iter().zip(reference).map(|(a, b)| ((a - b) as f64).powi(2)).sum();
-    let norm: f64 = reference.iter().map(|b| (*b as f64).powi(2)).sum();
-    (diff / norm).sqrt()
+    relative_error(out, reference)
 }
 
 /// Every baseline fixture: loads its weight file as the named baseline and compares the

@@ -3,6 +3,7 @@
 //! process-wide, so it is tested in a binary of its own.
 
 use asolv_encoders::burn::tensor::{Device, Tensor, TensorData};
+use asolv_encoders::conformance::relative_error;
 use asolv_encoders::dinov2::{DinoV2, DinoV2Config};
 use asolv_encoders::weights::ParamLoader;
 use asolv_encoders::{Baseline, BaselineEncoder, Matmul, set_matmul};
@@ -12,13 +13,6 @@ fn images(shape: [usize; 4]) -> Tensor<4> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let v: Vec<f32> = (0..shape.iter().product()).map(|_| rng.random_range(-2.0..2.0)).collect();
     Tensor::from_data(TensorData::new(v, shape), &Device::flex())
-}
-
-/// |a - b| / |b| in Frobenius norms.
-fn relative_error(a: &[f32], b: &[f32]) -> f64 {
-    let diff: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
-    let norm: f64 = b.iter().map(|&y| (y as f64).powi(2)).sum();
-    (diff / norm).sqrt()
 }
 
 fn both(mut f: impl FnMut() -> Vec<f32>) -> (Vec<f32>, Vec<f32>) {

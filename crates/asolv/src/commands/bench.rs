@@ -218,9 +218,7 @@ fn error_vs_f32(run: &mut Runner, out: &[f32]) -> Result<Option<f64>> {
     let exact = run();
     asolv_encoders::set_matmul(mode);
     let exact = exact?;
-    let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>().sqrt();
-    let diff = norm(&mut out.iter().zip(&exact).map(|(a, b)| (a - b) as f64));
-    Ok(Some(diff / norm(&mut exact.iter().map(|&x| x as f64)).max(f64::MIN_POSITIVE)))
+    Ok(Some(asolv_encoders::conformance::relative_error(out, &exact)))
 }
 
 /// A run's output, read back on the CPU (to compare precisions). On a GPU only waited for:
