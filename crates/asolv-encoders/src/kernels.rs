@@ -16,6 +16,7 @@ pub(crate) mod bf16;
 pub(crate) mod binder;
 pub mod conv;
 pub(crate) mod dpbf16;
+pub(crate) mod winograd;
 
 use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 
@@ -361,7 +362,21 @@ pub fn matmul_flops() -> u64 {
 /// not overlapping them; a bias must have n (columns) or m (rows) values.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, rhs: Strided, parallel: bool) {
-    MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+    count_flops(2 * (m * n * k) as u64);
+    // SAFETY: the caller's contract.
+    unsafe { matmul_uncounted(m, n, k, dst, dst_stride, bias, lhs, rhs, parallel) }
+}
+
+/// Adds `flops` to [`matmul_flops`]: what a product stands for where it is computed by fewer
+/// operations (a Winograd convolution counts its direct sum's 2 m n k).
+pub(crate) fn count_flops(flops: u64) {
+    MATMUL_FLOPS.fetch_add(flops, Ordering::Relaxed);
+}
+
+/// [`matmul`] without counting its FLOPs.
+/// SAFETY: as [`matmul`] says.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn matmul_uncounted(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, rhs: Strided, parallel: bool) {
     if let Some(kernel) = Bf16Kernel::current() {
         // SAFETY: the caller's contract.
         return unsafe { kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Values(lhs), rhs, parallel) };
@@ -426,7 +441,7 @@ impl PackedLhs {
 /// SAFETY: `lhs` must be (m, k); the rest as [`matmul`] says.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn matmul_packed(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: &PackedLhs, rhs: Strided, parallel: bool) {
-    MATMUL_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
+    count_flops(2 * (m * n * k) as u64);
     // SAFETY: the caller's contract.
     unsafe { lhs.kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Packed(&lhs.a), rhs, parallel) }
 }

@@ -4,6 +4,7 @@
 //! the bias rows; optionally ReLU while those outputs are still in cache. Images go to the two
 //! cores in parallel, or a single image's output channels in halves. burn-flex's conv2d converts to NHWC, im2cols in tiles, allocates each tile's
 //! product and copies it out: under perf half of a ResNet-50 forward was outside its matmul.
+//! In f32, 3x3 stride-1 convolutions go to [`winograd`] instead (2.25x fewer multiply-adds).
 
 use std::sync::{Arc, Mutex, PoisonError};
 
@@ -13,7 +14,8 @@ use burn::tensor::{Tensor, activation};
 use rayon::prelude::*;
 
 use super::bf16::{Bias, Strided};
-use super::{PackedLhs, contiguous_f32, map_in_place, matmul, matmul_packed, to_tensor, untracked_flex};
+use super::winograd::{self, WinogradWeights};
+use super::{Matmul, PackedLhs, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, untracked_flex};
 
 /// A square convolution's geometry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -29,12 +31,15 @@ impl ConvGeometry {
     }
 }
 
-/// One convolution's weights as the bf16 kernel packs them, kept between forwards: an inference
-/// model's weights never change, and packing them in every forward was 9% of a bf16 ResNet-50
-/// batch-1 forward. Packed again when the kernel or the weight's shape changes; one per weight
-/// tensor, which must not change while it is kept.
+/// One convolution's weights as the bf16 kernel packs them, or in Winograd's domain, kept
+/// between forwards: an inference model's weights never change, and packing them in every
+/// forward was 9% of a bf16 ResNet-50 batch-1 forward. Packed again when the kernel or the
+/// weight's shape changes; one per weight tensor, which must not change while it is kept.
 #[derive(Default)]
-pub struct PackedWeights(Mutex<Option<Arc<PackedLhs>>>);
+pub struct PackedWeights {
+    bf16: Mutex<Option<Arc<PackedLhs>>>,
+    winograd: Mutex<Option<Arc<WinogradWeights>>>,
+}
 
 impl std::fmt::Debug for PackedWeights {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -46,7 +51,7 @@ impl PackedWeights {
     /// The (c_out, k) weights `ws` packed for the bf16 kernel that runs now; None in f32 or
     /// without bf16 hardware.
     fn get(&self, ws: &[f32], c_out: usize, k: usize) -> Option<Arc<PackedLhs>> {
-        let mut kept = self.0.lock().unwrap_or_else(PoisonError::into_inner);
+        let mut kept = self.bf16.lock().unwrap_or_else(PoisonError::into_inner);
         if let Some(p) = kept.as_ref().filter(|p| p.is_current() && p.dims() == (c_out, k)) {
             return Some(p.clone());
         }
@@ -54,6 +59,15 @@ impl PackedWeights {
         let packed = Arc::new(unsafe { PackedLhs::new(Strided { ptr: ws.as_ptr(), row_stride: k as isize, col_stride: 1 }, c_out, k) }?);
         *kept = Some(packed.clone());
         Some(packed)
+    }
+
+    /// The (c_out, c_in, 3, 3) weights `ws` in Winograd's domain.
+    fn winograd(&self, ws: &[f32], c_out: usize, c_in: usize) -> Arc<WinogradWeights> {
+        let mut kept = self.winograd.lock().unwrap_or_else(PoisonError::into_inner);
+        match kept.as_ref().filter(|u| u.dims() == (c_out, c_in)) {
+            Some(u) => u.clone(),
+            None => kept.insert(Arc::new(WinogradWeights::new(ws, c_out, c_in))).clone(),
+        }
     }
 }
 
@@ -85,6 +99,13 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     assert_eq!((w_in, kh, kw), (c_in, g.kernel, g.kernel), "weight {:?} for {c_in} channels and kernel {}", weight.dims(), g.kernel);
     let (ho, wo) = (g.out(h), g.out(w));
     let plane = ho * wo;
+    if matmul_mode() == Matmul::F32 && winograd::applies(g.kernel, g.stride, g.padding, h, w) {
+        let u = packed.winograd(ws, c_out, c_in);
+        count_flops(2 * (b * c_out * plane * k) as u64);
+        let mut out = vec![0.0f32; b * c_out * plane];
+        winograd::conv3x3(xs, [b, c_in, h, w], &u, bs, relu, &mut out);
+        return to_tensor(out, [b, c_out, ho, wo], autodiff);
+    }
     let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
     // In bf16, the weights rounded and packed once for every block of every image.
     let packed_weights = packed.get(ws, c_out, k);
