@@ -18,7 +18,9 @@ pub mod conv;
 pub(crate) mod dpbf16;
 pub(crate) mod winograd;
 
+use std::cell::RefCell;
 use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
+use std::thread::LocalKey;
 
 use bf16::{Bias, LeftOperand, PackedA, Strided};
 use burn::nn::Linear;
@@ -444,6 +446,17 @@ pub(crate) unsafe fn matmul_packed(m: usize, n: usize, k: usize, dst: *mut f32, 
     count_flops(2 * (m * n * k) as u64);
     // SAFETY: the caller's contract.
     unsafe { lhs.kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Packed(&lhs.a), rhs, parallel) }
+}
+
+/// `f` on `len` floats of this thread's buffer `slot` (a `thread_local!` kept between calls),
+/// holding stale values: `f` must write each before reading it. Taken out while in use, so
+/// that a nested job on the same thread finds none and allocates its own.
+pub(crate) fn with_scratch<R>(slot: &'static LocalKey<RefCell<Vec<f32>>>, len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut buffer = slot.take();
+    buffer.resize(len, 0.0);
+    let result = f(&mut buffer[..len]);
+    slot.set(buffer);
+    result
 }
 
 /// A fresh buffer of `len` values, written by `fill` through its pointer: [`matmul`] writes

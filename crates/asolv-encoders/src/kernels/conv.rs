@@ -6,6 +6,7 @@
 //! product and copies it out: under perf half of a ResNet-50 forward was outside its matmul.
 //! In f32, 3x3 stride-1 convolutions go to [`winograd`] instead (2.25x fewer multiply-adds).
 
+use std::cell::RefCell;
 use std::sync::{Arc, Mutex, PoisonError};
 
 use burn::tensor::module::conv2d as burn_conv2d;
@@ -15,7 +16,7 @@ use rayon::prelude::*;
 
 use super::bf16::{Bias, Strided};
 use super::winograd::{self, WinogradWeights};
-use super::{Matmul, PackedLhs, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, untracked_flex};
+use super::{Matmul, PackedLhs, dispatch_simd, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, untracked_flex, with_scratch};
 
 /// A square convolution's geometry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -145,7 +146,7 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
                 for ch in 0..c_out {
                     // SAFETY: the matmul has just written these n values of channel ch.
                     let row = unsafe { std::slice::from_raw_parts_mut(out.add(ch * plane + first), n) };
-                    row.iter_mut().for_each(|v| *v = v.max(0.0));
+                    dispatch_simd!(relu_slice(row));
                 }
             }
         };
@@ -155,18 +156,26 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
             // The patch matrix a few output rows at a time, so that it is still in cache when
             // the gemm reads it (a whole ResNet stage-1 image's is 7 MB).
             let rows = block_rows(k, ho, wo);
-            let mut cols = vec![0.0f32; k * rows * wo];
-            for first_row in (0..ho).step_by(rows) {
-                let n = rows.min(ho - first_row) * wo;
-                let block = &mut cols[..k * n];
-                im2col(image, [c_in, h, w], g, wo, first_row..first_row + n / wo, block, b == 1);
-                product(first_row * wo, n, block);
-            }
+            // im2col writes every value of a block.
+            with_scratch(&PATCHES, k * rows * wo, |cols| {
+                for first_row in (0..ho).step_by(rows) {
+                    let n = rows.min(ho - first_row) * wo;
+                    let block = &mut cols[..k * n];
+                    im2col(image, [c_in, h, w], g, wo, first_row..first_row + n / wo, block, b == 1);
+                    product(first_row * wo, n, block);
+                }
+            });
         }
     });
     // SAFETY: every image's values were written above.
     unsafe { out.set_len(b * c_out * plane) };
     to_tensor(out, [b, c_out, ho, wo], autodiff)
+}
+
+thread_local! {
+    /// A thread's patch matrix for [`with_scratch`], kept between images and convolutions: a
+    /// fresh zeroed one per image was 4% of a bf16 ResNet-18 forward (memset) under perf.
+    static PATCHES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// Patch-matrix floats per block: about a core's L2 share, while a block keeps at least
@@ -232,8 +241,67 @@ pub fn add_relu(x: Tensor<4>, residual: Tensor<4>) -> Tensor<4> {
     };
     let rs = contiguous_f32(&r, n).expect("checked above");
     map_in_place(x, |x| activation::relu(x + residual.clone()), |offset, v| {
-        v.iter_mut().zip(&rs[offset..]).for_each(|(v, &r)| *v = (*v + r).max(0.0));
+        dispatch_simd!(add_relu_slice(v, &rs[offset..]));
     })
+}
+
+/// One plane (h, w) -> its max pool `out` (h', w'): for each row the maximum over each window's
+/// columns, one kernel tap at a time, then over each window's rows. Before, the columns were folded window by window, scalar: 8%
+/// of a bf16 ResNet-18 forward under perf.
+#[inline(always)]
+fn max_pool_plane(plane: &[f32], [h, w]: [usize; 2], g: ConvGeometry, out: &mut [f32]) {
+    let (ho, wo) = (g.out(h), g.out(w));
+    let (k, s, p) = (g.kernel, g.stride, g.padding);
+    let mut rows = vec![f32::NEG_INFINITY; h * wo];
+    // At stride 2 each row split by parity first, src[2i] and src[2i + 1], so that every tap
+    // reads a contiguous run: strided loads did not vectorise.
+    let (mut even, mut odd) = (vec![0.0f32; w.div_ceil(2)], vec![0.0f32; w / 2]);
+    for (row, src) in rows.chunks_exact_mut(wo).zip(plane.chunks_exact(w)) {
+        if s == 2 {
+            for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(src.chunks_exact(2)) {
+                (*e, *o) = (pair[0], pair[1]);
+            }
+            if w % 2 == 1 {
+                even[w / 2] = src[w - 1];
+            }
+        }
+        for kx in 0..k {
+            // Output columns whose tap kx, column ox s + kx - p, lies inside the row.
+            let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
+            let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
+            let (dst, first) = (&mut row[lo..hi], (lo * s + kx) - p);
+            let taps = match s {
+                1 => &src[first..],
+                2 if first % 2 == 0 => &even[first / 2..],
+                2 => &odd[first / 2..],
+                _ => {
+                    dst.iter_mut().zip(src[first..].iter().step_by(s)).for_each(|(d, &v)| *d = d.max(v));
+                    continue;
+                }
+            };
+            dst.iter_mut().zip(taps).for_each(|(d, &v)| *d = d.max(v));
+        }
+    }
+    for (oy, dst) in out.chunks_exact_mut(wo).enumerate().take(ho) {
+        let (a, e) = ((oy * s).saturating_sub(p), (oy * s + k - p).min(h));
+        dst.fill(f32::NEG_INFINITY);
+        for row in rows[a * wo..e * wo].chunks_exact(wo) {
+            dst.iter_mut().zip(row).for_each(|(d, &v)| *d = d.max(v));
+        }
+    }
+}
+
+/// v = max(v, 0), compiled for the CPU's vector unit by `dispatch_simd!`: as a plain loop,
+/// SSE2's, the ReLU and residual passes were 8% of a bf16 ResNet-18 forward under perf.
+#[inline(always)]
+fn relu_slice(v: &mut [f32]) {
+    v.iter_mut().for_each(|x| *x = x.max(0.0));
+}
+
+/// v = max(v + r, 0), as [`relu_slice`].
+#[inline(always)]
+fn add_relu_slice(v: &mut [f32], r: &[f32]) {
+    v.iter_mut().zip(r).for_each(|(v, &r)| *v = (*v + r).max(0.0));
 }
 
 /// (B, C, H, W) -> (B, C, H', W'): the maximum over each window (padding never wins), as
@@ -253,26 +321,8 @@ pub fn max_pool2d(x: Tensor<4>, g: ConvGeometry) -> Tensor<4> {
         return burn(super::x_from(flex, autodiff));
     };
     let (ho, wo) = (g.out(h), g.out(w));
-    let (k, s, p) = (g.kernel, g.stride, g.padding);
-    // Window [start, end) of output position o along an axis of length n.
-    let window = |o: usize, n: usize| ((o * s).saturating_sub(p), (o * s + k - p).min(n));
     let mut out = vec![0.0f32; b * c * ho * wo];
-    out.par_chunks_mut(ho * wo).zip(xs.par_chunks(h * w)).for_each(|(out, plane)| {
-        let mut rows = vec![f32::NEG_INFINITY; h * wo];
-        for (row, src) in rows.chunks_exact_mut(wo).zip(plane.chunks_exact(w)) {
-            for (ox, r) in row.iter_mut().enumerate() {
-                let (a, e) = window(ox, w);
-                *r = src[a..e].iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            }
-        }
-        for (oy, dst) in out.chunks_exact_mut(wo).enumerate() {
-            let (a, e) = window(oy, h);
-            dst.fill(f32::NEG_INFINITY);
-            for row in rows[a * wo..e * wo].chunks_exact(wo) {
-                dst.iter_mut().zip(row).for_each(|(d, &v)| *d = d.max(v));
-            }
-        }
-    });
+    out.par_chunks_mut(ho * wo).zip(xs.par_chunks(h * w)).for_each(|(out, plane)| dispatch_simd!(max_pool_plane(plane, [h, w], g, out)));
     to_tensor(out, [b, c, ho, wo], autodiff)
 }
 
@@ -340,7 +390,8 @@ mod tests {
 
     #[test]
     fn max_pool_matches_burns() {
-        for (i, (size, kernel, stride)) in [(112, 3, 2), (9, 3, 2), (8, 3, 1), (10, 2, 2)].into_iter().enumerate() {
+        // Strides 1, 2 and 3 (the three column paths), widths of both parities (size + 1).
+        for (i, (size, kernel, stride)) in [(112, 3, 2), (9, 3, 2), (8, 3, 1), (10, 2, 2), (11, 3, 3)].into_iter().enumerate() {
             let g = ConvGeometry { kernel, stride, padding: kernel / 2 };
             let x = random([2, 3, size, size + 1], 30 + i as u64);
             let options = burn::tensor::ops::MaxPoolOptions::new([kernel; 2]).with_stride([stride; 2]).with_padding([g.padding; 2]);

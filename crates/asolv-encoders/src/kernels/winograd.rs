@@ -9,12 +9,11 @@
 //! oneDNN runs them direct.
 
 use std::cell::RefCell;
-use std::thread::LocalKey;
 
 use rayon::prelude::*;
 
 use super::bf16::{Bias, Strided};
-use super::{SyncPtr, dispatch_simd, matmul_uncounted};
+use super::{SyncPtr, dispatch_simd, matmul_uncounted, with_scratch};
 
 /// Points of the transformed domain: a 4x4 patch.
 const POINTS: usize = 16;
@@ -98,22 +97,11 @@ pub(crate) fn conv3x3(xs: &[f32], [b, c_in, h, w]: [usize; 4], u: &WinogradWeigh
 }
 
 thread_local! {
-    /// A thread's buffers, kept between blocks and channels: fresh zeroed ones were 10% of the
-    /// time (calloc's page faults, memset, free). One for a block's V and M, one for a
-    /// transform's rows.
+    /// A thread's buffers for [`with_scratch`], kept between blocks and channels: fresh zeroed
+    /// ones were 10% of the time (calloc's page faults, memset, free). One for a block's V and
+    /// M, one for a transform's rows.
     static BLOCK_SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
     static TRANSFORM_SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
-
-/// `f` on `len` floats of this thread's buffer `slot`, holding stale values: `f` must write
-/// each before reading it. Taken out while in use, so that a nested job on the same thread
-/// finds none and allocates its own.
-fn with_scratch<R>(slot: &'static LocalKey<RefCell<Vec<f32>>>, len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut buffer = slot.take();
-    buffer.resize(len, 0.0);
-    let result = f(&mut buffer);
-    slot.set(buffer);
-    result
 }
 
 /// The convolution's sizes: channels, the plane, and its tiles (th rows of tw).
