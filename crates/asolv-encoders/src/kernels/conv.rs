@@ -30,6 +30,15 @@ impl ConvGeometry {
     fn out(&self, size: usize) -> usize {
         (size + 2 * self.padding - self.kernel) / self.stride + 1
     }
+
+    /// The output positions along an axis of `size` inputs whose kernel tap `tap` reads an
+    /// input inside it, position o reading o stride + tap - padding; where there are any, the
+    /// first reads index start stride + tap - padding >= 0.
+    fn inside(&self, size: usize, tap: usize) -> std::ops::Range<usize> {
+        let (s, p, out) = (self.stride, self.padding, self.out(size));
+        let lo = p.saturating_sub(tap).div_ceil(s).min(out);
+        lo..(size + p).saturating_sub(tap).div_ceil(s).clamp(lo, out)
+    }
 }
 
 /// One convolution's weights as the bf16 kernel packs them, or in Winograd's domain, kept
@@ -210,8 +219,10 @@ fn im2col_row(image: &[f32], [_, h, w]: [usize; 3], g: ConvGeometry, wo: usize, 
     let (ch, ky, kx) = (r / (k * k), r / k % k, r % k);
     let plane = &image[ch * h * w..(ch + 1) * h * w];
     // Output columns whose input column ox s + kx - p lies inside the image.
-    let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
-    let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
+    let std::ops::Range { start: lo, end: hi } = g.inside(w, kx);
+    if lo == hi {
+        return row.fill(0.0);
+    }
     for (oy, dst) in rows.zip(row.chunks_exact_mut(wo)) {
         let Some(iy) = (oy * s + ky).checked_sub(p).filter(|&iy| iy < h) else {
             dst.fill(0.0);
@@ -246,8 +257,8 @@ pub fn add_relu(x: Tensor<4>, residual: Tensor<4>) -> Tensor<4> {
 }
 
 /// One plane (h, w) -> its max pool `out` (h', w'): for each row the maximum over each window's
-/// columns, one kernel tap at a time, then over each window's rows. Before, the columns were folded window by window, scalar: 8%
-/// of a bf16 ResNet-18 forward under perf.
+/// columns, one kernel tap at a time, then over each window's rows. Before, the columns were
+/// folded window by window, scalar: 8% of a bf16 ResNet-18 forward under perf.
 #[inline(always)]
 fn max_pool_plane(plane: &[f32], [h, w]: [usize; 2], g: ConvGeometry, out: &mut [f32]) {
     let (ho, wo) = (g.out(h), g.out(w));
@@ -267,9 +278,11 @@ fn max_pool_plane(plane: &[f32], [h, w]: [usize; 2], g: ConvGeometry, out: &mut 
         }
         for kx in 0..k {
             // Output columns whose tap kx, column ox s + kx - p, lies inside the row.
-            let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
-            let hi = (w + p).saturating_sub(kx).div_ceil(s).clamp(lo, wo);
-            let (dst, first) = (&mut row[lo..hi], (lo * s + kx) - p);
+            let std::ops::Range { start: lo, end: hi } = g.inside(w, kx);
+            if lo == hi {
+                continue;
+            }
+            let (dst, first) = (&mut row[lo..hi], lo * s + kx - p);
             let taps = match s {
                 1 => &src[first..],
                 2 if first % 2 == 0 => &even[first / 2..],
@@ -380,6 +393,18 @@ mod tests {
     }
 
     #[test]
+    fn planes_narrower_than_the_kernel_match_burns_conv2d() {
+        // Width 1 under a 7x7 stride-2 kernel: the first taps read no column at all.
+        let g = ConvGeometry { kernel: 7, stride: 2, padding: 3 };
+        let (x, w, bias) = (random([1, 2, 3, 1], 50), random([4, 2, 7, 7], 51), random([4], 52));
+        let ours = conv2d(x.clone(), &w, &bias, g, false, &PackedWeights::default());
+        let theirs = burn_conv2d(x, w, Some(bias), ConvOptions::new([2; 2], [3; 2], [1, 1], 1));
+        assert_eq!(ours.dims(), theirs.dims());
+        let (a, e) = (ours.into_data().try_into_vec::<f32>().unwrap(), theirs.into_data().try_into_vec::<f32>().unwrap());
+        assert!(a.iter().zip(&e).all(|(a, e)| (a - e).abs() < 1e-5), "{a:?} against {e:?}");
+    }
+
+    #[test]
     fn add_relu_matches_burns() {
         let (x, r) = (random([2, 3, 4, 5], 40), random([2, 3, 4, 5], 41));
         let theirs = activation::relu(x.clone() + r.clone()).into_data().try_into_vec::<f32>().unwrap();
@@ -390,10 +415,11 @@ mod tests {
 
     #[test]
     fn max_pool_matches_burns() {
-        // Strides 1, 2 and 3 (the three column paths), widths of both parities (size + 1).
-        for (i, (size, kernel, stride)) in [(112, 3, 2), (9, 3, 2), (8, 3, 1), (10, 2, 2), (11, 3, 3)].into_iter().enumerate() {
+        // Strides 1, 2 and 3 (the three column paths), widths of both parities, and a plane
+        // narrower than the padding (taps with no column inside).
+        for (i, (h, w, kernel, stride)) in [(112, 113, 3, 2), (9, 10, 3, 2), (8, 9, 3, 1), (10, 11, 2, 2), (11, 12, 3, 3), (2, 1, 5, 1)].into_iter().enumerate() {
             let g = ConvGeometry { kernel, stride, padding: kernel / 2 };
-            let x = random([2, 3, size, size + 1], 30 + i as u64);
+            let x = random([2, 3, h, w], 30 + i as u64);
             let options = burn::tensor::ops::MaxPoolOptions::new([kernel; 2]).with_stride([stride; 2]).with_padding([g.padding; 2]);
             let theirs = burn::tensor::module::max_pool2d(x.clone(), options);
             let ours = max_pool2d(x, g);
