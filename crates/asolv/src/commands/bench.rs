@@ -435,5 +435,9 @@ pub fn run(args: &BenchArgs, device: &Device) -> Result<()> {
         Compute::Cpu => outln!("median of {} runs after {} warm-up; {} threads", args.runs, args.warmup, std::thread::available_parallelism().map_or(1, |n| n.get()))?,
         gpu => outln!("median of {} runs after {} warm-up; on --device {gpu}", args.runs, args.warmup)?,
     }
+    let resnets = rows.iter().any(|r| r.name.starts_with("baseline resnet") || r.name.starts_with("baseline byol"));
+    if resnets && compute == Compute::Cpu && asolv_encoders::matmul_mode() == Matmul::F32 {
+        outln!("asolv's ResNets run their 3x3 stride-1 convolutions as Winograd F(2x2, 3x3), PyTorch's direct; GFLOP/s counts the direct sum's multiply-adds")?;
+    }
     Ok(())
 }
