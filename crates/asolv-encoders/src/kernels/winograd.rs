@@ -84,16 +84,13 @@ pub(crate) fn conv3x3(xs: &[f32], [b, c_in, h, w]: [usize; 4], u: &WinogradWeigh
         blocks = blocks.div_ceil(threads) * threads;
     }
     let rows = total.div_ceil(blocks.min(total));
+    // The jobs write disjoint output rows through this pointer, each making slices of the rows
+    // it writes only.
+    let out = SyncPtr(out.as_mut_ptr());
     if rows >= total {
         return geometry.block(xs, u, bias, relu, out, 0..total, true);
     }
-    let out_addr = SyncPtr(out.as_mut_ptr());
-    (0..total).step_by(rows).collect::<Vec<_>>().into_par_iter().for_each(|first| {
-        // SAFETY: the jobs write disjoint tile rows of the output, and `block` writes only its
-        // own tile rows' output rows, through this slice's pointer.
-        let out = unsafe { std::slice::from_raw_parts_mut(out_addr.at(0), b * c_out * h * w) };
-        geometry.block(xs, u, bias, relu, out, first..(first + rows).min(total), false);
-    });
+    (0..total).step_by(rows).collect::<Vec<_>>().into_par_iter().for_each(|first| geometry.block(xs, u, bias, relu, out, first..(first + rows).min(total), false));
 }
 
 thread_local! {
@@ -117,11 +114,11 @@ struct Geometry {
 
 impl Geometry {
     /// The batch's tile rows `rows` (row g is tile row g % th of image g / th): transform
-    /// their patches, multiply, transform back into `out` (the batch's (B, C_out, h, w)),
-    /// writing only these tile rows' output rows. With `parallel`, each stage is shared among
+    /// their patches, multiply, transform back into `out` (the batch's (B, C_out, h, w), every
+    /// value of it valid for writes), writing only these tile rows' output rows. With `parallel`, each stage is shared among
     /// the threads.
     #[allow(clippy::too_many_arguments)]
-    fn block(self, xs: &[f32], u: &WinogradWeights, bias: &[f32], relu: bool, out: &mut [f32], rows: std::ops::Range<usize>, parallel: bool) {
+    fn block(self, xs: &[f32], u: &WinogradWeights, bias: &[f32], relu: bool, out: SyncPtr<f32>, rows: std::ops::Range<usize>, parallel: bool) {
         let Geometry { c_in, c_out, tw, .. } = self;
         let n = rows.len() * tw;
         // V: (16, C_in, n), then M: (16, C_out, n). The input transform writes all of V, and
@@ -131,7 +128,7 @@ impl Geometry {
 
     /// [`Self::block`] with V and M in `scratch`.
     #[allow(clippy::too_many_arguments)]
-    fn block_in(self, xs: &[f32], u: &WinogradWeights, bias: &[f32], relu: bool, out: &mut [f32], rows: std::ops::Range<usize>, parallel: bool, scratch: &mut [f32]) {
+    fn block_in(self, xs: &[f32], u: &WinogradWeights, bias: &[f32], relu: bool, out: SyncPtr<f32>, rows: std::ops::Range<usize>, parallel: bool, scratch: &mut [f32]) {
         let Geometry { c_in, c_out, tw, .. } = self;
         let n = rows.len() * tw;
         let v_addr = SyncPtr(scratch.as_mut_ptr());
@@ -148,14 +145,10 @@ impl Geometry {
             // (C_out, n), apart from V and written by this job alone.
             unsafe { matmul_uncounted(c_out, n, c_in, m_addr.at(xi * c_out * n), n, Bias::None, lhs, rhs, false) };
         };
-        let (out_addr, out_len) = (SyncPtr(out.as_mut_ptr()), out.len());
         let output = |c: usize| {
             // SAFETY: channel c's values of each M_ξ, written by the products.
             let points: [&[f32]; POINTS] = std::array::from_fn(|xi| unsafe { std::slice::from_raw_parts(m_addr.at((xi * c_out + c) * n), n) });
-            // SAFETY: the output; of it this job writes channel c's rows of tile rows `rows`,
-            // which no other job writes.
-            let dst = unsafe { std::slice::from_raw_parts_mut(out_addr.at(0), out_len) };
-            dispatch_simd!(transform_output(self, &points, c, bias[c], relu, rows.clone(), dst));
+            dispatch_simd!(transform_output(self, &points, c, bias[c], relu, rows.clone(), out));
         };
         if parallel {
             (0..c_in).into_par_iter().for_each(input);
@@ -236,7 +229,7 @@ fn transform_input(g: Geometry, xs: &[f32], c: usize, rows: std::ops::Range<usiz
 /// and columns 2 tx, 2 tx + 1 where those lie inside the plane.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn transform_output(g: Geometry, points: &[&[f32]; POINTS], c: usize, bias: f32, relu: bool, rows: std::ops::Range<usize>, out: &mut [f32]) {
+fn transform_output(g: Geometry, points: &[&[f32]; POINTS], c: usize, bias: f32, relu: bool, rows: std::ops::Range<usize>, out: SyncPtr<f32>) {
     let Geometry { c_out, h, w, th, tw, .. } = g;
     let n = rows.len() * tw;
     // The column transform's two rows s[i][j][t], then each row's two outputs y[i][jj][t].
@@ -263,10 +256,11 @@ fn transform_output(g: Geometry, points: &[&[f32]; POINTS], c: usize, bias: f32,
         }
         for (k, row) in rows.enumerate() {
             let (image, ty) = (row / th, row % th);
-            let plane = &mut out[(image * c_out + c) * h * w..(image * c_out + c + 1) * h * w];
             for (oy, yi) in (2 * ty..h.min(2 * ty + 2)).zip(y.chunks_exact(2 * n)) {
                 let (y0, y1) = (&yi[k * tw..(k + 1) * tw], &yi[n + k * tw..n + (k + 1) * tw]);
-                let dst = &mut plane[oy * w..(oy + 1) * w];
+                // SAFETY: row oy of channel c of this image, inside the output; only this job
+                // writes it (its tile row, its channel).
+                let dst = unsafe { std::slice::from_raw_parts_mut(out.at(((image * c_out + c) * h + oy) * w), w) };
                 let pairs = w / 2;
                 let (even, odd) = (&y0[..pairs], &y1[..pairs]);
                 let interleaved = &mut dst[..2 * pairs];
