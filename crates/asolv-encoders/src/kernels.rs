@@ -448,6 +448,20 @@ pub(crate) unsafe fn matmul_packed(m: usize, n: usize, k: usize, dst: *mut f32, 
     unsafe { lhs.kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Packed(&lhs.a), rhs, parallel) }
 }
 
+/// even[i] = src[2i] and odd[i] = src[2i + 1], for every i inside src: a row split by parity,
+/// so that stride-2 reads become contiguous runs (strided loads do not vectorise). `even` needs
+/// at least ceil(len / 2) values and `odd` len / 2; the rest of each is left as it is.
+#[inline(always)]
+pub(crate) fn split_by_parity(src: &[f32], even: &mut [f32], odd: &mut [f32]) {
+    let pairs = src.chunks_exact(2);
+    if let [last] = pairs.remainder() {
+        even[src.len() / 2] = *last;
+    }
+    for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(pairs) {
+        (*e, *o) = (pair[0], pair[1]);
+    }
+}
+
 /// `f` on `len` floats of this thread's buffer `slot` (a `thread_local!` kept between calls),
 /// holding stale values: `f` must write each before reading it. Taken out while in use, so
 /// that a nested job on the same thread finds none and allocates its own.

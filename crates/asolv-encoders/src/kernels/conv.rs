@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::bf16::{Bias, Strided};
 use super::winograd::{self, WinogradWeights};
-use super::{Matmul, PackedLhs, dispatch_simd, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, untracked_flex, with_scratch};
+use super::{Matmul, PackedLhs, dispatch_simd, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, split_by_parity, untracked_flex, with_scratch};
 
 /// A square convolution's geometry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -264,17 +264,11 @@ fn max_pool_plane(plane: &[f32], [h, w]: [usize; 2], g: ConvGeometry, out: &mut 
     let (ho, wo) = (g.out(h), g.out(w));
     let (k, s, p) = (g.kernel, g.stride, g.padding);
     let mut rows = vec![f32::NEG_INFINITY; h * wo];
-    // At stride 2 each row split by parity first, src[2i] and src[2i + 1], so that every tap
-    // reads a contiguous run: strided loads did not vectorise.
+    // At stride 2 each row split by parity first, so that every tap reads a contiguous run.
     let (mut even, mut odd) = (vec![0.0f32; w.div_ceil(2)], vec![0.0f32; w / 2]);
     for (row, src) in rows.chunks_exact_mut(wo).zip(plane.chunks_exact(w)) {
         if s == 2 {
-            for ((e, o), pair) in even.iter_mut().zip(odd.iter_mut()).zip(src.chunks_exact(2)) {
-                (*e, *o) = (pair[0], pair[1]);
-            }
-            if w % 2 == 1 {
-                even[w / 2] = src[w - 1];
-            }
+            split_by_parity(src, &mut even, &mut odd);
         }
         for kx in 0..k {
             // Output columns whose tap kx, column ox s + kx - p, lies inside the row.

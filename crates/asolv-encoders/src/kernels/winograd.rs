@@ -13,7 +13,7 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::bf16::{Bias, Strided};
-use super::{SyncPtr, dispatch_simd, matmul_uncounted, with_scratch};
+use super::{SyncPtr, dispatch_simd, matmul_uncounted, split_by_parity, with_scratch};
 
 /// Points of the transformed domain: a 4x4 patch.
 const POINTS: usize = 16;
@@ -189,13 +189,7 @@ fn transform_input(g: Geometry, xs: &[f32], c: usize, rows: std::ops::Range<usiz
                 if let Some(iy) = (2 * ty + r).checked_sub(1).filter(|&iy| iy < h) {
                     let line = &xs[((image * c_in + c) * h + iy) * w..][..w];
                     // x[2i] = p[2i + 1] is odd[i]; x[2i + 1] = p[2i + 2] is even[i + 1].
-                    let pairs = line.chunks_exact(2);
-                    if let [last] = pairs.remainder() {
-                        odd[w / 2] = *last;
-                    }
-                    for ((o, e), pair) in odd.iter_mut().zip(&mut even[1..]).zip(pairs) {
-                        (*o, *e) = (pair[0], pair[1]);
-                    }
+                    split_by_parity(line, odd, &mut even[1..]);
                 }
                 let at = k * tw;
                 taps[at..at + tw].copy_from_slice(&even[..tw]);
