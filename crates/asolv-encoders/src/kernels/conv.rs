@@ -112,8 +112,8 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     if matmul_mode() == Matmul::F32 && winograd::applies(g.kernel, g.stride, g.padding, h, w) {
         let u = packed.winograd(ws, c_out, c_in);
         count_flops(2 * (b * c_out * plane * k) as u64);
-        let mut out = vec![0.0f32; b * c_out * plane];
-        winograd::conv3x3(xs, [b, c_in, h, w], &u, bs, relu, &mut out);
+        // SAFETY: conv3x3 writes all of the fresh buffer.
+        let out = unsafe { super::written_by(b * c_out * plane, |out| winograd::conv3x3(xs, [b, c_in, h, w], &u, bs, relu, out)) };
         return to_tensor(out, [b, c_out, ho, wo], autodiff);
     }
     let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;

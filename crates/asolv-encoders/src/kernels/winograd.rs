@@ -66,13 +66,16 @@ pub(crate) fn applies(kernel: usize, stride: usize, padding: usize, h: usize, w:
     kernel == 3 && stride == 1 && padding == 1 && h.div_ceil(2) * w.div_ceil(2) >= MIN_TILES
 }
 
-/// (B, C_in, H, W) images `xs` -> (B, C_out, H, W) into `out` (every value written): the
-/// 3x3 convolution with padding 1 of `u`'s filters, plus `bias`, then ReLU if `relu`.
-/// The batch's tile rows, image after image, are cut into blocks, the parallel jobs; where
-/// there is one block alone, its transforms and products are shared between the threads.
-pub(crate) fn conv3x3(xs: &[f32], [b, c_in, h, w]: [usize; 4], u: &WinogradWeights, bias: &[f32], relu: bool, out: &mut [f32]) {
+/// (B, C_in, H, W) images `xs` -> (B, C_out, H, W) into `out`, every value written and none
+/// read (a fresh buffer needs no zeroing): the 3x3 convolution with padding 1 of `u`'s
+/// filters, plus `bias`, then ReLU if `relu`. The batch's tile rows, image after image, are
+/// cut into blocks, the parallel jobs; where there is one block alone, its transforms and
+/// products are shared between the threads.
+///
+/// SAFETY: `out` must be valid for B C_out H W writes, not overlapping `xs`.
+pub(crate) unsafe fn conv3x3(xs: &[f32], [b, c_in, h, w]: [usize; 4], u: &WinogradWeights, bias: &[f32], relu: bool, out: *mut f32) {
     let c_out = u.c_out;
-    assert_eq!((u.c_in, xs.len(), out.len(), bias.len()), (c_in, b * c_in * h * w, b * c_out * h * w, c_out));
+    assert_eq!((u.c_in, xs.len(), bias.len()), (c_in, b * c_in * h * w, c_out));
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let geometry = Geometry { c_in, c_out, h, w, th, tw };
     let total = b * th;
@@ -86,7 +89,7 @@ pub(crate) fn conv3x3(xs: &[f32], [b, c_in, h, w]: [usize; 4], u: &WinogradWeigh
     let rows = total.div_ceil(blocks.min(total));
     // The jobs write disjoint output rows through this pointer, each making slices of the rows
     // it writes only.
-    let out = SyncPtr(out.as_mut_ptr());
+    let out = SyncPtr(out);
     if rows >= total {
         return geometry.block(xs, u, bias, relu, out, 0..total, true);
     }
@@ -312,7 +315,8 @@ mod tests {
             let u = WinogradWeights::new(&weights, c_out, c_in);
             for relu in [false, true] {
                 let mut out = vec![f32::NAN; b * c_out * h * w];
-                conv3x3(&xs, [b, c_in, h, w], &u, &bias, relu, &mut out);
+                // SAFETY: out holds the batch's outputs.
+                unsafe { conv3x3(&xs, [b, c_in, h, w], &u, &bias, relu, out.as_mut_ptr()) };
                 let reference = direct(&xs, [b, c_in, h, w], &weights, &bias, relu);
                 let scale = reference.iter().fold(1.0f64, |m, v| m.max(v.abs()));
                 let err = out.iter().zip(&reference).map(|(&o, &r)| (o as f64 - r).abs()).fold(0.0f64, |m, e| if e.is_nan() || m.is_nan() { f64::NAN } else { m.max(e) });
@@ -330,7 +334,8 @@ mod tests {
         (0..c).for_each(|o| weights[(o * c + o) * 9 + 4] = 1.0);
         let xs: Vec<f32> = (0..c * h * w).map(|i| i as f32 * 0.25 - 7.0).collect();
         let mut out = vec![0.0f32; xs.len()];
-        conv3x3(&xs, [1, c, h, w], &WinogradWeights::new(&weights, c, c), &[0.0; 3], false, &mut out);
+        // SAFETY: out holds the image's outputs.
+        unsafe { conv3x3(&xs, [1, c, h, w], &WinogradWeights::new(&weights, c, c), &[0.0; 3], false, out.as_mut_ptr()) };
         assert_eq!(out, xs);
     }
 }
