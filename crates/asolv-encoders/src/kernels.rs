@@ -16,13 +16,14 @@ pub(crate) mod bf16;
 pub(crate) mod binder;
 pub mod conv;
 pub(crate) mod dpbf16;
+mod weight_cache;
 pub(crate) mod winograd;
 
 use std::cell::RefCell;
 use std::sync::atomic::{AtomicU8, AtomicU64, Ordering};
 use std::thread::LocalKey;
 
-use bf16::{Bias, LeftOperand, PackedA, Strided};
+use bf16::{Bias, LeftOperand, PackedA, RightOperand, Strided};
 use burn::nn::Linear;
 use burn::tensor::activation;
 use burn::tensor::{DType, Tensor, TensorData};
@@ -326,7 +327,7 @@ impl Bf16Kernel {
 
     /// SAFETY: as [`bf16::product`] says.
     #[allow(clippy::too_many_arguments)]
-    unsafe fn product(self, dims: (usize, usize, usize), dst: *mut f32, dst_stride: usize, bias: Bias, lhs: LeftOperand, rhs: Strided, parallel: bool) {
+    unsafe fn product(self, dims: (usize, usize, usize), dst: *mut f32, dst_stride: usize, bias: Bias, lhs: LeftOperand, rhs: RightOperand, parallel: bool) {
         let job: bf16::RowsJob = match self {
             Bf16Kernel::Amx => amx::rows_job,
             Bf16Kernel::DotProducts => dpbf16::rows_job,
@@ -381,7 +382,7 @@ pub(crate) fn count_flops(flops: u64) {
 pub(crate) unsafe fn matmul_uncounted(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, rhs: Strided, parallel: bool) {
     if let Some(kernel) = Bf16Kernel::current() {
         // SAFETY: the caller's contract.
-        return unsafe { kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Values(lhs), rhs, parallel) };
+        return unsafe { kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Values(lhs), RightOperand::Values(rhs), parallel) };
     }
     // gemm writes the product, or adds it to dst's values where they start as the bias.
     let accumulate = !matches!(bias, Bias::None);
@@ -414,28 +415,38 @@ pub(crate) unsafe fn matmul_uncounted(m: usize, n: usize, k: usize, dst: *mut f3
 pub(crate) struct PackedLhs {
     kernel: Bf16Kernel,
     a: PackedA,
-    dims: (usize, usize),
 }
 
 impl PackedLhs {
-    /// The (m, k) operand packed, or None where products run in f32 (nothing to pack: the
-    /// gemm crate packs as it goes) or without bf16 hardware.
-    /// SAFETY: `a` must be a valid (m, k) view.
-    pub(crate) unsafe fn new(a: Strided, m: usize, k: usize) -> Option<Self> {
+    /// The (m, k) weight matrix `values` (those of `weight`) packed for the bf16 kernel that runs
+    /// now, kept between forwards ([`weight_cache`]); None where products run in f32 (nothing
+    /// to pack: the gemm crate packs as it goes) or without bf16 hardware.
+    pub(crate) fn of_weight(weight: &FlexTensor, values: &[f32], m: usize, k: usize) -> Option<std::sync::Arc<Self>> {
         let kernel = Bf16Kernel::current()?;
+        assert_eq!(values.len(), m * k, "a ({m}, {k}) weight");
+        let view = Strided { ptr: values.as_ptr(), row_stride: k as isize, col_stride: 1 };
+        // SAFETY: `values` is (m, k), row-major, as asserted.
+        Some(weight_cache::prepared(weight, values, (m, k), kernel as u8, |_| PackedLhs { kernel, a: unsafe { PackedA::new(view, m, k, kernel.layout()) } }))
+    }
+}
+
+/// dst (m, n) = lhs (m, k) weight (k, n) + bias, as [`matmul`] computes it, for a model's weight
+/// matrix `values` (those of `weight`, row-major): in bf16 its packing is kept between forwards
+/// ([`weight_cache`]).
+/// SAFETY: `values` must be (k, n); the rest as [`matmul`] says.
+#[allow(clippy::too_many_arguments)]
+unsafe fn matmul_by_weight(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, weight: &FlexTensor, values: &[f32], parallel: bool) {
+    let view = Strided { ptr: values.as_ptr(), row_stride: n as isize, col_stride: 1 };
+    let Some(kernel) = Bf16Kernel::current() else {
         // SAFETY: the caller's contract.
-        Some(PackedLhs { kernel, a: unsafe { PackedA::new(a, m, k, kernel.layout()) }, dims: (m, k) })
-    }
-
-    /// Whether it was packed for the kernel that runs now.
-    pub(crate) fn is_current(&self) -> bool {
-        Bf16Kernel::current() == Some(self.kernel)
-    }
-
-    /// (m, k).
-    pub(crate) fn dims(&self) -> (usize, usize) {
-        self.dims
-    }
+        return unsafe { matmul(m, n, k, dst, dst_stride, bias, lhs, view, parallel) };
+    };
+    count_flops(2 * (m * n * k) as u64);
+    let layout = kernel.layout();
+    // SAFETY: `values` is (k, n), row-major.
+    let packed = weight_cache::prepared(weight, values, (k, n), kernel as u8, |_| unsafe { bf16::pack_b(view, k, n, layout.k_multiple, layout.n_multiple) });
+    // SAFETY: the caller's contract; `packed` is (k, n) in the kernel's layout.
+    unsafe { kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Values(lhs), RightOperand::Packed(&packed), parallel) }
 }
 
 /// [`matmul`] with the left operand packed beforehand: dst (m, n) = lhs (m, k) rhs (k, n) +
@@ -445,7 +456,7 @@ impl PackedLhs {
 pub(crate) unsafe fn matmul_packed(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: &PackedLhs, rhs: Strided, parallel: bool) {
     count_flops(2 * (m * n * k) as u64);
     // SAFETY: the caller's contract.
-    unsafe { lhs.kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Packed(&lhs.a), rhs, parallel) }
+    unsafe { lhs.kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Packed(&lhs.a), RightOperand::Values(rhs), parallel) }
 }
 
 /// even[i] = src[2i] and odd[i] = src[2i + 1], for every i inside src: a row split by parity,
@@ -620,8 +631,8 @@ fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Res
     // The weight, and the bias where there is one, must be plain f32 values too.
     let weight = untracked_flex(layer.weight.val()).ok().map(|(w, _)| w);
     let bias = layer.bias.as_ref().map(|b| untracked_flex(b.val()).ok().map(|(b, _)| b));
-    let w = weight.as_ref().and_then(|w| w.as_slice::<f32>());
-    let (Some(xs), Some(w), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), w, bias.as_ref().map(|b| b.as_ref().and_then(|b| contiguous_f32(b, d_out)))) else {
+    let w = weight.as_ref().and_then(|t| Some((t, t.as_slice::<f32>()?)));
+    let (Some(xs), Some((weight, w)), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), w, bias.as_ref().map(|b| b.as_ref().and_then(|b| contiguous_f32(b, d_out)))) else {
         return Err(x_from(x_flex, autodiff));
     };
     let bias = bias.flatten();
@@ -631,10 +642,9 @@ fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Res
     };
     let rows = xs.len() / d_in;
     let x_view = Strided { ptr: xs.as_ptr(), row_stride: d_in as isize, col_stride: 1 };
-    let w_view = Strided { ptr: w.as_ptr(), row_stride: d_out as isize, col_stride: 1 };
     // SAFETY: (rows, d_in) and (d_in, d_out) row-major slices of exactly those lengths, into a
     // (rows, d_out) buffer that matmul writes in full.
-    let values = unsafe { written_by(rows * d_out, |dst| matmul(rows, d_out, d_in, dst, d_out, in_product, x_view, w_view, true)) };
+    let values = unsafe { written_by(rows * d_out, |dst| matmul_by_weight(rows, d_out, d_in, dst, d_out, in_product, x_view, weight, w, true)) };
     shape[D - 1] = d_out;
     Ok(Product { values, shape: shape.to_vec(), cols: d_out, autodiff, bias: if with_bias { None } else { bias } })
 }

@@ -9,7 +9,7 @@ use asolv_formats::StateDict;
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use crate::kernels::conv::{ConvGeometry, PackedWeights, add_relu, conv2d, max_pool2d};
+use crate::kernels::conv::{ConvGeometry, add_relu, conv2d, max_pool2d};
 use crate::weights::{Init, ParamLoader};
 
 /// torchvision's `BatchNorm2d` default.
@@ -104,8 +104,6 @@ struct ConvBn {
     weight: Tensor<4>,
     bias: Tensor<1>,
     geometry: ConvGeometry,
-    /// The weights packed for bf16 on first use (they never change after loading).
-    packed: PackedWeights,
 }
 
 impl ConvBn {
@@ -135,13 +133,12 @@ impl ConvBn {
             weight: Tensor::from_data(TensorData::new(w, [c_out, c_in, k, k]), &device),
             bias: Tensor::from_data(TensorData::new(bias, [c_out]), &device),
             geometry: ConvGeometry { kernel: k, stride, padding: k / 2 },
-            packed: PackedWeights::default(),
         }
     }
 
     /// The convolution, then ReLU if `relu`.
     fn forward(&self, x: Tensor<4>, relu: bool) -> Tensor<4> {
-        conv2d(x, &self.weight, &self.bias, self.geometry, relu, &self.packed)
+        conv2d(x, &self.weight, &self.bias, self.geometry, relu)
     }
 }
 

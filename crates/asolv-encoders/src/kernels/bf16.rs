@@ -93,7 +93,7 @@ impl Strided {
 
 /// B (K, N) packed in 16-column panels of `kp / 2` rows of 16 interleaved pairs, zero-padded
 /// to `kp` rows and `np` columns (the multiples a kernel asks for).
-pub(super) struct PackedB {
+pub(crate) struct PackedB {
     pub data: Vec<u32>,
     pub kp: usize,
     pub np: usize,
@@ -238,24 +238,41 @@ pub(crate) enum LeftOperand<'a> {
     Packed(&'a PackedA),
 }
 
+/// A product's right operand: f32 values, packed by the product, or packed already (a model's
+/// weight matrix, kept packed between forwards).
+#[derive(Clone, Copy)]
+pub(crate) enum RightOperand<'a> {
+    Values(Strided),
+    Packed(&'a PackedB),
+}
+
 /// One kernel's work on a job's rows: rows `rows` of C (clipped to m) from those rows of A,
 /// packed (`rows.len() * kp` values), and all of B.
 pub(super) type RowsJob = unsafe fn(a_rows: &[u16], rows: std::ops::Range<usize>, dims: (usize, usize), packed: &PackedB, dst: SyncPtr<f32>, dst_stride: usize, bias: Bias);
 
 /// dst (m, n), row stride `dst_stride`, = A (m, k) B (k, n) + bias on one of the bf16 kernels
-/// (its `layout` and `job`): B packed once, A's rows shared among the rayon threads when
-/// `parallel`.
+/// (its `layout` and `job`): B packed once (unless it comes packed), A's rows shared among the
+/// rayon threads when `parallel`.
 ///
 /// SAFETY: the kernel must run on this CPU; `a`, `b` must be valid (m, k) and (k, n) views (a
-/// packed `a` of m rows and k columns, in `layout`) and `dst` valid for (m, n) writes at
+/// packed one of those rows and columns, in `layout`) and `dst` valid for (m, n) writes at
 /// `dst_stride`, not overlapping them; a bias must have n (columns) or m (rows) values.
 #[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn product(layout: Layout, job: RowsJob, (m, n, k): (usize, usize, usize), dst: *mut f32, dst_stride: usize, bias: Bias, a: LeftOperand, b: Strided, parallel: bool) {
+pub(super) unsafe fn product(layout: Layout, job: RowsJob, (m, n, k): (usize, usize, usize), dst: *mut f32, dst_stride: usize, bias: Bias, a: LeftOperand, b: RightOperand, parallel: bool) {
     if m == 0 || n == 0 {
         return;
     }
-    let packed = unsafe { pack_b(b, k, n, layout.k_multiple, layout.n_multiple) };
+    let owned;
+    let packed = match b {
+        // SAFETY: the caller's contract.
+        RightOperand::Values(b) => {
+            owned = unsafe { pack_b(b, k, n, layout.k_multiple, layout.n_multiple) };
+            &owned
+        }
+        RightOperand::Packed(b) => b,
+    };
     let kp = packed.kp;
+    assert!(kp == k.next_multiple_of(layout.k_multiple) && packed.np == n.next_multiple_of(layout.n_multiple), "packed B {kp} x {} for a ({k}, {n}) product in {layout:?}", packed.np);
     if let LeftOperand::Packed(a) = a {
         assert!(a.layout == layout && a.kp == kp && a.data.len() >= m.next_multiple_of(layout.rows) * kp, "packed A in {:?}, {} wide, for a product in {layout:?}, {kp} wide", a.layout, a.kp);
     }
@@ -272,7 +289,7 @@ pub(super) unsafe fn product(layout: Layout, job: RowsJob, (m, n, k): (usize, us
             LeftOperand::Packed(a) => &a.data[rows.start * kp..rows.end * kp],
         };
         // SAFETY: the caller's contract; each job writes only its rows of dst.
-        unsafe { job(a_rows, rows, (m, n), &packed, dst, dst_stride, bias) }
+        unsafe { job(a_rows, rows, (m, n), packed, dst, dst_stride, bias) }
     });
 }
 
@@ -340,7 +357,7 @@ mod tests {
         out
     }
 
-    /// A (m, k) B (k, n) + bias on one kernel, A packed beforehand when `prepacked`.
+    /// A (m, k) B (k, n) + bias on one kernel, A and B packed beforehand when `prepacked`.
     #[allow(clippy::too_many_arguments)]
     fn multiply((layout, job): (Layout, RowsJob), a: &[f32], b: &[f32], (m, n, k): (usize, usize, usize), bt: bool, parallel: bool, bias: Bias, prepacked: bool) -> Vec<f32> {
         let mut out = vec![f32::NAN; m * n];
@@ -349,9 +366,10 @@ mod tests {
         // SAFETY: the kernel runs on this CPU (checked by the callers); the views and the output
         // match (m, k), (k, n) and (m, n).
         unsafe {
-            let packed = prepacked.then(|| PackedA::new(av, m, k, layout));
-            let a = packed.as_ref().map_or(LeftOperand::Values(av), LeftOperand::Packed);
-            product(layout, job, (m, n, k), out.as_mut_ptr(), n, bias, a, bv, parallel)
+            let packed = prepacked.then(|| (PackedA::new(av, m, k, layout), pack_b(bv, k, n, layout.k_multiple, layout.n_multiple)));
+            let a = packed.as_ref().map_or(LeftOperand::Values(av), |(a, _)| LeftOperand::Packed(a));
+            let b = packed.as_ref().map_or(RightOperand::Values(bv), |(_, b)| RightOperand::Packed(b));
+            product(layout, job, (m, n, k), out.as_mut_ptr(), n, bias, a, b, parallel)
         };
         out
     }
@@ -395,9 +413,9 @@ mod tests {
                     let bound = (k + 1) as f64 * 4.0 * 2f64.powi(-23);
                     let worst = (0..m * n).map(|e| (got[e] as f64 - expected(e / n, e % n)).abs()).fold(0.0, f64::max);
                     assert!(worst <= bound, "{name} ({m}, {n}, {k}, bt {bt}, parallel {parallel}): error {worst:e} > {bound:e}");
-                    // A packed once beforehand gives the same sums in the same order.
+                    // A and B packed once beforehand give the same sums in the same order.
                     let prepacked = multiply((layout, job), &a, &b, (m, n, k), bt, parallel, bias, true);
-                    assert!(got.iter().zip(&prepacked).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} ({m}, {n}, {k}): packed A differs");
+                    assert!(got.iter().zip(&prepacked).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} ({m}, {n}, {k}): packed operands differ");
                 }
             }
             // And the rounding is really there: against the unrounded inputs the error is far

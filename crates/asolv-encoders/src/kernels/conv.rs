@@ -7,7 +7,6 @@
 //! In f32, 3x3 stride-1 convolutions go to [`winograd`] instead (2.25x fewer multiply-adds).
 
 use std::cell::RefCell;
-use std::sync::{Arc, Mutex, PoisonError};
 
 use burn::tensor::module::conv2d as burn_conv2d;
 use burn::tensor::ops::ConvOptions;
@@ -16,7 +15,7 @@ use rayon::prelude::*;
 
 use super::bf16::{Bias, Strided};
 use super::winograd::{self, WinogradWeights};
-use super::{Matmul, PackedLhs, dispatch_simd, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, split_by_parity, untracked_flex, with_scratch};
+use super::{Matmul, PackedLhs, dispatch_simd, weight_cache, contiguous_f32, count_flops, map_in_place, matmul, matmul_mode, matmul_packed, to_tensor, split_by_parity, untracked_flex, with_scratch};
 
 /// A square convolution's geometry.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -41,50 +40,10 @@ impl ConvGeometry {
     }
 }
 
-/// One convolution's weights as the bf16 kernel packs them, or in Winograd's domain, kept
-/// between forwards: an inference model's weights never change, and packing them in every
-/// forward was 9% of a bf16 ResNet-50 batch-1 forward. Packed again when the kernel or the
-/// weight's shape changes; one per weight tensor, which must not change while it is kept.
-#[derive(Default)]
-pub struct PackedWeights {
-    bf16: Mutex<Option<Arc<PackedLhs>>>,
-    winograd: Mutex<Option<Arc<WinogradWeights>>>,
-}
-
-impl std::fmt::Debug for PackedWeights {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("PackedWeights")
-    }
-}
-
-impl PackedWeights {
-    /// The (c_out, k) weights `ws` packed for the bf16 kernel that runs now; None in f32 or
-    /// without bf16 hardware.
-    fn get(&self, ws: &[f32], c_out: usize, k: usize) -> Option<Arc<PackedLhs>> {
-        let mut kept = self.bf16.lock().unwrap_or_else(PoisonError::into_inner);
-        if let Some(p) = kept.as_ref().filter(|p| p.is_current() && p.dims() == (c_out, k)) {
-            return Some(p.clone());
-        }
-        // SAFETY: ws is (c_out, k), row-major.
-        let packed = Arc::new(unsafe { PackedLhs::new(Strided { ptr: ws.as_ptr(), row_stride: k as isize, col_stride: 1 }, c_out, k) }?);
-        *kept = Some(packed.clone());
-        Some(packed)
-    }
-
-    /// The (c_out, c_in, 3, 3) weights `ws` in Winograd's domain.
-    fn winograd(&self, ws: &[f32], c_out: usize, c_in: usize) -> Arc<WinogradWeights> {
-        let mut kept = self.winograd.lock().unwrap_or_else(PoisonError::into_inner);
-        match kept.as_ref().filter(|u| u.dims() == (c_out, c_in)) {
-            Some(u) => u.clone(),
-            None => kept.insert(Arc::new(WinogradWeights::new(ws, c_out, c_in))).clone(),
-        }
-    }
-}
-
 /// (B, C_in, H, W) -> (B, C_out, H', W'): `conv(x, weight) + bias`, then ReLU if asked, the
-/// weights packed for bf16 kept in `packed`. Tracked tensors and other dtypes go through
-/// burn's conv2d.
-pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometry, relu: bool, packed: &PackedWeights) -> Tensor<4> {
+/// weights as the kernel prepares them (packed for bf16, or in Winograd's domain) kept between
+/// forwards. Tracked tensors and other dtypes go through burn's conv2d.
+pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometry, relu: bool) -> Tensor<4> {
     let burn = |x: Tensor<4>| {
         let options = ConvOptions::new([g.stride; 2], [g.padding; 2], [1, 1], 1);
         let y = burn_conv2d(x, weight.clone(), Some(bias.clone()), options);
@@ -99,9 +58,9 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     let weights = untracked_flex(weight.clone()).ok().map(|(w, _)| w);
     let biases = untracked_flex(bias.clone()).ok().map(|(b, _)| b);
     let k = c_in * g.kernel * g.kernel;
-    let (Some(xs), Some(ws), Some(bs)) = (
+    let (Some(xs), Some((weights, ws)), Some(bs)) = (
         contiguous_f32(&x_flex, b * c_in * h * w),
-        weights.as_ref().and_then(|t| contiguous_f32(t, c_out * k)),
+        weights.as_ref().and_then(|t| Some((t, contiguous_f32(t, c_out * k)?))),
         biases.as_ref().and_then(|t| contiguous_f32(t, c_out)),
     ) else {
         return burn(super::x_from(x_flex, autodiff));
@@ -110,7 +69,7 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     let (ho, wo) = (g.out(h), g.out(w));
     let plane = ho * wo;
     if matmul_mode() == Matmul::F32 && winograd::applies(g.kernel, g.stride, g.padding, h, w) {
-        let u = packed.winograd(ws, c_out, c_in);
+        let u = weight_cache::prepared(weights, ws, (c_out, c_in), 0, |ws| WinogradWeights::new(ws, c_out, c_in));
         count_flops(2 * (b * c_out * plane * k) as u64);
         // SAFETY: conv3x3 writes all of the fresh buffer.
         let out = unsafe { super::written_by(b * c_out * plane, |out| winograd::conv3x3(xs, [b, c_in, h, w], &u, bs, relu, out)) };
@@ -118,7 +77,7 @@ pub fn conv2d(x: Tensor<4>, weight: &Tensor<4>, bias: &Tensor<1>, g: ConvGeometr
     }
     let direct = g.kernel == 1 && g.stride == 1 && g.padding == 0;
     // In bf16, the weights rounded and packed once for every block of every image.
-    let packed_weights = packed.get(ws, c_out, k);
+    let packed_weights = PackedLhs::of_weight(weights, ws, c_out, k);
     let mut out: Vec<f32> = Vec::with_capacity(b * c_out * plane);
     // One image per job; a single image's output channels are split between the cores instead.
     // Each job's matmuls write all of its image's values (the bias first), so nothing is zeroed.
@@ -370,7 +329,7 @@ mod tests {
             let w = random([c_out, c_in, kernel, kernel], 10 + i as u64);
             let bias = random([c_out], 20 + i as u64);
             for relu in [false, true] {
-                let ours = conv2d(x.clone(), &w, &bias, g, relu, &PackedWeights::default());
+                let ours = conv2d(x.clone(), &w, &bias, g, relu);
                 let options = ConvOptions::new([stride; 2], [g.padding; 2], [1, 1], 1);
                 let mut theirs = burn_conv2d(x.clone(), w.clone(), Some(bias.clone()), options);
                 if relu {
@@ -391,7 +350,7 @@ mod tests {
         // Width 1 under a 7x7 stride-2 kernel: the first taps read no column at all.
         let g = ConvGeometry { kernel: 7, stride: 2, padding: 3 };
         let (x, w, bias) = (random([1, 2, 3, 1], 50), random([4, 2, 7, 7], 51), random([4], 52));
-        let ours = conv2d(x.clone(), &w, &bias, g, false, &PackedWeights::default());
+        let ours = conv2d(x.clone(), &w, &bias, g, false);
         let theirs = burn_conv2d(x, w, Some(bias), ConvOptions::new([2; 2], [3; 2], [1, 1], 1));
         assert_eq!(ours.dims(), theirs.dims());
         let (a, e) = (ours.into_data().try_into_vec::<f32>().unwrap(), theirs.into_data().try_into_vec::<f32>().unwrap());
@@ -427,7 +386,7 @@ mod tests {
         let device = Device::flex().autodiff();
         let x = random([1, 2, 5, 5], 1).autodiff().require_grad();
         let (w, b) = (random([3, 2, 3, 3], 2).autodiff(), random([3], 3).autodiff());
-        let y = conv2d(x, &w, &b, ConvGeometry { kernel: 3, stride: 1, padding: 1 }, true, &PackedWeights::default());
+        let y = conv2d(x, &w, &b, ConvGeometry { kernel: 3, stride: 1, padding: 1 }, true);
         assert!(y.is_tracked());
         assert_eq!(y.device(), device);
     }

@@ -45,11 +45,6 @@ impl WinogradWeights {
         }
         WinogradWeights { u, c_out, c_in }
     }
-
-    /// (C_out, C_in).
-    pub(crate) fn dims(&self) -> (usize, usize) {
-        (self.c_out, self.c_in)
-    }
 }
 
 /// Tiles per block: the product's width. A block's V and M should stay in about a core's L2
