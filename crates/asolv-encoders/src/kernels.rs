@@ -198,7 +198,12 @@ fn softmax_rows(rows: &mut [f32], len: usize) {
 /// An f32 tensor outside any autodiff graph, as the flex tensor holding it, and whether it
 /// lives on an autodiff device; otherwise the tensor back, for burn's ops.
 pub(crate) fn untracked_flex<const D: usize>(x: Tensor<D>) -> Result<(FlexTensor, bool), Tensor<D>> {
-    if x.dtype() != DType::F32 || x.is_tracked() {
+    untracked_flex_of(x, DType::F32)
+}
+
+/// [`untracked_flex`] for a tensor of `dtype`.
+fn untracked_flex_of<const D: usize>(x: Tensor<D>, dtype: DType) -> Result<(FlexTensor, bool), Tensor<D>> {
+    if x.dtype() != dtype || x.is_tracked() {
         return Err(x);
     }
     let autodiff = x.is_autodiff();
@@ -430,14 +435,16 @@ impl PackedLhs {
     }
 }
 
-/// dst (m, n) = lhs (m, k) weight (k, n) + bias, as [`matmul`] computes it, for a model's weight
-/// matrix `values` (those of `weight`, row-major): in bf16 its packing is kept between forwards
-/// ([`weight_cache`]).
-/// SAFETY: `values` must be (k, n); the rest as [`matmul`] says.
+/// dst (m, n) = lhs (m, k) weight (k, n) + bias on `kernel` (f32 where there is none), for a
+/// model's weight matrix `values` (those of `weight`, row-major): in bf16 its packing is kept
+/// between forwards ([`weight_cache`]).
+/// SAFETY: `values` must be (k, n), `lhs` (m, k) and bf16 only with a kernel; the rest as
+/// [`matmul`] says.
 #[allow(clippy::too_many_arguments)]
-unsafe fn matmul_by_weight(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: Strided, weight: &FlexTensor, values: &[f32], parallel: bool) {
+unsafe fn matmul_by_weight(kernel: Option<Bf16Kernel>, m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, bias: Bias, lhs: LeftOperand, weight: &FlexTensor, values: &[f32], parallel: bool) {
     let view = Strided { ptr: values.as_ptr(), row_stride: n as isize, col_stride: 1 };
-    let Some(kernel) = Bf16Kernel::current() else {
+    let Some(kernel) = kernel else {
+        let LeftOperand::Values(lhs) = lhs else { panic!("bf16 activations without a bf16 kernel") };
         // SAFETY: the caller's contract.
         return unsafe { matmul(m, n, k, dst, dst_stride, bias, lhs, view, parallel) };
     };
@@ -446,7 +453,7 @@ unsafe fn matmul_by_weight(m: usize, n: usize, k: usize, dst: *mut f32, dst_stri
     // SAFETY: `values` is (k, n), row-major.
     let packed = weight_cache::prepared(weight, values, (k, n), kernel as u8, |_| unsafe { bf16::pack_b(view, k, n, layout.k_multiple, layout.n_multiple) });
     // SAFETY: the caller's contract; `packed` is (k, n) in the kernel's layout.
-    unsafe { kernel.product((m, n, k), dst, dst_stride, bias, LeftOperand::Values(lhs), RightOperand::Packed(&packed), parallel) }
+    unsafe { kernel.product((m, n, k), dst, dst_stride, bias, lhs, RightOperand::Packed(&packed), parallel) }
 }
 
 /// [`matmul`] with the left operand packed beforehand: dst (m, n) = lhs (m, k) rhs (k, n) +
@@ -537,11 +544,13 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     }
 }
 
-/// gelu(x W + b): the bias is added in GELU's pass over the output, so the product writes
-/// its output once instead of starting from a copy of the bias.
+/// gelu(x W + b), the input of an MLP's second product: the bias is added in GELU's pass over
+/// the output, so the product writes its output once instead of starting from a copy of the
+/// bias. Under the bf16 kernels the result is a bf16 tensor, rounded in that pass as the next
+/// product would round it on packing, for [`linear_residual`] (or [`linear`]) to take as it is.
 pub fn linear_gelu<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     match product(layer, x, false) {
-        Ok(p) => p.map_rows(|row, bias| dispatch_simd!(bias_gelu_rows(row, bias))),
+        Ok(p) => p.map_rows_for_product(|row, bias| dispatch_simd!(bias_gelu_rows(row, bias))),
         Err(x) => gelu(layer.forward(x)),
     }
 }
@@ -549,7 +558,7 @@ pub fn linear_gelu<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
 /// quick_gelu(x W + b), as [`linear_gelu`].
 pub fn linear_quick_gelu<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     match product(layer, x, false) {
-        Ok(p) => p.map_rows(|row, bias| dispatch_simd!(bias_quick_gelu_rows(row, bias))),
+        Ok(p) => p.map_rows_for_product(|row, bias| dispatch_simd!(bias_quick_gelu_rows(row, bias))),
         Err(x) => quick_gelu(layer.forward(x)),
     }
 }
@@ -590,6 +599,8 @@ struct Product {
     autodiff: bool,
     /// The layer's bias where the product left it out.
     bias: Option<FlexTensor>,
+    /// The bf16 kernel that computed it, if any.
+    kernel: Option<Bf16Kernel>,
 }
 
 impl Product {
@@ -601,16 +612,39 @@ impl Product {
     /// `f(rows, first row, bias)` on blocks of whole rows in parallel (the bias is zeros where
     /// the layer has none or the product added it), then the result as a tensor.
     fn map_rows_at<const D: usize>(self, f: impl Fn(&mut [f32], usize, &[f32]) + Sync) -> Tensor<D> {
-        let Product { mut values, shape, cols, autodiff, bias } = self;
+        let Product { mut values, shape, cols, autodiff, bias, .. } = self;
         let zeros = vec![0.0; if bias.is_some() { 0 } else { cols }];
         let b = bias.as_ref().and_then(|b| contiguous_f32(b, cols)).unwrap_or(&zeros);
         let rows_per_job = (MAP_CHUNK / cols).max(1);
         values.par_chunks_mut(rows_per_job * cols).enumerate().for_each(|(i, block)| f(block, i * rows_per_job, b));
-        Product { values, shape, cols, autodiff, bias: None }.into_tensor()
+        Product { values, shape, cols, autodiff, bias: None, kernel: None }.into_tensor()
     }
 
     fn map_rows<const D: usize>(self, f: impl Fn(&mut [f32], &[f32]) + Sync) -> Tensor<D> {
         self.map_rows_at(|rows, _, bias| f(rows, bias))
+    }
+
+    /// [`Self::map_rows`] for values that only a product will read: under the bf16 kernels,
+    /// rounded to bf16 in the same pass (a bf16 tensor, which [`product`] reads in place
+    /// instead of rounding it while packing); else f32.
+    fn map_rows_for_product<const D: usize>(self, f: impl Fn(&mut [f32], &[f32]) + Sync) -> Tensor<D> {
+        if self.kernel.is_none() {
+            return self.map_rows(f);
+        }
+        let Product { mut values, shape, cols, autodiff, bias, .. } = self;
+        let zeros = vec![0.0; if bias.is_some() { 0 } else { cols }];
+        let b = bias.as_ref().and_then(|b| contiguous_f32(b, cols)).unwrap_or(&zeros);
+        let chunk = (MAP_CHUNK / cols).max(1) * cols;
+        let mut rounded = vec![0u16; values.len()];
+        values.par_chunks_mut(chunk).zip(rounded.par_chunks_mut(chunk)).for_each(|(block, out)| {
+            f(block, b);
+            bf16::round_into(out, block);
+        });
+        drop(values);
+        let shape: [usize; D] = shape.try_into().expect("the input's rank");
+        // An identity map over the same layout, which collects in place.
+        let rounded: Vec<burn::tensor::bf16> = rounded.into_iter().map(burn::tensor::bf16::from_bits).collect();
+        x_from(FlexTensor::from_data(TensorData::new(rounded, shape)), autodiff)
     }
 
     /// x W + b as a tensor, the bias added now where the product left it out.
@@ -623,30 +657,49 @@ impl Product {
 }
 
 /// x W (+ b with `with_bias`) on the kernels, or x back when burn's ops must run it (tracked
-/// tensors, other dtypes).
+/// tensors, other dtypes). x may be f32, or bf16 from [`Product::map_rows_for_product`].
 fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Result<Product, Tensor<D>> {
     let mut shape = x.dims();
     let [d_in, d_out] = layer.weight.dims();
-    let (x_flex, autodiff) = untracked_flex(x)?;
+    let kernel = Bf16Kernel::current();
+    // bf16 activations go to the bf16 kernels as they are; anywhere else (the setting changed
+    // since they were made) as f32, like any input.
+    let x = if x.dtype() == DType::BF16 && (kernel.is_none() || x.is_tracked()) { x.cast(DType::F32) } else { x };
+    let (x_flex, autodiff) = match x.dtype() {
+        DType::BF16 => untracked_flex_of(x, DType::BF16).map_err(|x| x.cast(DType::F32))?,
+        _ => untracked_flex(x)?,
+    };
+    let back = |x_flex: FlexTensor| Err(x_from::<D>(x_flex, autodiff).cast(DType::F32));
     // The weight, and the bias where there is one, must be plain f32 values too.
     let weight = untracked_flex(layer.weight.val()).ok().map(|(w, _)| w);
     let bias = layer.bias.as_ref().map(|b| untracked_flex(b.val()).ok().map(|(b, _)| b));
     let w = weight.as_ref().and_then(|t| Some((t, t.as_slice::<f32>()?)));
-    let (Some(xs), Some((weight, w)), None | Some(Some(_))) = (x_flex.as_slice::<f32>(), w, bias.as_ref().map(|b| b.as_ref().and_then(|b| contiguous_f32(b, d_out)))) else {
-        return Err(x_from(x_flex, autodiff));
+    let (Some(lhs), Some((weight, w)), None | Some(Some(_))) = (left_operand(&x_flex, d_in), w, bias.as_ref().map(|b| b.as_ref().and_then(|b| contiguous_f32(b, d_out)))) else {
+        return back(x_flex);
     };
     let bias = bias.flatten();
     let in_product = match (&bias, with_bias) {
         (Some(b), true) => Bias::Columns(contiguous_f32(b, d_out).expect("checked above")),
         _ => Bias::None,
     };
-    let rows = xs.len() / d_in;
-    let x_view = Strided { ptr: xs.as_ptr(), row_stride: d_in as isize, col_stride: 1 };
-    // SAFETY: (rows, d_in) and (d_in, d_out) row-major slices of exactly those lengths, into a
+    let rows = x_flex.layout().shape().num_elements() / d_in.max(1);
+    // SAFETY: (rows, d_in) and (d_in, d_out) row-major values of exactly those lengths, into a
     // (rows, d_out) buffer that matmul writes in full.
-    let values = unsafe { written_by(rows * d_out, |dst| matmul_by_weight(rows, d_out, d_in, dst, d_out, in_product, x_view, weight, w, true)) };
+    let values = unsafe { written_by(rows * d_out, |dst| matmul_by_weight(kernel, rows, d_out, d_in, dst, d_out, in_product, lhs, weight, w, true)) };
     shape[D - 1] = d_out;
-    Ok(Product { values, shape: shape.to_vec(), cols: d_out, autodiff, bias: if with_bias { None } else { bias } })
+    Ok(Product { values, shape: shape.to_vec(), cols: d_out, autodiff, bias: if with_bias { None } else { bias }, kernel })
+}
+
+/// A flex tensor's values, rows of `k`, as a product's left operand: f32 values, or bf16 ones
+/// already rounded. None for other dtypes and non-contiguous layouts.
+fn left_operand(x: &FlexTensor, k: usize) -> Option<LeftOperand<'_>> {
+    if x.dtype() == DType::BF16 {
+        let values = x.as_slice::<burn::tensor::bf16>()?;
+        // SAFETY: bf16 is a transparent wrapper of its u16 bits.
+        return Some(LeftOperand::Rounded(unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u16>(), values.len()) }));
+    }
+    let values = x.as_slice::<f32>()?;
+    Some(LeftOperand::Values(Strided { ptr: values.as_ptr(), row_stride: k as isize, col_stride: 1 }))
 }
 /// An output buffer shared by parallel jobs, each writing its own part: (query block, head) in
 /// attention, column ranges in a split product, rows or pair rows in the bf16 kernels.
@@ -885,6 +938,41 @@ mod tests {
         let view = wide.narrow(2, 8, 24);
         let expected = view.clone() + layer.forward(x.clone());
         assert!(max_abs_diff(linear_residual(&layer, x, view, None), expected) < 1e-5);
+    }
+
+    #[test]
+    fn values_for_a_product_are_rounded_to_bf16_only_under_a_bf16_kernel() {
+        let (rows, cols) = (700, 24);
+        let values: Vec<f32> = (0..rows * cols).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let bias: Vec<f32> = (0..cols).map(|j| j as f32 * 0.1 - 1.0).collect();
+        let product = |kernel| Product {
+            values: values.clone(),
+            shape: vec![rows, cols],
+            cols,
+            autodiff: false,
+            bias: Some(FlexTensor::from_data(TensorData::new(bias.clone(), [cols]))),
+            kernel,
+        };
+        let gelu_rows = |row: &mut [f32], b: &[f32]| dispatch_simd!(bias_gelu_rows(row, b));
+        let f32_out: Tensor<2> = product(None).map_rows_for_product(gelu_rows);
+        assert_eq!(f32_out.dtype(), DType::F32);
+        let expected = f32_out.into_data().try_into_vec::<f32>().unwrap();
+        let rounded: Tensor<2> = product(Some(Bf16Kernel::DotProducts)).map_rows_for_product(gelu_rows);
+        assert_eq!(rounded.dtype(), DType::BF16);
+        let got = rounded.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        assert!(got.iter().zip(&expected).all(|(g, e)| g.to_bits() == bf16::round_to_bf16(*e).to_bits()), "the f32 values, rounded to nearest even");
+    }
+
+    #[test]
+    fn bf16_inputs_without_a_bf16_kernel_are_multiplied_as_f32() {
+        // This binary's products run in f32: a bf16 input is widened first.
+        let layer = burn::nn::LinearConfig::new(40, 24).init(&Device::flex());
+        let x = random([2, 30, 40], 1.0, 10);
+        let reduced = x.cast(DType::BF16);
+        let expected = linear(&layer, reduced.clone().cast(DType::F32));
+        let got = linear_residual(&layer, reduced, expected.clone().zeros_like(), None);
+        assert_eq!(got.dtype(), DType::F32);
+        assert!(max_abs_diff(got, expected) < 1e-6);
     }
 
     #[test]

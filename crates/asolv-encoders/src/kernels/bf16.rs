@@ -184,6 +184,11 @@ fn round_row(out: &mut [u16], values: &[f32]) {
     out.iter_mut().zip(values).for_each(|(o, &x)| *o = bf16(x));
 }
 
+/// `values` rounded to bf16 into `out` (as long), as the kernels round their f32 operands.
+pub(crate) fn round_into(out: &mut [u16], values: &[f32]) {
+    dispatch_simd!(round_row(out, values))
+}
+
 /// Rows `rows` of A (row-major bf16, `kp` wide) into `out` (zeroed, `rows.len() * kp` long),
 /// leaving zeros past k and past row m. Read as u32s, each row is k's pairs in order.
 /// SAFETY: `a` must be a valid (m, k) view.
@@ -231,10 +236,13 @@ impl PackedA {
     }
 }
 
-/// A product's left operand: f32 values, packed by each job, or packed already.
+/// A product's left operand: f32 values, packed by each job; bf16 values, row-major and k
+/// wide, that a kernel rounded as it wrote them (activations, read in place where no padding
+/// is needed); or packed already.
 #[derive(Clone, Copy)]
 pub(crate) enum LeftOperand<'a> {
     Values(Strided),
+    Rounded(&'a [u16]),
     Packed(&'a PackedA),
 }
 
@@ -276,20 +284,38 @@ pub(super) unsafe fn product(layout: Layout, job: RowsJob, (m, n, k): (usize, us
     if let LeftOperand::Packed(a) = a {
         assert!(a.layout == layout && a.kp == kp && a.data.len() >= m.next_multiple_of(layout.rows) * kp, "packed A in {:?}, {} wide, for a product in {layout:?}, {kp} wide", a.layout, a.kp);
     }
+    if let LeftOperand::Rounded(a) = a {
+        assert!(a.len() >= m * k, "{} bf16 values for a ({m}, {k}) left operand", a.len());
+    }
     let dst = SyncPtr(dst);
     split_rows(m, layout.rows, parallel, |rows| {
-        let mut scratch = Vec::new();
-        let a_rows = match a {
+        // SAFETY (every job call): the caller's contract; each job writes only its rows of dst.
+        let job = |a_rows: &[u16], rows| unsafe { job(a_rows, rows, (m, n), packed, dst, dst_stride, bias) };
+        match a {
             LeftOperand::Values(a) => {
-                scratch.resize(rows.len() * kp, 0);
+                let mut scratch = vec![0; rows.len() * kp];
                 // SAFETY: the caller's contract.
                 unsafe { pack_a(a, m, k, rows.clone(), kp, &mut scratch) };
-                &scratch[..]
+                job(&scratch, rows)
             }
-            LeftOperand::Packed(a) => &a.data[rows.start * kp..rows.end * kp],
-        };
-        // SAFETY: the caller's contract; each job writes only its rows of dst.
-        unsafe { job(a_rows, rows, (m, n), packed, dst, dst_stride, bias) }
+            LeftOperand::Packed(a) => job(&a.data[rows.start * kp..rows.end * kp], rows),
+            LeftOperand::Rounded(a) => {
+                // Whole blocks of rows already kp wide are read in place; the rest (a last block
+                // that passes m, or rows short of kp) is copied with zeros around it.
+                let in_place = if kp == k { (rows.end.min(m) - rows.start) / layout.rows * layout.rows } else { 0 };
+                let copied = rows.start + in_place..rows.end;
+                if in_place > 0 {
+                    job(&a[rows.start * k..copied.start * k], rows.start..copied.start);
+                }
+                if !copied.is_empty() {
+                    let mut scratch = vec![0; copied.len() * kp];
+                    for (out, i) in scratch.chunks_exact_mut(kp.max(1)).zip(copied.start..copied.end.min(m)) {
+                        out[..k].copy_from_slice(&a[i * k..(i + 1) * k]);
+                    }
+                    job(&scratch, copied)
+                }
+            }
+        }
     });
 }
 
@@ -357,17 +383,34 @@ mod tests {
         out
     }
 
-    /// A (m, k) B (k, n) + bias on one kernel, A and B packed beforehand when `prepacked`.
+    /// How a test hands the kernel its operands.
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    enum Operands {
+        /// f32 values, packed by the product.
+        Values,
+        /// A rounded to bf16 beforehand, B as values.
+        RoundedA,
+        /// Both packed beforehand.
+        Packed,
+    }
+
+    /// A (m, k) B (k, n) + bias on one kernel, its operands given as `how` says.
     #[allow(clippy::too_many_arguments)]
-    fn multiply((layout, job): (Layout, RowsJob), a: &[f32], b: &[f32], (m, n, k): (usize, usize, usize), bt: bool, parallel: bool, bias: Bias, prepacked: bool) -> Vec<f32> {
+    fn multiply((layout, job): (Layout, RowsJob), a: &[f32], b: &[f32], (m, n, k): (usize, usize, usize), bt: bool, parallel: bool, bias: Bias, how: Operands) -> Vec<f32> {
         let mut out = vec![f32::NAN; m * n];
         let av = Strided { ptr: a.as_ptr(), row_stride: k as isize, col_stride: 1 };
         let bv = if bt { Strided { ptr: b.as_ptr(), row_stride: 1, col_stride: k as isize } } else { Strided { ptr: b.as_ptr(), row_stride: n as isize, col_stride: 1 } };
+        let mut rounded = vec![0u16; a.len()];
+        round_into(&mut rounded, a);
         // SAFETY: the kernel runs on this CPU (checked by the callers); the views and the output
         // match (m, k), (k, n) and (m, n).
         unsafe {
-            let packed = prepacked.then(|| (PackedA::new(av, m, k, layout), pack_b(bv, k, n, layout.k_multiple, layout.n_multiple)));
-            let a = packed.as_ref().map_or(LeftOperand::Values(av), |(a, _)| LeftOperand::Packed(a));
+            let packed = (how == Operands::Packed).then(|| (PackedA::new(av, m, k, layout), pack_b(bv, k, n, layout.k_multiple, layout.n_multiple)));
+            let a = match (&packed, how) {
+                (Some((a, _)), _) => LeftOperand::Packed(a),
+                (None, Operands::RoundedA) => LeftOperand::Rounded(&rounded),
+                (None, _) => LeftOperand::Values(av),
+            };
             let b = packed.as_ref().map_or(RightOperand::Values(bv), |(_, b)| RightOperand::Packed(b));
             product(layout, job, (m, n, k), out.as_mut_ptr(), n, bias, a, b, parallel)
         };
@@ -399,7 +442,7 @@ mod tests {
                 let exact = reference(&a, &b, m, n, k, bt, round_to_bf16);
                 let (columns, rows) = (random(n, 1), random(m, 2));
                 for (parallel, bias) in [(false, Bias::None), (true, Bias::None), (true, Bias::Columns(&columns)), (false, Bias::Rows(&rows))] {
-                    let got = multiply((layout, job), &a, &b, (m, n, k), bt, parallel, bias, false);
+                    let got = multiply((layout, job), &a, &b, (m, n, k), bt, parallel, bias, Operands::Values);
                     let expected = |i: usize, j: usize| {
                         exact[i * n + j]
                             + match bias {
@@ -413,16 +456,19 @@ mod tests {
                     let bound = (k + 1) as f64 * 4.0 * 2f64.powi(-23);
                     let worst = (0..m * n).map(|e| (got[e] as f64 - expected(e / n, e % n)).abs()).fold(0.0, f64::max);
                     assert!(worst <= bound, "{name} ({m}, {n}, {k}, bt {bt}, parallel {parallel}): error {worst:e} > {bound:e}");
-                    // A and B packed once beforehand give the same sums in the same order.
-                    let prepacked = multiply((layout, job), &a, &b, (m, n, k), bt, parallel, bias, true);
-                    assert!(got.iter().zip(&prepacked).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} ({m}, {n}, {k}): packed operands differ");
+                    // A rounded beforehand (read in place, or copied where k is odd or rows pass
+                    // m), and A and B packed beforehand, give the same sums in the same order.
+                    for how in [Operands::RoundedA, Operands::Packed] {
+                        let other = multiply((layout, job), &a, &b, (m, n, k), bt, parallel, bias, how);
+                        assert!(got.iter().zip(&other).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} ({m}, {n}, {k}): {how:?} differs");
+                    }
                 }
             }
             // And the rounding is really there: against the unrounded inputs the error is far
             // larger.
             let (m, n, k) = (45, 50, 700);
             let (a, b) = (random(m * k, 3), random(k * n, 4));
-            let got = multiply((layout, job), &a, &b, (m, n, k), false, true, Bias::None, false);
+            let got = multiply((layout, job), &a, &b, (m, n, k), false, true, Bias::None, Operands::Values);
             let unrounded = reference(&a, &b, m, n, k, false, |x| x);
             let worst = got.iter().zip(&unrounded).map(|(g, e)| (*g as f64 - e).abs()).fold(0.0, f64::max);
             assert!(worst > 100.0 * k as f64 * 4.0 * 2f64.powi(-23), "{name}: {worst:e}");
