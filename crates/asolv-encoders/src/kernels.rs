@@ -757,7 +757,8 @@ pub fn qkv_attention(qkv: &Linear, x: Tensor<3>, heads: usize) -> Tensor<3> {
 }
 
 /// The attention of every head on contiguous q|k|v values (B, T, 3D), their projection's bias
-/// (3D) where it has not been added: (B, T, D).
+/// (3D) where it has not been added: (B, T, D). Under a bf16 kernel, each head's keys and
+/// values are rounded and packed once for all of its query blocks.
 fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: Option<&[f32]>) -> Vec<f32> {
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
     let mut out = vec![0.0f32; b * t * d];
@@ -765,6 +766,26 @@ fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: O
     let scale = 1.0 / (hd as f32).sqrt();
     let block_rows = query_block(t);
     let blocks = t.div_ceil(block_rows);
+    // Head (image bi, head h)'s kᵀ (hd, T) and v (T, hd), inside `values`.
+    let keys_and_values = |bh: usize| {
+        let base = (bh / heads) * t * d3 + (bh % heads) * hd;
+        (Strided { ptr: values[base + d..].as_ptr(), row_stride: 1, col_stride: d3 as isize }, Strided { ptr: values[base + 2 * d..].as_ptr(), row_stride: d3 as isize, col_stride: 1 })
+    };
+    let kernel = Bf16Kernel::current();
+    let packed: Vec<(bf16::PackedB, bf16::PackedB)> = match kernel {
+        Some(kernel) => {
+            let layout = kernel.layout();
+            (0..b * heads)
+                .into_par_iter()
+                .map(|bh| {
+                    let (kt, v) = keys_and_values(bh);
+                    // SAFETY: kᵀ is (hd, T) and v (T, hd) inside `values`.
+                    unsafe { (bf16::pack_b(kt, hd, t, layout.k_multiple, layout.n_multiple), bf16::pack_b(v, t, hd, layout.k_multiple, layout.n_multiple)) }
+                })
+                .collect()
+        }
+        None => Vec::new(),
+    };
     (0..b * heads * blocks).into_par_iter().for_each_init(
         || (vec![0.0f32; block_rows * t], vec![0.0f32; block_rows * hd]),
         |(scores, queries), job| {
@@ -773,7 +794,6 @@ fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: O
             let q0 = block * block_rows;
             let rows = block_rows.min(t - q0);
             let base = bi * t * d3 + h * hd;
-            let (k, v) = (&values[base + d..], &values[base + 2 * d..]);
             // The block's queries with their bias, scaled, contiguous: (rows, hd).
             let (q_bias, v_bias) = match bias {
                 Some(bias) => (&bias[h * hd..(h + 1) * hd], Some(&bias[2 * d + h * hd..2 * d + (h + 1) * hd])),
@@ -788,19 +808,30 @@ fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: O
                 }
             }
             let scores = &mut scores[..rows * t];
-            // SAFETY (both products): every pointer and stride stays inside `values`, `scores`,
-            // `queries` or this job's (rows, head) block of `out`, which no other job touches.
-            // scores (rows, T) = queries (rows, hd) · kᵀ (hd, T)
             let q_view = Strided { ptr: queries.as_ptr(), row_stride: hd as isize, col_stride: 1 };
-            let kt_view = Strided { ptr: k.as_ptr(), row_stride: 1, col_stride: d3 as isize };
-            unsafe { matmul(rows, t, hd, scores.as_mut_ptr(), t, Bias::None, q_view, kt_view, false) };
-            dispatch_simd!(softmax_rows(scores, t));
-            // out (rows, hd) = scores (rows, T) · v (T, hd) + v's bias
             let s_view = Strided { ptr: scores.as_ptr(), row_stride: t as isize, col_stride: 1 };
-            let v_view = Strided { ptr: v.as_ptr(), row_stride: d3 as isize, col_stride: 1 };
             let block_out = out_ptr.at(bi * t * d + q0 * d + h * hd);
             let v_bias = v_bias.map_or(Bias::None, Bias::Columns);
-            unsafe { matmul(rows, hd, t, block_out, d, v_bias, s_view, v_view, false) };
+            let (kt, v) = keys_and_values(bh);
+            // SAFETY (all four products): every pointer and stride stays inside `values`,
+            // `scores`, `queries` or this job's (rows, head) block of `out`, which no other job
+            // touches; the packed operands are this head's kᵀ (hd, T) and v (T, hd).
+            // scores (rows, T) = queries (rows, hd) · kᵀ (hd, T), then softmax; then
+            // out (rows, hd) = scores (rows, T) · v (T, hd) + v's bias.
+            match kernel {
+                Some(kernel) => {
+                    let (kt, v) = &packed[bh];
+                    count_flops(4 * (rows * t * hd) as u64);
+                    unsafe { kernel.product((rows, t, hd), scores.as_mut_ptr(), t, Bias::None, LeftOperand::Values(q_view), RightOperand::Packed(kt), false) };
+                    dispatch_simd!(softmax_rows(scores, t));
+                    unsafe { kernel.product((rows, hd, t), block_out, d, v_bias, LeftOperand::Values(s_view), RightOperand::Packed(v), false) };
+                }
+                None => {
+                    unsafe { matmul(rows, t, hd, scores.as_mut_ptr(), t, Bias::None, q_view, kt, false) };
+                    dispatch_simd!(softmax_rows(scores, t));
+                    unsafe { matmul(rows, hd, t, block_out, d, v_bias, s_view, v, false) };
+                }
+            }
         },
     );
     out
