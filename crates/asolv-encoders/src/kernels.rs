@@ -164,35 +164,49 @@ fn bias_residual_rows(rows: &mut [f32], bias: &[f32], residual: &[f32], scale: O
 /// Softmax of each row, in place; returns nothing to normalise later: the row sums to 1.
 #[inline(always)]
 fn softmax_rows(rows: &mut [f32], len: usize) {
-    const LANES: usize = 16;
     for row in rows.chunks_exact_mut(len) {
-        // Lane-wise partial maxima and sums so that the reductions vectorise.
-        let mut lanes = [f32::NEG_INFINITY; LANES];
-        let mut chunks = row.chunks_exact(LANES);
-        for c in &mut chunks {
-            for i in 0..LANES {
-                lanes[i] = lanes[i].max(c[i]);
-            }
-        }
-        let max = chunks.remainder().iter().chain(&lanes).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-        let mut sums = [0.0f32; LANES];
-        let mut chunks = row.chunks_exact_mut(LANES);
-        for c in &mut chunks {
-            for i in 0..LANES {
-                c[i] = exp(c[i] - max);
-                sums[i] += c[i];
-            }
-        }
-        let mut sum: f32 = sums.iter().sum();
-        for x in chunks.into_remainder() {
-            *x = exp(*x - max);
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
-        for x in row.iter_mut() {
-            *x *= inv;
+        let inv = exp_row(row);
+        row.iter_mut().for_each(|x| *x *= inv);
+    }
+}
+
+/// Softmax of each row rounded to bf16 into `out`'s rows, `stride` apart (their values past
+/// `len` left as they are), for a product to read: `rows` is left holding e^(x - max).
+#[inline(always)]
+fn softmax_rows_rounded(rows: &mut [f32], len: usize, out: &mut [u16], stride: usize) {
+    for (row, out) in rows.chunks_exact_mut(len).zip(out.chunks_mut(stride)) {
+        let inv = exp_row(row);
+        out[..len].iter_mut().zip(row.iter()).for_each(|(o, &x)| *o = bf16::to_bf16(x * inv));
+    }
+}
+
+/// e^(x - max) of a row, in place, and 1 / their sum.
+#[inline(always)]
+fn exp_row(row: &mut [f32]) -> f32 {
+    const LANES: usize = 16;
+    // Lane-wise partial maxima and sums so that the reductions vectorise.
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let mut chunks = row.chunks_exact(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            lanes[i] = lanes[i].max(c[i]);
         }
     }
+    let max = chunks.remainder().iter().chain(&lanes).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sums = [0.0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            c[i] = exp(c[i] - max);
+            sums[i] += c[i];
+        }
+    }
+    let mut sum: f32 = sums.iter().sum();
+    for x in chunks.into_remainder() {
+        *x = exp(*x - max);
+        sum += *x;
+    }
+    1.0 / sum
 }
 
 /// An f32 tensor outside any autodiff graph, as the flex tensor holding it, and whether it
@@ -696,7 +710,7 @@ fn left_operand(x: &FlexTensor, k: usize) -> Option<LeftOperand<'_>> {
     if x.dtype() == DType::BF16 {
         let values = x.as_slice::<burn::tensor::bf16>()?;
         // SAFETY: bf16 is a transparent wrapper of its u16 bits.
-        return Some(LeftOperand::Rounded(unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u16>(), values.len()) }));
+        return Some(LeftOperand::Rounded { values: unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u16>(), values.len()) }, stride: k });
     }
     let values = x.as_slice::<f32>()?;
     Some(LeftOperand::Values(Strided { ptr: values.as_ptr(), row_stride: k as isize, col_stride: 1 }))
@@ -786,9 +800,12 @@ fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: O
         }
         None => Vec::new(),
     };
+    // Under a bf16 kernel, the softmax is rounded into rows as wide as the packing's, whose
+    // padding stays zero.
+    let rounded_stride = kernel.map_or(0, |kernel| t.next_multiple_of(kernel.layout().k_multiple));
     (0..b * heads * blocks).into_par_iter().for_each_init(
-        || (vec![0.0f32; block_rows * t], vec![0.0f32; block_rows * hd]),
-        |(scores, queries), job| {
+        || (vec![0.0f32; block_rows * t], vec![0.0f32; block_rows * hd], vec![0u16; block_rows * rounded_stride]),
+        |(scores, queries, rounded), job| {
             let (bh, block) = (job / blocks, job % blocks);
             let (bi, h) = (bh / heads, bh % heads);
             let q0 = block * block_rows;
@@ -823,8 +840,10 @@ fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: O
                     let (kt, v) = &packed[bh];
                     count_flops(4 * (rows * t * hd) as u64);
                     unsafe { kernel.product((rows, t, hd), scores.as_mut_ptr(), t, Bias::None, LeftOperand::Values(q_view), RightOperand::Packed(kt), false) };
-                    dispatch_simd!(softmax_rows(scores, t));
-                    unsafe { kernel.product((rows, hd, t), block_out, d, v_bias, LeftOperand::Values(s_view), RightOperand::Packed(v), false) };
+                    let rounded = &mut rounded[..rows * rounded_stride];
+                    dispatch_simd!(softmax_rows_rounded(scores, t, rounded, rounded_stride));
+                    let weights = LeftOperand::Rounded { values: rounded, stride: rounded_stride };
+                    unsafe { kernel.product((rows, hd, t), block_out, d, v_bias, weights, RightOperand::Packed(v), false) };
                 }
                 None => {
                     unsafe { matmul(rows, t, hd, scores.as_mut_ptr(), t, Bias::None, q_view, kt, false) };

@@ -29,10 +29,10 @@ impl Bias<'_> {
     }
 }
 
-/// f32 -> bf16, rounding to nearest even (NaN stays NaN). Branch-free, so loops over it
+/// f32 -> bf16 bits, rounding to nearest even (NaN stays NaN). Branch-free, so loops over it
 /// vectorise.
 #[inline(always)]
-fn bf16(x: f32) -> u16 {
+pub(crate) fn to_bf16(x: f32) -> u16 {
     let bits = x.to_bits();
     let rounded = bits.wrapping_add(((bits >> 16) & 1) + 0x7fff) >> 16;
     let quiet_nan = (bits >> 16) | 0x40;
@@ -46,7 +46,7 @@ fn from_bf16(h: u16) -> f32 {
 
 /// `x` rounded to bf16 and back: what the bf16 kernels multiply.
 pub(crate) fn round_to_bf16(x: f32) -> f32 {
-    from_bf16(bf16(x))
+    from_bf16(to_bf16(x))
 }
 
 /// A strided f32 matrix: element (i, j) at `ptr[i * row_stride + j * col_stride]`.
@@ -181,7 +181,7 @@ fn interleave(dst: &mut [u32], low: &[u16], high: &[u16]) {
 /// out[j] = bf16(values[j]) for every j.
 #[inline(always)]
 fn round_row(out: &mut [u16], values: &[f32]) {
-    out.iter_mut().zip(values).for_each(|(o, &x)| *o = bf16(x));
+    out.iter_mut().zip(values).for_each(|(o, &x)| *o = to_bf16(x));
 }
 
 /// `values` rounded to bf16 into `out` (as long), as the kernels round their f32 operands.
@@ -236,13 +236,14 @@ impl PackedA {
     }
 }
 
-/// A product's left operand: f32 values, packed by each job; bf16 values, row-major and k
-/// wide, that a kernel rounded as it wrote them (activations, read in place where no padding
-/// is needed); or packed already.
+/// A product's left operand: f32 values, packed by each job; bf16 values that a kernel rounded
+/// as it wrote them (activations: m rows `stride` apart, row i's values at
+/// `values[i * stride..][..k]`, read in place where `stride` is the packing's width, and then
+/// zero past k); or packed already.
 #[derive(Clone, Copy)]
 pub(crate) enum LeftOperand<'a> {
     Values(Strided),
-    Rounded(&'a [u16]),
+    Rounded { values: &'a [u16], stride: usize },
     Packed(&'a PackedA),
 }
 
@@ -284,8 +285,8 @@ pub(super) unsafe fn product(layout: Layout, job: RowsJob, (m, n, k): (usize, us
     if let LeftOperand::Packed(a) = a {
         assert!(a.layout == layout && a.kp == kp && a.data.len() >= m.next_multiple_of(layout.rows) * kp, "packed A in {:?}, {} wide, for a product in {layout:?}, {kp} wide", a.layout, a.kp);
     }
-    if let LeftOperand::Rounded(a) = a {
-        assert!(a.len() >= m * k, "{} bf16 values for a ({m}, {k}) left operand", a.len());
+    if let LeftOperand::Rounded { values, stride } = a {
+        assert!(stride >= k && values.len() >= m * stride, "{} bf16 values {stride} apart for a ({m}, {k}) left operand", values.len());
     }
     let dst = SyncPtr(dst);
     split_rows(m, layout.rows, parallel, |rows| {
@@ -299,18 +300,18 @@ pub(super) unsafe fn product(layout: Layout, job: RowsJob, (m, n, k): (usize, us
                 job(&scratch, rows)
             }
             LeftOperand::Packed(a) => job(&a.data[rows.start * kp..rows.end * kp], rows),
-            LeftOperand::Rounded(a) => {
-                // Whole blocks of rows already kp wide are read in place; the rest (a last block
-                // that passes m, or rows short of kp) is copied with zeros around it.
-                let in_place = if kp == k { (rows.end.min(m) - rows.start) / layout.rows * layout.rows } else { 0 };
+            LeftOperand::Rounded { values, stride } => {
+                // Whole blocks of rows already kp apart are read in place; the rest (a last block
+                // that passes m, or rows another width apart) is copied with zeros around it.
+                let in_place = if stride == kp { (rows.end.min(m) - rows.start) / layout.rows * layout.rows } else { 0 };
                 let copied = rows.start + in_place..rows.end;
                 if in_place > 0 {
-                    job(&a[rows.start * k..copied.start * k], rows.start..copied.start);
+                    job(&values[rows.start * kp..copied.start * kp], rows.start..copied.start);
                 }
                 if !copied.is_empty() {
                     let mut scratch = vec![0; copied.len() * kp];
                     for (out, i) in scratch.chunks_exact_mut(kp.max(1)).zip(copied.start..copied.end.min(m)) {
-                        out[..k].copy_from_slice(&a[i * k..(i + 1) * k]);
+                        out[..k].copy_from_slice(&values[i * stride..i * stride + k]);
                     }
                     job(&scratch, copied)
                 }
@@ -388,8 +389,9 @@ mod tests {
     enum Operands {
         /// f32 values, packed by the product.
         Values,
-        /// A rounded to bf16 beforehand, B as values.
-        RoundedA,
+        /// A rounded to bf16 beforehand, its rows k apart, or kp apart with zeros between
+        /// (`padded`), B as values.
+        RoundedA { padded: bool },
         /// Both packed beforehand.
         Packed,
     }
@@ -400,15 +402,21 @@ mod tests {
         let mut out = vec![f32::NAN; m * n];
         let av = Strided { ptr: a.as_ptr(), row_stride: k as isize, col_stride: 1 };
         let bv = if bt { Strided { ptr: b.as_ptr(), row_stride: 1, col_stride: k as isize } } else { Strided { ptr: b.as_ptr(), row_stride: n as isize, col_stride: 1 } };
-        let mut rounded = vec![0u16; a.len()];
-        round_into(&mut rounded, a);
+        let stride = match how {
+            Operands::RoundedA { padded: true } => k.next_multiple_of(layout.k_multiple),
+            _ => k,
+        };
+        let mut rounded = vec![0u16; m * stride];
+        for (out, row) in rounded.chunks_exact_mut(stride.max(1)).zip(a.chunks_exact(k.max(1))) {
+            round_into(&mut out[..k], row);
+        }
         // SAFETY: the kernel runs on this CPU (checked by the callers); the views and the output
         // match (m, k), (k, n) and (m, n).
         unsafe {
             let packed = (how == Operands::Packed).then(|| (PackedA::new(av, m, k, layout), pack_b(bv, k, n, layout.k_multiple, layout.n_multiple)));
             let a = match (&packed, how) {
                 (Some((a, _)), _) => LeftOperand::Packed(a),
-                (None, Operands::RoundedA) => LeftOperand::Rounded(&rounded),
+                (None, Operands::RoundedA { .. }) => LeftOperand::Rounded { values: &rounded, stride },
                 (None, _) => LeftOperand::Values(av),
             };
             let b = packed.as_ref().map_or(RightOperand::Values(bv), |(_, b)| RightOperand::Packed(b));
@@ -456,9 +464,10 @@ mod tests {
                     let bound = (k + 1) as f64 * 4.0 * 2f64.powi(-23);
                     let worst = (0..m * n).map(|e| (got[e] as f64 - expected(e / n, e % n)).abs()).fold(0.0, f64::max);
                     assert!(worst <= bound, "{name} ({m}, {n}, {k}, bt {bt}, parallel {parallel}): error {worst:e} > {bound:e}");
-                    // A rounded beforehand (read in place, or copied where k is odd or rows pass
-                    // m), and A and B packed beforehand, give the same sums in the same order.
-                    for how in [Operands::RoundedA, Operands::Packed] {
+                    // A rounded beforehand (read in place, or copied where its rows are not kp
+                    // apart or pass m), and A and B packed beforehand, give the same sums in the
+                    // same order.
+                    for how in [Operands::RoundedA { padded: false }, Operands::RoundedA { padded: true }, Operands::Packed] {
                         let other = multiply((layout, job), &a, &b, (m, n, k), bt, parallel, bias, how);
                         assert!(got.iter().zip(&other).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} ({m}, {n}, {k}): {how:?} differs");
                     }
