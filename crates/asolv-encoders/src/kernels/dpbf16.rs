@@ -8,7 +8,9 @@
 //! accumulators, over all of K at once, each step one pair of k: four 16-column vectors of B
 //! (the pair-interleaved panels of [`super::bf16`]) and six broadcast pairs of A (row-major
 //! bf16, as AMX reads it). B's columns are taken in blocks that stay in L2 while every row of
-//! A passes; C goes through a scratch block to the output, the bias added on the way.
+//! A passes. A block inside C goes straight to the output with its bias added in registers; an
+//! edge block goes through a scratch block, clipped on the way (the copy of every block through
+//! scratch was 3.7% of a ViT-B/14 forward).
 
 use std::arch::x86_64::*;
 
@@ -46,25 +48,44 @@ pub(super) unsafe fn rows_job(a_rows: &[u16], rows: std::ops::Range<usize>, (m, 
                 // job's rows of dst.
                 unsafe {
                     let (a0, b0) = (a_rows.as_ptr().add(i * kp).cast::<u32>(), packed.data.as_ptr().add(j / 16 * panel));
-                    let args = (a0, kp / 2, b0, panel, &mut c);
-                    match (np - j) / 16 {
-                        1 => kernel::<1>(args),
-                        2 => kernel::<2>(args),
-                        3 => kernel::<3>(args),
-                        _ => kernel::<PANELS>(args),
+                    let row0 = rows.start + i;
+                    if row0 + ROWS <= m && j + COLUMNS <= n {
+                        // A whole block inside C: straight to dst, the bias added in registers.
+                        kernel::<PANELS>((a0, kp / 2, b0, panel), Out { ptr: dst.at(row0 * dst_stride + j), stride: dst_stride, bias, row0, col0: j });
+                        continue;
                     }
-                    write_block(dst, dst_stride, bias, (m, n), rows.start + i, ROWS, j, COLUMNS, &c, COLUMNS);
+                    // An edge block, through the scratch block and clipped.
+                    let args = (a0, kp / 2, b0, panel);
+                    let out = Out { ptr: c.as_mut_ptr(), stride: COLUMNS, bias: Bias::None, row0: 0, col0: 0 };
+                    match (np - j) / 16 {
+                        1 => kernel::<1>(args, out),
+                        2 => kernel::<2>(args, out),
+                        3 => kernel::<3>(args, out),
+                        _ => kernel::<PANELS>(args, out),
+                    }
+                    write_block(dst, dst_stride, bias, (m, n), row0, ROWS, j, COLUMNS, &c, COLUMNS);
                 }
             }
         }
     }
 }
 
-/// c (6 x 16 P, rows 64 apart) = six rows of A (`pairs` u32 pairs each, rows `pairs` apart,
-/// not necessarily 4-byte aligned) times P panels of B (`panel` u32s apart), over all pairs.
-/// SAFETY: AVX-512 BF16 must be available; every address read must lie in its buffer.
+/// Where a kernel call writes its 6 x 16 P block: rows `stride` apart from `ptr`, with the
+/// bias of C's rows row0.. and columns col0.. added.
+struct Out<'a> {
+    ptr: *mut f32,
+    stride: usize,
+    bias: Bias<'a>,
+    row0: usize,
+    col0: usize,
+}
+
+/// out (6 x 16 P) = six rows of A (`pairs` u32 pairs each, rows `pairs` apart, not necessarily
+/// 4-byte aligned) times P panels of B (`panel` u32s apart), over all pairs, + the bias.
+/// SAFETY: AVX-512 BF16 must be available; every address read must lie in its buffer, and out
+/// must be valid for the block's writes (and its bias for its rows and columns).
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn kernel<const P: usize>((a, pairs, b, panel, c): (*const u32, usize, *const u32, usize, &mut [f32; ROWS * COLUMNS])) {
+unsafe fn kernel<const P: usize>((a, pairs, b, panel): (*const u32, usize, *const u32, usize), out: Out) {
     let mut acc = [[_mm512_setzero_ps(); P]; ROWS];
     for p in 0..pairs {
         // SAFETY (the loads): pair p of panels 0..P and of rows 0..6, inside their buffers by
@@ -78,10 +99,18 @@ unsafe fn kernel<const P: usize>((a, pairs, b, panel, c): (*const u32, usize, *c
             }
         }
     }
+    // The same f32 additions as write_block's, so a block gives the same bits either way.
     for (r, acc) in acc.iter().enumerate() {
         for (v, acc) in acc.iter().enumerate() {
-            // SAFETY: row r, columns 16 v.. of the 6 x 64 scratch block.
-            unsafe { _mm512_storeu_ps(c.as_mut_ptr().add(r * COLUMNS + v * 16), *acc) };
+            // SAFETY: the caller's contract: row r, columns 16 v.. of the block, and their bias.
+            unsafe {
+                let value = match out.bias {
+                    Bias::None => *acc,
+                    Bias::Columns(b) => _mm512_add_ps(*acc, _mm512_loadu_ps(b.as_ptr().add(out.col0 + v * 16))),
+                    Bias::Rows(b) => _mm512_add_ps(*acc, _mm512_set1_ps(b[out.row0 + r])),
+                };
+                _mm512_storeu_ps(out.ptr.add(r * out.stride + v * 16), value);
+            }
         }
     }
 }
