@@ -39,6 +39,16 @@ pub(super) const LAYOUT: Layout = Layout { k_multiple: 2, n_multiple: 16, rows: 
 pub(super) unsafe fn rows_job(a_rows: &[u16], rows: std::ops::Range<usize>, (m, n): (usize, usize), packed: &PackedB, dst: SyncPtr<f32>, dst_stride: usize, bias: Bias) {
     let (kp, np, panel) = (packed.kp, packed.np, packed.panel());
     let mut c = [0.0f32; ROWS * COLUMNS];
+    if kp == 0 {
+        // An empty sum: C is its bias.
+        for i in (0..rows.len()).step_by(ROWS) {
+            for j in (0..np).step_by(COLUMNS) {
+                // SAFETY: this job's rows of dst, clipped to (m, n).
+                unsafe { write_block(dst, dst_stride, bias, (m, n), rows.start + i, ROWS, j, COLUMNS, &c, COLUMNS) };
+            }
+        }
+        return;
+    }
     let b_block = (B_BLOCK_BYTES / (2 * kp).max(1)).max(COLUMNS) / COLUMNS * COLUMNS;
     for j0 in (0..np).step_by(b_block) {
         for i in (0..rows.len()).step_by(ROWS) {
@@ -82,10 +92,14 @@ struct Out<'a> {
 
 /// out (6 x 16 P) = six rows of A (`pairs` u32 pairs each, rows `pairs` apart, not necessarily
 /// 4-byte aligned) times P panels of B (`panel` u32s apart), over all pairs, + the bias.
-/// SAFETY: AVX-512 BF16 must be available; every address read must lie in its buffer, and out
-/// must be valid for the block's writes (and its bias for its rows and columns).
+/// SAFETY: AVX-512 BF16 must be available; `pairs` must be at least 1; every address read must
+/// lie in its buffer, and out must be valid for the block's writes (and its bias for its rows
+/// and columns).
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn kernel<const P: usize>((a, pairs, b, panel): (*const u32, usize, *const u32, usize), out: Out) {
+    // SAFETY: the caller's contract. Without it, the accumulators were zeroed in memory for the
+    // loop that might not run: a call to memset in every block (1.5% of a ViT-B forward).
+    unsafe { std::hint::assert_unchecked(pairs > 0) };
     let mut acc = [[_mm512_setzero_ps(); P]; ROWS];
     for p in 0..pairs {
         // SAFETY (the loads): pair p of panels 0..P and of rows 0..6, inside their buffers by
