@@ -649,15 +649,19 @@ impl Product {
         let zeros = vec![0.0; if bias.is_some() { 0 } else { cols }];
         let b = bias.as_ref().and_then(|b| contiguous_f32(b, cols)).unwrap_or(&zeros);
         let chunk = (MAP_CHUNK / cols).max(1) * cols;
-        let mut rounded = vec![0u16; values.len()];
-        values.par_chunks_mut(chunk).zip(rounded.par_chunks_mut(chunk)).for_each(|(block, out)| {
+        let n = values.len();
+        let mut rounded: Vec<burn::tensor::bf16> = Vec::with_capacity(n);
+        // SAFETY: bf16 is a transparent wrapper of its u16 bits; the n values are uninitialised
+        // memory that round_into only writes.
+        let out = unsafe { std::slice::from_raw_parts_mut(rounded.spare_capacity_mut().as_mut_ptr().cast::<std::mem::MaybeUninit<u16>>(), n) };
+        values.par_chunks_mut(chunk).zip(out.par_chunks_mut(chunk)).for_each(|(block, out)| {
             f(block, b);
             bf16::round_into(out, block);
         });
+        // SAFETY: every one of the n values was written above.
+        unsafe { rounded.set_len(n) };
         drop(values);
         let shape: [usize; D] = shape.try_into().expect("the input's rank");
-        // An identity map over the same layout, which collects in place.
-        let rounded: Vec<burn::tensor::bf16> = rounded.into_iter().map(burn::tensor::bf16::from_bits).collect();
         x_from(FlexTensor::from_data(TensorData::new(rounded, shape)), autodiff)
     }
 
@@ -748,6 +752,9 @@ fn query_block(t: usize) -> usize {
 /// softmax(q kᵀ / sqrt(D/heads)) v per head. The tensor back when it must go through burn's ops.
 pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize) -> Result<Tensor<3>, Tensor<3>> {
     let [b, t, d3] = qkv.dims();
+    if !heads_tile(d3, heads) {
+        return Err(qkv);
+    }
     let (flex, autodiff) = untracked_flex(qkv)?;
     let Some(values) = contiguous_f32(&flex, b * t * d3) else {
         return Err(x_from(flex, autodiff));
@@ -762,7 +769,8 @@ pub fn fused_qkv_attention(qkv: Tensor<3>, heads: usize) -> Result<Tensor<3>, Te
 pub fn qkv_attention(qkv: &Linear, x: Tensor<3>, heads: usize) -> Tensor<3> {
     let [b, t, _] = x.dims();
     let p = match product(qkv, x, false) {
-        Ok(p) => p,
+        Ok(p) if heads_tile(p.cols, heads) => p,
+        Ok(p) => return crate::attention::fused_qkv_attention(p.with_bias(), heads, None),
         Err(x) => return crate::attention::fused_qkv_attention(qkv.forward(x), heads, None),
     };
     let d3 = p.cols;
@@ -770,12 +778,19 @@ pub fn qkv_attention(qkv: &Linear, x: Tensor<3>, heads: usize) -> Tensor<3> {
     to_tensor(attention_heads(&p.values, [b, t, d3], heads, bias), [b, t, d3 / 3], p.autodiff)
 }
 
+/// Whether `heads` heads of equal width make up q|k|v's 3D columns, as [`attention_heads`]
+/// needs (burn's ops take the rest).
+fn heads_tile(d3: usize, heads: usize) -> bool {
+    heads > 0 && d3.is_multiple_of(3 * heads)
+}
+
 /// The attention of every head on contiguous q|k|v values (B, T, 3D), their projection's bias
 /// (3D) where it has not been added: (B, T, D). Under a bf16 kernel, each head's keys and
 /// values are rounded and packed once for all of its query blocks.
 fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: Option<&[f32]>) -> Vec<f32> {
     let (d, hd) = (d3 / 3, d3 / 3 / heads);
-    let mut out = vec![0.0f32; b * t * d];
+    // Every value is written, by the product of its (query block, head).
+    let mut out: Vec<f32> = Vec::with_capacity(b * t * d);
     let out_ptr = SyncPtr(out.as_mut_ptr());
     let scale = 1.0 / (hd as f32).sqrt();
     let block_rows = query_block(t);
@@ -853,6 +868,8 @@ fn attention_heads(values: &[f32], [b, t, d3]: [usize; 3], heads: usize, bias: O
             }
         },
     );
+    // SAFETY: the jobs above wrote all b t d values.
+    unsafe { out.set_len(b * t * d) };
     out
 }
 
@@ -929,6 +946,13 @@ mod tests {
         let fast = fused_qkv_attention(qkv.clone(), 3).ok().expect("untracked f32 takes the fast path");
         let reference = crate::attention::fused_qkv_attention_burn(qkv, 3, None);
         assert!(max_abs_diff(fast, reference) < 1e-5);
+    }
+
+    #[test]
+    fn heads_that_do_not_tile_the_width_are_left_to_burn() {
+        // 10 columns per q, k and v cannot be 3 heads of equal width: no kernel leaves a column unwritten.
+        assert!(fused_qkv_attention(random([1, 5, 30], 1.0, 11), 3).is_err());
+        assert!(fused_qkv_attention(random([1, 5, 30], 1.0, 11), 2).is_ok());
     }
 
     #[test]

@@ -4,6 +4,8 @@
 //! PyTorch's bf16 autocast does; both read B in the same pair-interleaved layout (each u32 one
 //! column's values at two consecutive k), which is what both instructions multiply.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use super::{SyncPtr, dispatch_simd};
@@ -184,9 +186,17 @@ fn round_row(out: &mut [u16], values: &[f32]) {
     out.iter_mut().zip(values).for_each(|(o, &x)| *o = to_bf16(x));
 }
 
-/// `values` rounded to bf16 into `out` (as long), as the kernels round their f32 operands.
-pub(crate) fn round_into(out: &mut [u16], values: &[f32]) {
-    dispatch_simd!(round_row(out, values))
+/// `values` rounded to bf16 into `out` (as long, written without being read), as the kernels
+/// round their f32 operands.
+pub(crate) fn round_into(out: &mut [MaybeUninit<u16>], values: &[f32]) {
+    dispatch_simd!(round_row_uninit(out, values))
+}
+
+#[inline(always)]
+fn round_row_uninit(out: &mut [MaybeUninit<u16>], values: &[f32]) {
+    out.iter_mut().zip(values).for_each(|(o, &x)| {
+        o.write(to_bf16(x));
+    });
 }
 
 /// Rows `rows` of A (row-major bf16, `kp` wide) into `out` (zeroed, `rows.len() * kp` long),
@@ -408,7 +418,7 @@ mod tests {
         };
         let mut rounded = vec![0u16; m * stride];
         for (out, row) in rounded.chunks_exact_mut(stride.max(1)).zip(a.chunks_exact(k.max(1))) {
-            round_into(&mut out[..k], row);
+            out[..k].iter_mut().zip(row).for_each(|(o, &x)| *o = to_bf16(x));
         }
         // SAFETY: the kernel runs on this CPU (checked by the callers); the views and the output
         // match (m, k), (k, n) and (m, n).
