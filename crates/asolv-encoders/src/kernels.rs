@@ -680,9 +680,9 @@ fn product<const D: usize>(layer: &Linear, x: Tensor<D>, with_bias: bool) -> Res
     let mut shape = x.dims();
     let [d_in, d_out] = layer.weight.dims();
     let kernel = Bf16Kernel::current();
-    // bf16 activations go to the bf16 kernels as they are; anywhere else (the setting changed
-    // since they were made) as f32, like any input.
-    let x = if x.dtype() == DType::BF16 && (kernel.is_none() || x.is_tracked()) { x.cast(DType::F32) } else { x };
+    // bf16 activations go to the bf16 kernels as they are; without one (the setting changed
+    // since they were made) as f32, like any input; tracked ones back to burn as f32.
+    let x = if x.dtype() == DType::BF16 && kernel.is_none() { x.cast(DType::F32) } else { x };
     let (x_flex, autodiff) = match x.dtype() {
         DType::BF16 => untracked_flex_of(x, DType::BF16).map_err(|x| x.cast(DType::F32))?,
         _ => untracked_flex(x)?,
